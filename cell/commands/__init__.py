@@ -1,0 +1,1 @@
+"""Subcommands of `cell`, one module per group."""

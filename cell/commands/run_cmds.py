@@ -1,0 +1,120 @@
+"""`cell run` (the collection daemon) and the operator's `status`, `pause`, `resume`, `stop`, `reset-bins`."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from cell.config import load_config
+from cell.control import ControlError, request
+
+DEFAULT_CONFIG = "config/sim.yaml"
+
+
+def _user_error(msg: str, status: int = 1):
+    from cell.cli import UserError
+    return UserError(msg, status)
+
+
+def data_dir_of(args) -> Path:
+    """--data wins; else the config's data directory."""
+    if getattr(args, "data", None):
+        return Path(args.data)
+    return Path(load_config(args.config).cell.data_dir)
+
+
+def _run(args) -> int:
+    from cell.daemon import Daemon, UnsafeConfig
+    from cell.control import ControlError as CErr
+    cfg = load_config(args.config)
+    try:
+        daemon = Daemon(cfg, data_dir=args.data, max_picks=args.max_picks)
+    except UnsafeConfig as exc:
+        raise _user_error(str(exc), 2)
+    try:
+        return daemon.run()
+    except CErr as exc:
+        raise _user_error(str(exc))
+
+
+def _send(cmd: str):
+    def run(args) -> int:
+        try:
+            reply = request(data_dir_of(args), cmd)
+        except ControlError as exc:
+            raise _user_error(str(exc))
+        print(f"{cmd}: accepted (cell was {reply['state']})")
+        return 0
+    return run
+
+
+def _status(args) -> int:
+    try:
+        s = request(data_dir_of(args), "status")
+    except ControlError as exc:
+        raise _user_error(str(exc), 3)
+    s.pop("ok", None)
+    if args.json:
+        print(json.dumps(s, indent=2))
+        return 0
+    r = s["retrain"]
+    m = r.get("model_metrics") or {}
+    lines = [
+        f"cell {s['cell_id']}  state: {s['state']}" + (f"  ({s['reason']})" if s.get("reason") else ""),
+        f"picks this run: {s['picks']}   records in store: {s['records']}",
+        f"success rate: {s['success_rate']:.1%}   picks/hour: {s['picks_per_hour']:.0f}",
+        f"pick bin: {s['pick_bin']}   place bin: {s['place_bin']}   episode: {s['episode']}   swaps: {s['swaps']}",
+        f"training: {'running' if r['running'] else 'idle'}   last retrain: {r['last'].get('status', 'never')}",
+    ]
+    if "test_rmse_mm" in m:
+        lines.append(f"model {r['model_version']}: test RMSE {m['test_rmse_mm']:.1f} mm "
+                     f"(raw sensor {m.get('sensor_rmse_mm', float('nan')):.1f} mm on the same {m.get('test_n', '?')} picks)")
+    print("\n".join(lines))
+    return 0
+
+
+def _reset_bins(args) -> int:
+    ddir = data_dir_of(args)
+    try:
+        if not args.confirm:
+            request(ddir, "reset-bins")
+            print("The cell finishes its attempt, parks and waits: refill the pick bin (A) and empty bin B.")
+            if not args.yes:
+                if not sys.stdin.isatty():
+                    print("Then confirm with: cell reset-bins --confirm")
+                    return 0
+                input("Press Enter when the bins are ready... ")
+        request(ddir, "confirm-reset")
+    except ControlError as exc:
+        raise _user_error(str(exc))
+    print("reset confirmed: a new episode starts")
+    return 0
+
+
+def _where(p) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--config", default=DEFAULT_CONFIG, help=f"config file (default {DEFAULT_CONFIG})")
+    g.add_argument("--data", help="data directory of the running cell (overrides the config's)")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("run", help="run the collection daemon in the foreground")
+    p.add_argument("--config", default=DEFAULT_CONFIG, help=f"config file (default {DEFAULT_CONFIG})")
+    p.add_argument("--data", help="data directory (overrides cell.data_dir)")
+    p.add_argument("--max-picks", type=int, help="stop after this many picks")
+    p.set_defaults(func=_run)
+    p = sub.add_parser("status", help="show the running cell's state")
+    _where(p)
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=_status)
+    for name, text in (("pause", "pause after the current attempt"), ("resume", "resume (recovers a protective stop)"),
+                       ("stop", "finish the current attempt, park, and exit")):
+        p = sub.add_parser(name, help=text)
+        _where(p)
+        p.set_defaults(func=_send(name))
+    p = sub.add_parser("reset-bins", help="operator bin reset: park, wait for refill, start a new episode")
+    _where(p)
+    p.add_argument("--yes", action="store_true", help="confirm at once (the bins are already refilled)")
+    p.add_argument("--confirm", action="store_true", help="confirm a reset requested earlier")
+    p.set_defaults(func=_reset_bins)

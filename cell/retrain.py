@@ -1,0 +1,100 @@
+"""Periodic retraining without waiting: every `training.retrain_every` new records the daemon starts the
+trainer in its own process, polls it between attempts, and picks up the model it promotes."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from cell.config import Config
+from cell.store import Store
+
+
+def current_model(data_dir: Path) -> dict[str, Any] | None:
+    """The registry's promoted model entry (registry/current.json), or None before the first one."""
+    path = Path(data_dir) / "registry" / "current.json"
+    try:
+        return json.loads(path.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+class RetrainScheduler:
+    def __init__(self, cfg: Config, data_dir: Path, store: Store, log: Callable[..., None]):
+        self.cfg, self.data_dir, self.store, self.log = cfg, Path(data_dir), store, log
+        self.proc: subprocess.Popen | None = None
+        self.started_at = 0.0
+        self.last = store.get_meta_json("retrain", {"last_id": 0})
+        self.model = current_model(self.data_dir)
+        self.on_model: Callable[[dict[str, Any]], None] | None = None
+
+    def command(self) -> list[str]:
+        t = self.cfg.training
+        cfg_path = str(self.cfg.source) if self.cfg.source else ""
+        if t.command:
+            return [a.format(data=self.data_dir, config=cfg_path, python=sys.executable) for a in t.command]
+        cmd = [sys.executable, "-m", "model.train", "--data", str(self.data_dir), "--registry"]
+        return cmd + (["--config", cfg_path] if cfg_path else [])
+
+    @property
+    def running(self) -> bool:
+        return self.proc is not None
+
+    def poll(self) -> None:
+        """Call between attempts: reaps a finished trainer, starts one when enough new data is in."""
+        if self.proc is not None:
+            rc = self.proc.poll()
+            if rc is None:
+                return
+            self._finished(rc)
+        t = self.cfg.training
+        newest = self.store.last_id()
+        if t.enabled and newest - int(self.last.get("last_id", 0)) >= t.retrain_every:
+            self._start(newest)
+
+    def _start(self, newest: int) -> None:
+        logs = self.data_dir / "logs"
+        logs.mkdir(parents=True, exist_ok=True)
+        out = open(logs / f"train-{int(time.time())}.log", "ab")
+        cmd = self.command()
+        # Its own session: a Ctrl-C meant for the daemon's terminal does not kill a training half-way.
+        self.proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                     start_new_session=True, cwd=os.getcwd())
+        out.close()
+        self.started_at, self._target_id = time.time(), newest
+        self.log("retrain_start", pid=self.proc.pid, records=newest, command=cmd)
+
+    def _finished(self, rc: int) -> None:
+        took = time.time() - self.started_at
+        self.last = {"last_id": self._target_id, "time": time.time(), "status": "ok" if rc == 0 else f"failed ({rc})",
+                     "seconds": round(took, 1)}
+        self.proc = None
+        model = current_model(self.data_dir)
+        if model is not None and model != self.model:
+            self.model = model
+            self.last["version"] = model.get("version")
+            if self.on_model is not None:
+                self.on_model(model)
+        self.store.set_meta("retrain", self.last)
+        self.log("retrain_done", rc=rc, seconds=round(took, 1), model=(model or {}).get("version"))
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGTERM)  # training checkpoints, so it resumes next time
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+            self.log("retrain_stopped")
+        self.proc = None
+
+    def status(self) -> dict[str, Any]:
+        m = self.model or {}
+        return {"running": self.running, "last": self.last, "model_version": m.get("version"),
+                "model_metrics": m.get("metrics", {})}

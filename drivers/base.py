@@ -1,0 +1,204 @@
+"""Hardware contracts: the only view of the hardware the cell loop has.
+
+Every real, simulated and replayed driver implements one of `Camera`, `Arm` or `Gripper`, returns the
+dataclasses below and raises the errors below, so the loop can react the same way whatever is behind
+it. SI units throughout: metres, seconds, newtons, radians. Poses are 4x4 homogeneous matrices
+`T_base_tool` in the robot's base frame (the frame the controller reports TCP poses in).
+"""
+
+from __future__ import annotations
+
+import abc
+import enum
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+
+# --------------------------------------------------------------------------------------------- errors
+class DriverError(RuntimeError):
+    """Base of every hardware error; the loop catches this to keep stored records safe."""
+
+
+class DriverTimeout(DriverError, TimeoutError):
+    """A device did not answer in time (no frame, no reply from the controller)."""
+
+
+class CameraTimeout(DriverTimeout):
+    """`Camera.read()` got no frame within its timeout."""
+
+
+class Disconnected(DriverError, ConnectionError):
+    """The device is gone (unplugged, network down, controller rebooted)."""
+
+
+class ProtectiveStop(DriverError):
+    """The arm is in protective (or emergency) stop; motion is refused until `recover()`."""
+
+
+class SafetyViolation(DriverError):
+    """A command was refused because it leaves the workspace or exceeds a speed limit."""
+
+
+class RecordingError(DriverError):
+    """A recording to replay is missing, corrupt or of the wrong kind."""
+
+
+# ------------------------------------------------------------------------------------------ dataclasses
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics with Brown-Conrady distortion, as librealsense and OpenCV define them."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    ppx: float
+    ppy: float
+    model: str = "brown_conrady"
+    coeffs: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)  # k1, k2, p1, p2, k3
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"width": self.width, "height": self.height, "fx": self.fx, "fy": self.fy,
+                "ppx": self.ppx, "ppy": self.ppy, "model": self.model, "coeffs": list(self.coeffs)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Intrinsics":
+        return cls(int(d["width"]), int(d["height"]), float(d["fx"]), float(d["fy"]),
+                   float(d["ppx"]), float(d["ppy"]), str(d.get("model", "brown_conrady")),
+                   tuple(float(c) for c in d.get("coeffs", (0.0,) * 5)))
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.ppx], [0.0, self.fy, self.ppy], [0.0, 0.0, 1.0]])
+
+
+@dataclass
+class Frame:
+    """One capture: RGB and depth aligned to RGB (same pixel grid, same intrinsics)."""
+
+    rgb: np.ndarray  # H x W x 3 uint8
+    depth: np.ndarray  # H x W float32 metres along the optical axis; NaN where the sensor has no return
+    intrinsics: Intrinsics
+    serial: str
+    timestamp: float  # seconds (device clock where the device has one)
+    frame_number: int
+    # Simulators fill this (e.g. "depth": true depth, "segmentation": item ids); real drivers leave it empty.
+    ground_truth: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        h, w = self.depth.shape[:2]
+        if self.rgb.shape != (h, w, 3) or self.rgb.dtype != np.uint8:
+            raise ValueError(f"rgb must be {h}x{w}x3 uint8 to match depth, got {self.rgb.shape} {self.rgb.dtype}")
+        if self.depth.dtype != np.float32:
+            raise ValueError(f"depth must be float32 metres, got {self.depth.dtype}")
+        if (w, h) != (self.intrinsics.width, self.intrinsics.height):
+            raise ValueError(f"intrinsics are {self.intrinsics.width}x{self.intrinsics.height}, frame is {w}x{h}")
+
+
+class StopReason(str, enum.Enum):
+    """Why a descent stopped."""
+
+    VACUUM_SEAL = "vacuum_seal"
+    FORCE = "force"
+    TRAVEL_LIMIT = "travel_limit"
+    TIMEOUT = "timeout"
+
+
+@dataclass
+class ContactResult:
+    """What `Arm.descend_until_contact` measured at the moment the descent stopped."""
+
+    q: np.ndarray  # joint angles at contact (rad), the source of the label through forward kinematics
+    tcp_pose: np.ndarray  # 4x4 T_base_tool as the controller reported it at contact
+    force: float  # magnitude of the TCP force at contact (N)
+    reason: StopReason
+    travel: float  # distance descended (m)
+    vacuum: float = 0.0  # vacuum level at the moment of stopping, 0..1
+    # Simulators fill this (e.g. "surface_z": the true surface height under the cup, "item": its name).
+    ground_truth: dict[str, Any] = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------------------- contracts
+class _Device(abc.ABC):
+    """connect/close plus the context-manager protocol shared by every driver."""
+
+    @abc.abstractmethod
+    def connect(self) -> None: ...
+
+    @abc.abstractmethod
+    def close(self) -> None: ...
+
+    def __enter__(self):
+        self.connect()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class Camera(_Device):
+    serial: str = ""
+
+    @abc.abstractmethod
+    def read(self, timeout: float | None = None) -> Frame:
+        """Next frame; raises `CameraTimeout` if none arrives within `timeout` seconds."""
+
+    @property
+    @abc.abstractmethod
+    def intrinsics(self) -> Intrinsics: ...
+
+
+class Arm(_Device):
+    @abc.abstractmethod
+    def joint_positions(self) -> np.ndarray:
+        """Actual joint angles (rad), shape (6,)."""
+
+    @abc.abstractmethod
+    def tcp_pose(self) -> np.ndarray:
+        """Actual T_base_tool (4x4)."""
+
+    @abc.abstractmethod
+    def move_to(self, pose: np.ndarray, speed: float, acceleration: float) -> None:
+        """Linear move of the tool to `pose` (4x4) at `speed` m/s; blocks until reached."""
+
+    @abc.abstractmethod
+    def move_joints(self, q: np.ndarray, speed: float, acceleration: float) -> None:
+        """Joint-space move to `q` at `speed` rad/s; blocks until reached."""
+
+    @abc.abstractmethod
+    def descend_until_contact(self, speed: float, max_travel: float, force_threshold: float,
+                              gripper: "Gripper | None" = None) -> ContactResult:
+        """Move the tool straight down (-z of base) at `speed` until the gripper reports a seal, the
+        TCP force exceeds `force_threshold` N, or `max_travel` m is covered; then stop and report."""
+
+    @abc.abstractmethod
+    def is_protective_stopped(self) -> bool: ...
+
+    @abc.abstractmethod
+    def recover(self) -> None:
+        """Clear a protective stop so motion can resume; raises `ProtectiveStop` if it cannot."""
+
+    def tcp_force(self) -> np.ndarray:
+        """TCP wrench (Fx, Fy, Fz, Tx, Ty, Tz); arms without a sensor return zeros."""
+        return np.zeros(6)
+
+
+class Gripper(_Device):
+    @abc.abstractmethod
+    def vacuum_on(self) -> None: ...
+
+    @abc.abstractmethod
+    def vacuum_off(self) -> None: ...
+
+    @abc.abstractmethod
+    def has_seal(self) -> bool: ...
+
+    @abc.abstractmethod
+    def vacuum_level(self) -> float:
+        """Vacuum as a fraction of the generator's full vacuum, 0 (ambient) to 1."""
+
+    def force(self) -> float | None:
+        """Contact force from a sensor in the tool (N), or None where there is none."""
+        return None

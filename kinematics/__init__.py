@@ -1,0 +1,47 @@
+"""Kinematics: robot models on Pinocchio (tooltip FK / IK), camera geometry and hand-eye
+calibration. Frames and units follow DESIGN.md: T_a_b maps points in b to a, metres."""
+from .camera import CameraModel, contact_to_pixel
+from .dh import UR_DH, DHParams, dh_fk
+from .handeye import (
+    ChessboardSpec,
+    HandEyeResidual,
+    HandEyeResult,
+    calibrate_eye_to_hand,
+    estimate_target_pose,
+    handeye_residual,
+)
+from .robot import IKError, RobotModel, load_robot, read_ur_calibration
+from .transforms import (
+    invert_transform,
+    make_transform,
+    matrix_to_rotvec,
+    pose_from_xyz_rotvec,
+    pose_from_xyz_rpy,
+    rotvec_to_matrix,
+    transform_points,
+)
+
+__all__ = [
+    "CameraModel",
+    "ChessboardSpec",
+    "DHParams",
+    "HandEyeResidual",
+    "HandEyeResult",
+    "IKError",
+    "RobotModel",
+    "UR_DH",
+    "calibrate_eye_to_hand",
+    "contact_to_pixel",
+    "dh_fk",
+    "estimate_target_pose",
+    "handeye_residual",
+    "invert_transform",
+    "load_robot",
+    "make_transform",
+    "matrix_to_rotvec",
+    "pose_from_xyz_rotvec",
+    "pose_from_xyz_rpy",
+    "read_ur_calibration",
+    "rotvec_to_matrix",
+    "transform_points",
+]

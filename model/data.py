@@ -1,0 +1,270 @@
+"""Reading pokes from one or more dataset stores (docs/store.md), read-only and without `cell`.
+
+A sample is one record at the training resolution:
+  rgb (3,h,w) uint8, depth (1,h,w) float32 m (NaN = hole), g (2,) normalised grasp pixel,
+  z (m, the label `z_cam`), y (0/1), sensor (m, the raw sensor at g, see `sensor_at`), gt (m or NaN).
+The grasp pixel is kept in normalised coordinates `x = 2 (u + 0.5) / W - 1` (and `y` from `v`, `H`), which
+do not change when the image is resized and simply change sign when it is flipped.
+
+The training size keeps the first record's aspect ratio: width `image_size`, height rounded to a multiple
+of 8. Depth is resized by normalised convolution (holes do not bleed in; a pixel stays a hole when less
+than half its footprint was valid). Records with no contact (`reason` in `exclude_reasons`) or no label
+are left out: their `z_cam` is where the descent gave up, not a surface.
+"""
+
+from __future__ import annotations
+
+import math
+import sqlite3
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import DataLoader, Dataset
+
+DEFAULT_EXCLUDE = ("travel_limit", "timeout")
+_COLUMNS = "id, uid, episode, split, width, height, g_u, g_v, y, z_cam, gt_z_cam, frame_file, reason"
+
+
+class DataError(ValueError):
+    """A store that cannot be read for training; the message names the directory and the problem."""
+
+
+def connect_ro(root: Path) -> sqlite3.Connection:
+    db = Path(root) / "store.sqlite"
+    if not db.is_file():
+        raise DataError(f"{root}: not a dataset store (no store.sqlite)")
+    try:
+        conn = sqlite3.connect(f"file:{db.resolve()}?mode=ro", uri=True, timeout=30)
+        conn.execute("SELECT 1 FROM records LIMIT 1")
+    except sqlite3.DatabaseError as exc:
+        raise DataError(f"{db}: cannot read the records table ({exc})") from None
+    return conn
+
+
+@dataclass(frozen=True)
+class StoreSnapshot:
+    """What a training run saw of one store: its path, the highest record id, the records used."""
+
+    path: str
+    max_id: int
+    records: int
+    train: int
+    test: int
+
+    def to_dict(self) -> dict:
+        return dict(path=self.path, max_id=self.max_id, records=self.records, train=self.train, test=self.test)
+
+
+def store_max_id(root: str | Path) -> int:
+    with connect_ro(Path(root)) as conn:
+        return int(conn.execute("SELECT COALESCE(MAX(id), 0) FROM records").fetchone()[0])
+
+
+def read_records(root: str | Path, split: str | None = None, max_id: int | None = None,
+                 exclude_reasons=DEFAULT_EXCLUDE) -> list[dict]:
+    """The usable records of a store (ordered by id), each a dict with `root` added."""
+    root = Path(root)
+    sql, args = f"SELECT {_COLUMNS} FROM records WHERE z_cam IS NOT NULL AND g_u IS NOT NULL", []
+    if split is not None:
+        sql += " AND split = ?"
+        args.append(split)
+    if max_id is not None:
+        sql += " AND id <= ?"
+        args.append(int(max_id))
+    if exclude_reasons:
+        sql += f" AND reason NOT IN ({', '.join('?' * len(exclude_reasons))})"
+        args += list(exclude_reasons)
+    conn = connect_ro(root)
+    try:
+        conn.row_factory = sqlite3.Row
+        rows = [dict(r, root=str(root)) for r in conn.execute(sql + " ORDER BY id", args)]
+    finally:
+        conn.close()
+    return [r for r in rows if math.isfinite(r["z_cam"])]
+
+
+# ---------------------------------------------------------------------------------------- geometry
+def normalise_pixels(u, v, width: int, height: int) -> tuple:
+    return 2.0 * (np.asarray(u) + 0.5) / width - 1.0, 2.0 * (np.asarray(v) + 0.5) / height - 1.0
+
+
+def train_size(width: int, height: int, image_size: int) -> tuple[int, int]:
+    """(h, w) at which a width x height camera is trained and served."""
+    return max(8, int(round(image_size * height / width / 8)) * 8), int(image_size)
+
+
+def resize_rgb(rgb: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """(B,3,H,W) uint8 -> (B,3,h,w) uint8, antialiased."""
+    if tuple(rgb.shape[-2:]) == tuple(size):
+        return rgb
+    out = F.interpolate(rgb.float(), size=size, mode="bilinear", antialias=True, align_corners=False)
+    return out.round_().clamp_(0, 255).to(torch.uint8)
+
+
+def resize_depth(depth: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """(B,1,H,W) metres with NaN/0 holes -> (B,1,h,w), holes kept as NaN (normalised convolution)."""
+    if tuple(depth.shape[-2:]) == tuple(size):
+        return torch.where(depth > 0, depth, torch.nan)  # 0 and NaN both become NaN
+    valid = (depth > 0) & torch.isfinite(depth)
+    d0 = torch.where(valid, depth, 0.0)
+    kw = dict(size=size, mode="bilinear", antialias=True, align_corners=False)
+    num = F.interpolate(d0, **kw)
+    den = F.interpolate(valid.float(), **kw)
+    return torch.where(den > 0.5, num / den.clamp(min=1e-6), torch.nan)
+
+
+def sensor_at(depth: np.ndarray, u: float, v: float, max_radius: int = 8) -> float:
+    """The raw sensor at pixel (u, v): the nearest pixel's depth, or where that is a hole the mean of
+    the valid pixels on the nearest ring (Chebyshev distance) that has any; NaN if none within reach."""
+    h, w = depth.shape
+    c, r = min(max(int(round(u)), 0), w - 1), min(max(int(round(v)), 0), h - 1)
+    for rad in range(max_radius + 1):
+        win = depth[max(r - rad, 0):r + rad + 1, max(c - rad, 0):c + rad + 1]
+        ok = np.isfinite(win) & (win > 0)
+        if ok.any():
+            return float(win[ok].mean())
+    return float("nan")
+
+
+def load_frame(record: dict) -> tuple[np.ndarray, np.ndarray]:
+    path = Path(record["root"]) / record["frame_file"]
+    try:
+        with np.load(path) as npz:
+            return npz["rgb"], npz["depth"]
+    except (OSError, KeyError, ValueError) as exc:
+        raise DataError(f"record {record['uid']} of {record['root']}: cannot read frame {path} ({exc})") from None
+
+
+# ----------------------------------------------------------------------------------------- dataset
+class PokeDataset(Dataset):
+    """The pokes of a split across several stores (a fleet), resized to one training size."""
+
+    def __init__(self, roots, split: str | None, image_size: int = 64, max_ids: dict | None = None,
+                 exclude_reasons=DEFAULT_EXCLUDE, size: tuple[int, int] | None = None):
+        self.roots = [str(Path(r)) for r in ([roots] if isinstance(roots, (str, Path)) else roots)]
+        if not self.roots:
+            raise DataError("no dataset store given")
+        self.max_ids = {r: (max_ids or {}).get(r, store_max_id(r)) for r in self.roots}
+        self.records = []
+        for r in self.roots:
+            self.records += read_records(r, split, self.max_ids[r], exclude_reasons)
+        if size is None and self.records:
+            size = train_size(self.records[0]["width"], self.records[0]["height"], image_size)
+        self.size = size
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def __getitem__(self, i: int) -> dict:
+        rec = self.records[i]
+        rgb, depth = load_frame(rec)
+        if rgb.shape[:2] != depth.shape or rgb.shape[:2] != (rec["height"], rec["width"]):
+            raise DataError(f"record {rec['uid']}: frame is {rgb.shape}/{depth.shape}, "
+                            f"the row says {rec['height']}x{rec['width']}")
+        gx, gy = normalise_pixels(rec["g_u"], rec["g_v"], rec["width"], rec["height"])
+        t_rgb = resize_rgb(torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None], self.size)[0]
+        t_d = resize_depth(torch.from_numpy(depth.astype(np.float32))[None, None], self.size)[0]
+        gt = rec["gt_z_cam"]
+        return {"rgb": t_rgb, "depth": t_d, "g": torch.tensor([gx, gy], dtype=torch.float32),
+                "z": torch.tensor(rec["z_cam"], dtype=torch.float32),
+                "y": torch.tensor(float(rec["y"]), dtype=torch.float32),
+                "sensor": torch.tensor(sensor_at(depth, rec["g_u"], rec["g_v"]), dtype=torch.float32),
+                "gt": torch.tensor(float("nan") if gt is None else gt, dtype=torch.float32),
+                "index": torch.tensor(i)}
+
+    def snapshots(self) -> list[StoreSnapshot]:
+        out = []
+        for r in self.roots:
+            mine = [x for x in self.records if x["root"] == r]
+            out.append(StoreSnapshot(r, self.max_ids[r], len(mine), sum(x["split"] == "train" for x in mine),
+                                     sum(x["split"] == "test" for x in mine)))
+        return out
+
+    def nbytes_at_size(self) -> int:
+        h, w = self.size or (0, 0)
+        return len(self) * h * w * 7  # uint8 rgb + float32 depth
+
+
+def loader(ds: Dataset, batch_size: int, shuffle: bool = False, num_workers: int = 0, sampler=None,
+           drop_last: bool = False) -> DataLoader:
+    return DataLoader(ds, batch_size=batch_size, shuffle=shuffle and sampler is None, sampler=sampler,
+                      num_workers=num_workers, drop_last=drop_last, persistent_workers=num_workers > 0,
+                      pin_memory=torch.cuda.is_available())
+
+
+# ------------------------------------------------------------------------------ in-memory fast path
+class TensorSet:
+    """A whole dataset decoded and stacked in memory (optionally on the GPU): batches are slices, so the
+    data path costs next to nothing. `from_dataset` decodes with `num_workers` processes."""
+
+    KEYS = ("rgb", "depth", "g", "z", "y", "sensor", "gt", "index")
+
+    def __init__(self, tensors: dict[str, torch.Tensor]):
+        self.t = tensors
+
+    @classmethod
+    def from_dataset(cls, ds: Dataset, num_workers: int = 0, batch_size: int = 64) -> "TensorSet":
+        parts = {k: [] for k in cls.KEYS}
+        for batch in DataLoader(ds, batch_size=batch_size, num_workers=num_workers):
+            for k in cls.KEYS:
+                parts[k].append(batch[k])
+        return cls({k: torch.cat(v) for k, v in parts.items()})
+
+    def __len__(self) -> int:
+        return len(self.t["z"])
+
+    def to(self, device) -> "TensorSet":
+        return TensorSet({k: v.to(device) for k, v in self.t.items()})
+
+    def batches(self, indices: torch.Tensor, batch_size: int, drop_last: bool = False):
+        n = len(indices)
+        stop = n - n % batch_size if drop_last and n >= batch_size else n
+        for s in range(0, stop, batch_size):
+            idx = indices[s:s + batch_size].to(self.t["z"].device)
+            yield {k: v[idx] for k, v in self.t.items()}
+
+
+def epoch_indices(n: int, epoch: int, seed: int, rank: int = 0, world: int = 1, shuffle: bool = True):
+    """This rank's sample order for an epoch: like DistributedSampler (same permutation on every rank,
+    padded to a multiple of `world`, then strided), so every rank runs the same number of batches."""
+    if shuffle:
+        g = torch.Generator().manual_seed(seed * 100003 + epoch)
+        perm = torch.randperm(n, generator=g)
+    else:
+        perm = torch.arange(n)
+    total = math.ceil(n / world) * world
+    if total > n:
+        perm = torch.cat([perm, perm[: total - n]])
+    return perm[rank:total:world]
+
+
+# ------------------------------------------------------------------------------------ augmentation
+def augment(batch: dict, gen: torch.Generator, flips: bool = True, jitter: float = 0.2) -> dict:
+    """Geometry-consistent augmentation of a batch, per sample, on the batch's device: horizontal and
+    vertical flips move `g` with the image (a flip negates its normalised coordinate); brightness,
+    contrast and saturation jitter touch RGB only. Returns a new dict with float RGB in [0, 1]."""
+    rgb, depth, g = batch["rgb"], batch["depth"], batch["g"]
+    b, dev = rgb.shape[0], rgb.device
+    x = rgb.float() / 255.0 if rgb.dtype == torch.uint8 else rgb.float()
+    g = g.clone()
+    if flips:
+        for axis, col in ((-1, 0), (-2, 1)):
+            m = (torch.rand(b, generator=gen) < 0.5).to(dev)
+            mm = m.view(b, 1, 1, 1)
+            x = torch.where(mm, x.flip(axis), x)
+            depth = torch.where(mm, depth.flip(axis), depth)
+            g[:, col] = torch.where(m, -g[:, col], g[:, col])
+    if jitter:
+        f = (1 + jitter * (2 * torch.rand(3, b, 1, 1, 1, generator=gen) - 1)).to(dev)
+        x = x * f[0]
+        mean = x.mean(dim=(1, 2, 3), keepdim=True)
+        x = (x - mean) * f[1] + mean
+        gray = (0.299 * x[:, :1] + 0.587 * x[:, 1:2] + 0.114 * x[:, 2:]).expand_as(x)
+        x = ((x - gray) * f[2] + gray).clamp(0, 1)
+    out = dict(batch)
+    out.update(rgb=x, depth=depth, g=g)
+    return out
+

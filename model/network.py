@@ -1,0 +1,253 @@
+"""The DbP network: RGB and depth FPN encoders merged by addition, a transposed-convolution decoder, and
+per-pixel depth `Z_hat` (m) and variance `V_hat` (m^2) heads.
+
+Input normalisation (all inside the module, so training, inference and a saved model agree):
+- RGB: uint8 or float in [0, 1], then ImageNet mean/std (what torchvision's pretrained weights expect).
+- Depth: metres; NaN, 0 or negative = hole. The encoder sees two channels: `(D - ref) / scale` with holes
+  set to 0, and the 0/1 validity mask. `ref` is the per-image median of the valid sensor depth (robust to
+  holes and outliers); an RGB-only net, or an image with no valid pixel, uses the dataset reference
+  `depth_ref` (the train split's mean target) kept as a buffer. `scale` (`depth_scale`, m) is a constant.
+- Outputs: the heads predict `z_n`, `v_n` in units of `scale`; `Z_hat = ref + scale * z_n` and
+  `V_hat = scale^2 * (softplus(v_n) + eps)`, computed in float32 so mixed precision cannot round depth.
+Any input size works: inputs are padded to a multiple of 32 (the deepest stride) and outputs cropped.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+import torchvision
+from torch import nn
+from torchvision.models.detection.backbone_utils import BackboneWithFPN
+from torchvision.models.resnet import BasicBlock, conv1x1
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+_RETURN_LAYERS = {"layer1": "0", "layer2": "1", "layer3": "2", "layer4": "3"}
+# name: (stage channels of layer1..layer4, FPN width)
+BACKBONES = {
+    "small": ((16, 32, 64, 128), 64),
+    "resnet18": ((64, 128, 256, 512), 128),
+    "resnet34": ((64, 128, 256, 512), 128),
+    "resnet50": ((256, 512, 1024, 2048), 256),
+    "resnet101": ((256, 512, 1024, 2048), 256),
+}
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    """Everything needed to rebuild the architecture (saved with every model file)."""
+
+    backbone: str = "small"
+    use_depth: bool = True
+    depth_scale: float = 0.1  # m: one output unit
+    depth_ref: float = 1.0  # m: reference when no sensor depth is used or available
+    var_eps: float = 1e-6  # in units of depth_scale^2
+
+    def __post_init__(self):
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"backbone: unknown {self.backbone!r}; choose one of {', '.join(BACKBONES)}")
+        if not self.depth_scale > 0:
+            raise ValueError(f"depth_scale must be > 0 m (got {self.depth_scale})")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class SmallResNet(nn.Module):
+    """A ResNet-18-shaped trunk (BasicBlocks, [2, 2, 2, 2]) at a fraction of the width, for CPU work."""
+
+    def __init__(self, in_channels: int = 3, width: int = 16):
+        super().__init__()
+        self.inplanes = width
+        self.conv1 = nn.Conv2d(in_channels, width, 7, 2, 3, bias=False)
+        self.bn1 = nn.BatchNorm2d(width)
+        self.relu = nn.ReLU(inplace=True)
+        self.maxpool = nn.MaxPool2d(3, 2, 1)
+        self.layer1 = self._make_layer(width, 2, 1)
+        self.layer2 = self._make_layer(width * 2, 2, 2)
+        self.layer3 = self._make_layer(width * 4, 2, 2)
+        self.layer4 = self._make_layer(width * 8, 2, 2)
+
+    def _make_layer(self, planes: int, blocks: int, stride: int) -> nn.Sequential:
+        down = None
+        if stride != 1 or self.inplanes != planes:
+            down = nn.Sequential(conv1x1(self.inplanes, planes, stride), nn.BatchNorm2d(planes))
+        layers = [BasicBlock(self.inplanes, planes, stride, down)]
+        self.inplanes = planes
+        layers += [BasicBlock(planes, planes) for _ in range(blocks - 1)]
+        return nn.Sequential(*layers)
+
+
+def _trunk(name: str, in_channels: int) -> nn.Module:
+    if name == "small":
+        return SmallResNet(in_channels)
+    net = getattr(torchvision.models, name)(weights=None)
+    if in_channels != 3:
+        net.conv1 = nn.Conv2d(in_channels, 64, 7, 2, 3, bias=False)
+    return net
+
+
+def make_encoder(name: str, in_channels: int) -> BackboneWithFPN:
+    stages, width = BACKBONES[name]
+    return BackboneWithFPN(_trunk(name, in_channels), dict(_RETURN_LAYERS), list(stages), width)
+
+
+def _up(cin: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(nn.ConvTranspose2d(cin, cout, 4, 2, 1, bias=False), nn.BatchNorm2d(cout),
+                         nn.ReLU(inplace=True))
+
+
+def _conv3(cin: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, 1, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+class Decoder(nn.Module):
+    """Top-down over the pyramid (stride 32 -> 4, adding each level), then to full resolution."""
+
+    def __init__(self, c: int):
+        super().__init__()
+        self.lateral_up = nn.ModuleList([_up(c, c) for _ in range(3)])
+        self.to_full = nn.Sequential(_up(c, c // 2), _up(c // 2, c // 4))
+        self.refine = nn.Sequential(_conv3(c // 4, c // 4), _conv3(c // 4, c // 4))
+        self.out_channels = c // 4
+
+    def forward(self, feats: list[torch.Tensor]) -> torch.Tensor:
+        x = feats[-1]
+        for up, skip in zip(self.lateral_up, reversed(feats[:-1])):
+            x = up(x) + skip
+        return self.refine(self.to_full(x))
+
+
+class DbPNet(nn.Module):
+    """`forward(rgb (B,3,H,W), depth (B,1,H,W) m) -> (Z_hat (B,1,H,W) m, V_hat (B,1,H,W) m^2)`."""
+
+    def __init__(self, cfg: NetConfig = NetConfig()):
+        super().__init__()
+        self.cfg = cfg
+        self.rgb_encoder = make_encoder(cfg.backbone, 3)
+        self.depth_encoder = make_encoder(cfg.backbone, 2) if cfg.use_depth else None
+        self.decoder = Decoder(BACKBONES[cfg.backbone][1])
+        c = self.decoder.out_channels
+        self.head_z = nn.Conv2d(c, 1, 1)
+        self.head_v = nn.Conv2d(c, 1, 1)
+        nn.init.normal_(self.head_z.weight, std=1e-3)
+        nn.init.zeros_(self.head_z.bias)
+        nn.init.normal_(self.head_v.weight, std=1e-3)
+        nn.init.constant_(self.head_v.bias, 0.5413)  # softplus^-1(1): start at one unit of variance
+        self.register_buffer("depth_ref", torch.tensor(float(cfg.depth_ref)))
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1))
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1))
+
+    def reference(self, depth: torch.Tensor | None) -> torch.Tensor:
+        """(B,) depth reference in metres: the per-image median of valid depth, else `depth_ref`."""
+        if depth is None or not self.cfg.use_depth:
+            return self.depth_ref.float().expand(1 if depth is None else depth.shape[0])
+        d = depth.float().flatten(1)
+        d = torch.where(d > 0, d, torch.nan)
+        med = torch.nanmedian(d, dim=1).values
+        return torch.where(torch.isnan(med), self.depth_ref.float(), med)
+
+    def forward(self, rgb: torch.Tensor, depth: torch.Tensor | None = None):
+        if rgb.dim() != 4 or rgb.shape[1] != 3:
+            raise ValueError(f"rgb must be (B, 3, H, W), got {tuple(rgb.shape)}")
+        b, _, h, w = rgb.shape
+        if self.cfg.use_depth:
+            if depth is None or depth.shape != (b, 1, h, w):
+                raise ValueError(f"depth must be (B, 1, H, W) = {(b, 1, h, w)}, "
+                                 f"got {None if depth is None else tuple(depth.shape)}")
+        x = rgb.float() / 255.0 if rgb.dtype == torch.uint8 else rgb.float()
+        x = (x - self.mean) / self.std
+        ref = self.reference(depth).expand(b)
+        ph, pw = (-h) % 32, (-w) % 32
+        x = F.pad(x, (0, pw, 0, ph))
+        feats = self.rgb_encoder(x)
+        feats = [feats[k] for k in ("0", "1", "2", "3")]
+        if self.cfg.use_depth:
+            d = depth.float()
+            valid = (d > 0) & torch.isfinite(d)
+            dn = torch.where(valid, (d - ref.view(b, 1, 1, 1)) / self.cfg.depth_scale, 0.0)
+            xd = F.pad(torch.cat([dn, valid.to(dn.dtype)], 1), (0, pw, 0, ph))  # padding reads as holes
+            fd = self.depth_encoder(xd)
+            feats = [f + fd[k] for f, k in zip(feats, ("0", "1", "2", "3"))]
+        y = self.decoder(feats)[:, :, :h, :w]
+        s = self.cfg.depth_scale
+        z = ref.view(b, 1, 1, 1) + s * self.head_z(y).float()
+        v = (s * s) * (F.softplus(self.head_v(y).float()) + self.cfg.var_eps)
+        return z, v
+
+
+def count_parameters(net: nn.Module) -> int:
+    return sum(p.numel() for p in net.parameters())
+
+
+# ---------------------------------------------------------------------------------- pretrained weights
+def _unwrap(sd) -> dict:
+    for key in ("model", "state_dict"):
+        if isinstance(sd, dict) and key in sd and isinstance(sd[key], dict):
+            sd = sd[key]
+    if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
+        raise ValueError("not a state dict of tensors")
+    return sd
+
+
+def encoder_state_from(sd: dict) -> dict:
+    """Map a file's keys onto a `BackboneWithFPN`: torchvision detection models (`backbone.body.*`,
+    `backbone.fpn.*`, e.g. Faster/Mask/Keypoint R-CNN ResNet-50-FPN on COCO) or a classification ResNet
+    (`conv1.*`, `layer1.*`: the trunk only, the FPN stays random)."""
+    if any(k.startswith("backbone.body.") for k in sd):
+        return {k[len("backbone."):]: v for k, v in sd.items() if k.startswith(("backbone.body.", "backbone.fpn."))}
+    if any(k.startswith("body.") for k in sd):
+        return {k: v for k, v in sd.items() if k.startswith(("body.", "fpn."))}
+    trunk = ("conv1.", "bn1.", "layer1.", "layer2.", "layer3.", "layer4.")
+    return {"body." + k: v for k, v in sd.items() if k.startswith(trunk)}
+
+
+def load_encoder_weights(encoder: BackboneWithFPN, sd: dict, what: str) -> int:
+    """Copy matching tensors into `encoder`; a 3-channel first conv feeding a 2-channel (depth, valid)
+    encoder becomes its RGB mean for depth and zeros for validity. Returns the number of tensors loaded."""
+    own = encoder.state_dict()
+    mapped = encoder_state_from(sd)
+    if not mapped:
+        raise ValueError(f"{what}: no ResNet/FPN backbone weights found in the file")
+    out = {}
+    for k, v in mapped.items():
+        if k not in own:
+            continue  # e.g. FrozenBatchNorm extras, fc
+        if k == "body.conv1.weight" and v.shape[1] == 3 and own[k].shape[1] == 2:
+            v = torch.cat([v.mean(1, keepdim=True), torch.zeros_like(v[:, :1])], 1)
+        if v.shape != own[k].shape:
+            raise ValueError(f"{what}: {k} has shape {tuple(v.shape)} in the file, the network needs "
+                             f"{tuple(own[k].shape)} (wrong backbone for this file?)")
+        out[k] = v
+    if not any(k.startswith("body.") for k in out):
+        raise ValueError(f"{what}: none of the file's trunk weights fit this backbone")
+    encoder.load_state_dict(out, strict=False)
+    return len(out)
+
+
+def load_pretrained(net: DbPNet, path: str | Path) -> dict:
+    """Initialise both encoders from a local weights file (never downloads). Returns what was loaded."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"pretrained weights file {path} does not exist")
+    try:
+        sd = _unwrap(torch.load(path, map_location="cpu", weights_only=True))
+    except Exception as exc:  # a corrupt or foreign file: say which
+        raise ValueError(f"pretrained weights {path}: cannot read ({exc})") from None
+    info = {"rgb": load_encoder_weights(net.rgb_encoder, sd, str(path))}
+    if net.depth_encoder is not None:
+        info["depth"] = load_encoder_weights(net.depth_encoder, sd, str(path))
+    return info
+
+
+def build_network(backbone: str = "small", use_depth: bool = True, depth_scale: float = 0.1,
+                  depth_ref: float = 1.0, pretrained: str | Path | None = None) -> DbPNet:
+    net = DbPNet(NetConfig(backbone=backbone, use_depth=use_depth, depth_scale=depth_scale, depth_ref=depth_ref))
+    if pretrained:
+        load_pretrained(net, pretrained)
+    return net
+

@@ -1,0 +1,206 @@
+"""Drivers that answer instantly: a bin of boxes as a height field, seen by a camera looking straight down.
+
+No physics and no sensor model: this is for testing and benchmarking the controller itself (its overhead,
+its state machine, its fault handling), where MuJoCo would only add time. Faults can be injected.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.base import (Arm, Camera, CameraTimeout, ContactResult, Frame, Gripper, Intrinsics,
+                          ProtectiveStop, StopReason)
+
+
+@dataclass
+class Box:
+    x: float
+    y: float
+    sx: float
+    sy: float
+    h: float
+
+
+class InstantWorld:
+    """Two bins of axis-aligned boxes; heights are above each bin's floor."""
+
+    def __init__(self, cfg, seed: int = 0, n_items: int = 12):
+        self.cfg, self.n_items = cfg, n_items
+        self.bins = {"A": cfg.bins.pick, "B": cfg.bins.place}
+        self.items: dict[str, list[Box]] = {"A": [], "B": []}
+        self.reset_bins("A", seed)
+
+    def reset_bins(self, pick_bin: str = "A", seed: int | None = None) -> None:
+        rng = np.random.default_rng(seed)
+        b = self.bins[pick_bin]
+        cx, cy, _ = b.pose.xyz
+        sx, sy, _ = b.size
+        self.items = {"A": [], "B": []}
+        for _ in range(self.n_items):
+            w, l = rng.uniform(0.04, 0.09, 2)
+            self.items[pick_bin].append(Box(cx + rng.uniform(-sx / 2 + w, sx / 2 - w),
+                                            cy + rng.uniform(-sy / 2 + l, sy / 2 - l), w, l,
+                                            rng.uniform(0.02, 0.08)))
+
+    def bin_at(self, x: float, y: float) -> str | None:
+        for name, b in self.bins.items():
+            cx, cy, _ = b.pose.xyz
+            if abs(x - cx) <= b.size[0] / 2 and abs(y - cy) <= b.size[1] / 2:
+                return name
+        return None
+
+    def surface(self, x: float, y: float) -> tuple[float, Box | None]:
+        """Height of the top surface at (x, y) and the box there (None for a floor)."""
+        name = self.bin_at(x, y)
+        floor = self.bins[name].pose.xyz[2] if name else 0.0
+        best, top = None, floor
+        for box in self.items.get(name, []):
+            if abs(x - box.x) <= box.sx / 2 and abs(y - box.y) <= box.sy / 2 and floor + box.h > top:
+                best, top = box, floor + box.h
+        return top, best
+
+    def move_item(self, box: Box, to_bin: str) -> None:
+        for items in self.items.values():
+            if box in items:
+                items.remove(box)
+        b = self.bins[to_bin]
+        self.items[to_bin].append(Box(b.pose.xyz[0], b.pose.xyz[1], box.sx, box.sy, box.h))
+
+
+class InstantCamera(Camera):
+    def __init__(self, world: InstantWorld, cfg):
+        c = cfg.camera
+        i = c.intrinsics
+        self._intr = Intrinsics(c.width, c.height, i.fx, i.fy, i.ppx, i.ppy, i.model, tuple(i.coeffs))
+        self.world, self.serial = world, "instant-0"
+        self.T = c.T_base_cam.matrix()
+        self.n, self.timeouts = 0, 0
+        uu, vv = np.meshgrid(np.arange(c.width), np.arange(c.height))
+        # Straight-down camera: each pixel's ray meets the plane z=0 at this base-frame (x, y).
+        d0 = self.T[2, 3]
+        xc, yc = (uu - i.ppx) / i.fx * d0, (vv - i.ppy) / i.fy * d0
+        pts = self.T[:3, :3] @ np.stack([xc.ravel(), yc.ravel(), np.full(xc.size, d0)]) + self.T[:3, 3:4]
+        self._xy = pts[:2].T.reshape(c.height, c.width, 2)
+
+    def connect(self) -> None: ...
+
+    def close(self) -> None: ...
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return self._intr
+
+    def inject_timeouts(self, n: int) -> None:
+        self.timeouts = n
+
+    def read(self, timeout: float | None = None) -> Frame:
+        if self.timeouts:
+            self.timeouts -= 1
+            raise CameraTimeout("injected camera timeout")
+        heights = np.zeros(self._xy.shape[:2], np.float32)
+        for name, b in self.world.bins.items():
+            cx, cy, z0 = b.pose.xyz
+            inside = (np.abs(self._xy[..., 0] - cx) <= b.size[0] / 2) & (np.abs(self._xy[..., 1] - cy) <= b.size[1] / 2)
+            heights[inside] = z0
+            for box in self.world.items[name]:
+                m = (np.abs(self._xy[..., 0] - box.x) <= box.sx / 2) & (np.abs(self._xy[..., 1] - box.y) <= box.sy / 2)
+                heights[m] = np.maximum(heights[m], z0 + box.h)
+        depth = (self.T[2, 3] - heights).astype(np.float32)
+        rgb = np.clip(heights[..., None] * 2000 + 60, 0, 255).astype(np.uint8).repeat(3, axis=2)
+        self.n += 1
+        return Frame(rgb, depth, self._intr, self.serial, self.n / 30.0, self.n, {"depth": depth.copy()})
+
+
+class InstantArm(Arm):
+    """Teleports; joint angles come from the robot model's IK only at contact (for the FK label)."""
+
+    def __init__(self, world: InstantWorld, robot, cfg):
+        self.world, self.robot, self.cfg = world, robot, cfg
+        self.q = np.asarray(cfg.arm.home_q, float)
+        self.pose = robot.fk(self.q)
+        self.stopped, self.pending_stop, self.held = False, False, None
+
+    def connect(self) -> None: ...
+
+    def close(self) -> None: ...
+
+    def joint_positions(self) -> np.ndarray:
+        return self.q.copy()
+
+    def tcp_pose(self) -> np.ndarray:
+        return self.pose.copy()
+
+    def inject_protective_stop(self) -> None:
+        self.pending_stop = True
+
+    def _motion(self) -> None:
+        if self.pending_stop:
+            self.stopped, self.pending_stop = True, False
+        if self.stopped:
+            raise ProtectiveStop("injected protective stop")
+
+    def move_to(self, pose, speed, acceleration) -> None:
+        self._motion()
+        self.pose = np.array(pose, float)
+
+    def move_joints(self, q, speed, acceleration) -> None:
+        self._motion()
+        self.q = np.array(q, float)
+        self.pose = self.robot.fk(self.q)
+
+    def descend_until_contact(self, speed, max_travel, force_threshold, gripper=None) -> ContactResult:
+        self._motion()
+        x, y, z = self.pose[:3, 3]
+        top, box = self.world.surface(x, y)
+        comp = self.cfg.gripper.compression
+        stop_z = max(top - comp, z - max_travel)
+        reason = StopReason.TRAVEL_LIMIT if stop_z > top - comp + 1e-9 else StopReason.FORCE
+        if box is not None and gripper is not None and gripper.on:
+            reason, self.held = StopReason.VACUUM_SEAL, box
+        self.pose[2, 3] = stop_z
+        self.q = self.robot.ik(self.pose, self.q)
+        if gripper is not None:
+            gripper.sealed = reason == StopReason.VACUUM_SEAL
+        return ContactResult(self.q.copy(), self.pose.copy(), force_threshold, reason, z - stop_z,
+                             1.0 if reason == StopReason.VACUUM_SEAL else 0.0, {"surface_z": top})
+
+    def is_protective_stopped(self) -> bool:
+        return self.stopped
+
+    def recover(self) -> None:
+        self.stopped = False
+
+
+class InstantGripper(Gripper):
+    def __init__(self, arm: InstantArm):
+        self.arm, self.on, self.sealed = arm, False, False
+
+    def connect(self) -> None: ...
+
+    def close(self) -> None: ...
+
+    def vacuum_on(self) -> None:
+        self.on = True
+
+    def vacuum_off(self) -> None:
+        if self.arm.held is not None:  # release over whichever bin the tool is above
+            to = self.arm.world.bin_at(*self.arm.pose[:2, 3])
+            if to:
+                self.arm.world.move_item(self.arm.held, to)
+            self.arm.held = None
+        self.on, self.sealed = False, False
+
+    def has_seal(self) -> bool:
+        return self.on and self.sealed
+
+    def vacuum_level(self) -> float:
+        return 1.0 if self.has_seal() else 0.0
+
+
+def build_instant_cell(cfg, robot, seed: int = 0, n_items: int = 12):
+    """(camera, arm, gripper, reset_bins) sharing one InstantWorld."""
+    world = InstantWorld(cfg, seed, n_items)
+    arm = InstantArm(world, robot, cfg)
+    return InstantCamera(world, cfg), arm, InstantGripper(arm), world.reset_bins
