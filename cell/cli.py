@@ -8,6 +8,7 @@ import importlib
 import sys
 
 from cell.config import ConfigError
+from cell.errors import UserError
 
 # Modules with a `register(subparsers)` function, in the order `cell --help` lists them.
 COMMAND_MODULES = [
@@ -15,14 +16,6 @@ COMMAND_MODULES = [
     "cell.commands.run_cmds",
     "cell.commands.data_cmds",
 ]
-
-
-class UserError(Exception):
-    """An error with a message for a person, and the exit status to leave with."""
-
-    def __init__(self, message: str, status: int = 1):
-        super().__init__(message)
-        self.status = status
 
 
 def build_parser() -> argparse.ArgumentParser:

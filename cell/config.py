@@ -75,6 +75,18 @@ class CameraSection(Section):
     filters: dict[str, dict[str, float]] = Field(default_factory=dict)
     # Sim only: the structured-light sensor model's parameters (documented in sim_drivers/sensor.py).
     sensor: dict[str, Any] = Field(default_factory=dict)
+    # realsense (live): also record the stream to this .db3 file, playable later through `recording`.
+    record_to: Path | None = None
+    # realsense recording / replay store: start again from the first frame at the end instead of stopping.
+    loop: bool = False
+
+    @model_validator(mode="after")
+    def _replay_needs_recording(self) -> "CameraSection":
+        if self.kind == "replay" and self.recording is None:
+            raise ValueError("camera.recording (the store directory) is required when camera.kind is 'replay'")
+        if self.record_to is not None and (self.kind != "realsense" or self.recording is not None):
+            raise ValueError("camera.record_to needs a live realsense camera (kind realsense, no recording)")
+        return self
 
 
 class ArmSection(Section):

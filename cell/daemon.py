@@ -88,6 +88,7 @@ class Daemon:
         self._lock = threading.Lock()
         self._status: dict[str, Any] = {}
         self.status_line = StatusLine(status_stream)
+        self._publish()
 
     # ------------------------------------------------------------------------- control requests
     def handle(self, req: dict[str, Any]) -> dict[str, Any]:
@@ -168,7 +169,8 @@ class Daemon:
     # -------------------------------------------------------------------------------------- run
     def run(self) -> int:
         server = ControlServer(self.data_dir, self.handle).start()
-        previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+        main = threading.current_thread() is threading.main_thread()  # tests run daemons on threads
+        previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGTERM, signal.SIGINT)} if main else {}
         try:
             self.hw.connect()
             self.log("start", config=str(self.cfg.source), records=len(self.store), pid=os.getpid())

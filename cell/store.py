@@ -92,7 +92,8 @@ class Record:
 
 
 class Store:
-    """Append-only writer and reader of one cell's store directory."""
+    """Append-only writer and reader of one cell's store directory. One thread at a time may use it
+    (the daemon hands it from thread to thread, never shares it at once)."""
 
     def __init__(self, root: Path, conn: sqlite3.Connection, cell_id: str | None, writable: bool):
         self.root, self._db, self.cell_id, self.writable = root, conn, cell_id, writable
@@ -105,15 +106,16 @@ class Store:
         if readonly:
             if not db_path.is_file():
                 raise StoreError(f"{root}: not a dataset store (no {DB_NAME})")
-            conn = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True, timeout=30)
+            conn = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True, timeout=30, check_same_thread=False)
         else:
             (root / FRAMES).mkdir(parents=True, exist_ok=True)
-            conn = sqlite3.connect(db_path, timeout=30, isolation_level=None)
-            conn.execute("PRAGMA journal_mode=WAL")
-            conn.execute("PRAGMA synchronous=FULL")
+            conn = sqlite3.connect(db_path, timeout=30, isolation_level=None, check_same_thread=False)
         conn.row_factory = sqlite3.Row
         store = cls(root, conn, cell_id, not readonly)
         try:
+            if not readonly:
+                conn.execute("PRAGMA journal_mode=WAL")
+                conn.execute("PRAGMA synchronous=FULL")
             store._init_schema(readonly)
         except sqlite3.DatabaseError as exc:
             conn.close()

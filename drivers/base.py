@@ -45,6 +45,10 @@ class RecordingError(DriverError):
     """A recording to replay is missing, corrupt or of the wrong kind."""
 
 
+class EndOfRecording(RecordingError):
+    """A recording (or replayed store) has played to its end and is not set to loop."""
+
+
 # ------------------------------------------------------------------------------------------ dataclasses
 @dataclass(frozen=True)
 class Intrinsics:

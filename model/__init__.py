@@ -1,1 +1,16 @@
-"""The DbP network, losses, dataset reader, training, inference, evaluation. Imports torch lazily at module level of submodules only."""
+"""The DbP network, losses, dataset reader, training, inference, evaluation.
+
+`import model` stays light (no torch); `model.predict` and `model.Predictor` load `model.inference` on
+first use. Submodules: network, losses, data, train, registry, inference, metrics, io, config, synthetic.
+"""
+
+_LAZY = {"Predictor": "model.inference", "predict": "model.inference"}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        mod = importlib.import_module(_LAZY[name])
+        return getattr(mod, name)
+    raise AttributeError(f"module 'model' has no attribute {name!r}")

@@ -243,8 +243,8 @@ class ItemInstance:
     mass: float
     colour: RGB
     mesh_scale: float = 1.0
-    radius: float = 0.0  # bounding radius (m), for spawning without overlaps
-    half_height: float = 0.0  # half of the resting height, roughly (m)
+    radius: float = 0.0  # bounding radius (m)
+    extents: tuple[float, float, float] = (0.0, 0.0, 0.0)  # half extents along the body axes (m)
     body_id: int = -1  # filled when the world compiles
     geom_ids: list[int] = field(default_factory=list)
 
@@ -272,15 +272,15 @@ def sample_item(t: ItemType, index: int, rng: np.random.Generator) -> ItemInstan
             geoms.append(GeomSpec("box", (sx / 2, sy / 2, hb / 2), (0, 0, -sz / 2 + hb / 2), sx * sy * hb))
             geoms.append(GeomSpec("box", (0.42 * sx, 0.42 * sy, hl / 2), (0, 0, sz / 2 - hl / 2),
                                   0.7 * sx * sy * hl))
-        radius, half_h = 0.5 * float(np.sqrt(sx * sx + sy * sy + sz * sz)), min(sx, sy, sz) / 2
+        ext = (sx / 2, sy / 2, sz / 2)
     elif t.shape == "sphere":
         r = _u(rng, t.radius)
         geoms.append(GeomSpec("sphere", (r, r, r), volume=4 / 3 * np.pi * r**3))
-        radius, half_h = r, r
+        ext = (r, r, r)
     elif t.shape == "cylinder":
         r, h = _u(rng, t.radius), _u(rng, t.height)
         geoms.append(GeomSpec("cylinder", (r, h / 2, 0.0), volume=np.pi * r * r * h))
-        radius, half_h = float(np.hypot(r, h / 2)), min(r, h / 2)
+        ext = (r, r, h / 2)
     elif t.shape == "bottle":  # body, rounded shoulder, neck
         r, h = _u(rng, t.radius), _u(rng, t.height)
         hb, hs, hn, rn = 0.62 * h, 0.14 * h, 0.24 * h, 0.38 * r
@@ -288,14 +288,14 @@ def sample_item(t: ItemType, index: int, rng: np.random.Generator) -> ItemInstan
         geoms.append(GeomSpec("cylinder", (r, hb / 2, 0.0), (0, 0, zb), np.pi * r * r * hb))
         geoms.append(GeomSpec("ellipsoid", (r, r, hs), (0, 0, -h / 2 + hb), 2 / 3 * np.pi * r * r * hs))
         geoms.append(GeomSpec("cylinder", (rn, hn / 2, 0.0), (0, 0, h / 2 - hn / 2), np.pi * rn * rn * hn))
-        radius, half_h = float(np.hypot(r, h / 2)), r
+        ext = (r, r, h / 2)
     else:  # mesh: the compiled mesh's size is only known to MuJoCo; the world fills radius later
         scale = _u(rng, t.scale)
         geoms.append(GeomSpec("mesh", (0.0, 0.0, 0.0), volume=1.0))
-        radius, half_h = 0.05 * scale, 0.02 * scale
+        ext = (0.05 * scale,) * 3  # placeholder until compiled
     colour = tuple(float(c) for c in t.colours[int(rng.integers(len(t.colours)))])
     return ItemInstance(index=index, name=f"{t.name}_{index}", type=t, geoms=geoms, mass=_u(rng, t.mass),
-                        colour=colour, mesh_scale=scale, radius=radius, half_height=half_h)
+                        colour=colour, mesh_scale=scale, radius=float(np.linalg.norm(ext)), extents=ext)
 
 
 def sample_items(types: list[ItemType], n: int, rng: np.random.Generator) -> list[ItemInstance]:

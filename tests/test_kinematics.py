@@ -103,6 +103,7 @@ def test_full_calibration_matches_dh_with_deltas():
     assert moved > 1e-4  # the deltas really changed the arm
 
 
+# The layout of a controller's calibration.conf (values made up: only parsing is tested here).
 UR_CALIBRATION_CONF = """\
 [mounting]
 delta_theta = [ 1.1e-05, -0.3241, 2.7019,  -2.3778, -5.2e-06, 1.3e-06]
@@ -250,3 +251,38 @@ def test_ik_round_trip_with_inverse_transform():
     T = invert_transform(invert_transform(robot.fk(q0)))
     q = robot.ik(T, q0 + 0.2)
     np.testing.assert_allclose(robot.fk(q), robot.fk(q0), atol=1e-6)
+
+
+def test_real_factory_calibration_stays_near_nominal():
+    # A real UR10 (CB3) factory calibration, from the test data of Universal Robots' ROS
+    # calibration package: joints 2-4 are parallel, so the solver parks hundreds of metres
+    # in compensating d offsets. Added to the nominal DH table (the controller's convention)
+    # the arm must still move only by millimetres; any other convention (sign, theta applied
+    # elsewhere) would put it metres away.
+    from kinematics.dh import DHParams
+    from kinematics.robot import RobotModel, build_dh_model
+
+    ur10 = DHParams(
+        a=(0, -0.612, -0.5723, 0, 0, 0),
+        d=(0.1273, 0, 0, 0.163941, 0.1157, 0.0922),
+        alpha=(np.pi / 2, 0, 0, np.pi / 2, -np.pi / 2, 0),
+    )
+    cal = {
+        "delta_d": [-0.000144894975118076, 303.469135666158195, -309.88394307789747, 6.41459904397394975,
+                    -4.48232900190081995e-05, -0.00087071402790364627],
+        "delta_a": [0.000108651068627930, 0.240324175250532346, 0.00180628180213493472, 2.63076149165684402e-05,
+                    3.96638632500012715e-06, 0.0],
+        "delta_theta": [1.59613525316931737e-07, -0.917209621528830232, 7.12936131346499469, 0.0710299029424392298,
+                        -1.64258976526054923e-06, 9.17286101034808787e-08],
+        "delta_alpha": [-0.000444781952841921679, -0.00160215112531214153, 0.00631917793331091861,
+                        -0.00165055247340828437, 0.000763682515545038854, 0.0],
+    }
+    calibrated = ur10.with_calibration(cal)
+    robot = RobotModel("ur10-cb3", *build_dh_model(calibrated), dh=calibrated)
+    rng = np.random.default_rng(8)
+    shifts = []
+    for q in rng.uniform(-np.pi, np.pi, (100, 6)):
+        T = robot.fk(q)
+        np.testing.assert_allclose(T, dh_fk(q, calibrated), atol=1e-9)
+        shifts.append(np.linalg.norm(T[:3, 3] - dh_fk(q, ur10)[:3, 3]))
+    assert 5e-4 < np.median(shifts) and max(shifts) < 5e-3  # 1.8 mm median, 3.3 mm max seen

@@ -8,7 +8,7 @@ from cell.store import Store, StoreError
 
 
 def _open(path):
-    from cell.cli import UserError
+    from cell.errors import UserError
     try:
         return Store.open(path, readonly=True)
     except StoreError as exc:

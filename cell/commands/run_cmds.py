@@ -13,7 +13,7 @@ DEFAULT_CONFIG = "config/sim.yaml"
 
 
 def _user_error(msg: str, status: int = 1):
-    from cell.cli import UserError
+    from cell.errors import UserError
     return UserError(msg, status)
 
 

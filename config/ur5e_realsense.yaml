@@ -1,0 +1,85 @@
+# A real cell: a UR5e with a suction tool, an overhead Intel RealSense D415 and two bins on a table.
+# Every field is documented here; units are SI (metres, seconds, newtons, radians) unless stated.
+# Validate your edits with:  cell check-config config/ur5e_realsense.yaml
+
+cell:
+  id: cell-01                 # name of this cell; stored with every record (letters, digits, _ . -)
+  data_dir: /var/lib/dbp/cell-01  # the dataset store, logs, model registry and control socket live here
+
+camera:
+  kind: realsense             # sim | realsense | oak | replay
+  serial: null                # the camera's serial number (rs-enumerate-devices); null takes the only one
+  width: 1280                 # colour resolution; depth is aligned to it
+  height: 720
+  fps: 15
+  recording: null             # a .db3/.bag file to play instead of the live camera (bring-up, debugging)
+  timeout_s: 2.0              # a read with no frame for this long is a camera timeout
+  retries: 3                  # timeouts retried with backoff before the cell pauses with a camera fault
+  warmup_frames: 30           # frames dropped after connecting, while auto-exposure settles
+  # Where the camera is, as T_base_cam (camera optical frame -> robot base frame): from hand-eye
+  # calibration (kinematics.handeye). xyz in metres, rpy in radians, R = Rz(yaw) Ry(pitch) Rx(roll).
+  T_base_cam: {xyz: [0.45, 0.0, 1.05], rpy: [3.141592653589793, 0.0, 0.0]}
+  filters: {}                 # optional librealsense post-processing, e.g. {spatial: {filter_magnitude: 2}}
+
+arm:
+  kind: ur                    # sim | ur | replay
+  host: 192.168.1.10          # the UR controller's address (RTDE 30004, dashboard 29999, script 30003)
+  connect_retries: 5          # connection attempts (with backoff) before giving up
+  frequency_hz: 500.0         # RTDE control frequency (e-Series: 500)
+  home_q: [2.8409, -1.6955, 1.9129, -1.7882, -1.5708, 1.2701]  # a safe configuration above the bins
+
+gripper:
+  kind: ur                    # the suction valve and vacuum sensor are wired to the UR's IO
+  cup_diameter: 0.034         # suction cup diameter
+  compression: 0.004          # how far the cup compresses before seal or force stops the descent
+  valve_output: 0             # digital output that opens the suction valve
+  tool_output: true           # true: a tool digital output; false: a standard (cabinet) output
+  vacuum_input: 0             # digital input that goes high when the vacuum switch sees a seal
+  vacuum_analog_input: null   # or: the analog input of a vacuum sensor (0..10 V = 0..full vacuum)
+  seal_threshold: 0.6         # with an analog sensor: vacuum fraction that counts as a seal
+
+robot:
+  model: ur5e                 # ur5e | ur10e | ur5 (Universal Robots' DH) or a URDF path
+  tool_offset: [0.0, 0.0, 0.15, 0.0, 0.0, 0.0]  # TCP in the flange frame: x y z (m), rx ry rz (rotation vector)
+  calibration: null           # the controller's calibration.conf, for the robot's own DH deltas
+
+bins:                         # inner floor centre and inner size (x, y, z) of each bin, in the base frame
+  pick:
+    pose: {xyz: [0.45, -0.2, 0.0], rpy: [0, 0, 0]}   # bins must be axis-aligned (rpy 0)
+    size: [0.30, 0.34, 0.12]
+  place:
+    pose: {xyz: [0.45, 0.2, 0.0], rpy: [0, 0, 0]}
+    size: [0.30, 0.34, 0.12]
+
+safety:                       # enforced in one place (cell/safety.py) before any command reaches the arm
+  workspace: {min: [0.20, -0.45, -0.005], max: [0.75, 0.45, 0.60]}  # box the tooltip must stay inside
+  max_speed: 0.5              # tool speed limit (m/s)
+  max_acceleration: 1.5       # tool acceleration limit (m/s^2)
+  max_joint_speed: 1.0        # joint speed limit (rad/s)
+  max_descent_speed: 0.05     # speed limit while probing for contact (m/s)
+  clearance: 0.08             # travel height above the highest bin rim (m)
+  max_force: 60.0             # the highest contact force threshold allowed (N)
+
+policy:
+  kind: random                # random (the paper's) | above_floor (favours pixels the sensor sees above the floor)
+  wall_margin: 0.03           # keep grasps this far from the bin walls
+  floor_margin: 0.01          # above_floor: minimum height over the floor
+  descent_speed: 0.03         # probing speed (must be <= safety.max_descent_speed)
+  force_threshold: 15.0       # stop the descent at this TCP force (N)
+  empty_after_failures: 8     # this many failures in a row mean the pick bin is empty
+  empty_depth_tolerance: 0.01 # or: the bin region within this of the floor depth means empty
+  empty_detection: any        # failures | depth | any
+  seed: 0                     # random seed of the policy
+
+training:
+  retrain_every: 500          # retrain after this many new records (in its own process)
+  enabled: true
+  backbone: resnet18          # small | resnet18 | resnet50 | resnet101
+  image_size: 256             # training resolution (px, square)
+  epochs: 20
+  batch_size: 16
+  lr: 0.001
+  loss: mdbp                  # mdbp | lldbp
+  use_depth: true             # RGB-D (true) or RGB only (false)
+  device: auto                # auto | cpu | cuda
+  pretrained: null            # a local backbone weights file (nothing is downloaded)

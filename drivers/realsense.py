@@ -1,0 +1,329 @@
+"""Intel RealSense RGB-D camera (pyrealsense2): a live camera chosen by serial, or a .db3/.bag recording.
+
+Depth is aligned to colour with `rs.align` (librealsense's own projection of every depth pixel into the
+colour image, holes left empty) after the optional post-processing filters, then scaled to float32
+metres with holes as NaN. Note that `rs.align` carries each depth pixel's z in the *depth* sensor's
+frame; with the sub-degree rotation between a RealSense's depth and colour sensors that differs from
+the colour camera's z by well under a millimetre at bin range.
+
+Live cameras: a read that times out raises `CameraTimeout`; after `reset_after` timeouts in a row the
+camera is hardware-reset and reconnected with exponential backoff (`Disconnected` if it never returns).
+Recordings play in non-real-time mode (every frame, as fast as they are read) and raise
+`EndOfRecording` at their end unless `loop` is set.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.base import (Camera, CameraTimeout, Disconnected, DriverError, EndOfRecording, Frame,
+                          Intrinsics, RecordingError)
+
+INSTALL_HINT = "pip install 'dbp-cell[realsense]'"
+RECORDING_SUFFIXES = (".db3", ".bag")
+
+# config name -> librealsense processing block; applied in librealsense's recommended order (this one),
+# whatever the order in the config. spatial and temporal run in the disparity domain, as recommended.
+FILTERS = {"decimation": "decimation_filter", "threshold": "threshold_filter", "spatial": "spatial_filter",
+           "temporal": "temporal_filter", "hole_filling": "hole_filling_filter"}
+# Short option names accepted besides rs.option's own (filter_magnitude, holes_fill, min_distance, ...).
+OPTION_ALIASES = {"magnitude": "filter_magnitude", "smooth_alpha": "filter_smooth_alpha",
+                  "smooth_delta": "filter_smooth_delta", "alpha": "filter_smooth_alpha",
+                  "delta": "filter_smooth_delta", "persistence": "holes_fill"}
+
+
+def _rs():
+    try:
+        import pyrealsense2 as rs
+    except ImportError as exc:
+        raise DriverError(f"the RealSense driver needs pyrealsense2, which is not installed: {INSTALL_HINT}") from exc
+    return rs
+
+
+def build_filters(spec: dict[str, dict[str, float]], rs=None) -> list[Any]:
+    """librealsense processing blocks for `camera.filters`; a bad name, option or value is a ValueError
+    naming its dotted path."""
+    rs = rs or _rs()
+    unknown = sorted(set(spec) - set(FILTERS))
+    if unknown:
+        raise ValueError(f"camera.filters.{unknown[0]}: unknown filter (choose from {', '.join(FILTERS)})")
+    blocks = []
+    for name in FILTERS:
+        if name not in spec:
+            continue
+        block = getattr(rs, FILTERS[name])()
+        for key, value in spec[name].items():
+            where = f"camera.filters.{name}.{key}"
+            opt = getattr(rs.option, OPTION_ALIASES.get(key, key), None)
+            if not isinstance(opt, rs.option) or opt not in list(block.get_supported_options()):
+                names = sorted(o.name for o in block.get_supported_options()
+                               if not o.name.startswith(("stream_", "frames_queue")))
+                raise ValueError(f"{where}: not an option of the {name} filter (options: {', '.join(names)})")
+            r = block.get_option_range(opt)
+            if not r.min <= value <= r.max:
+                raise ValueError(f"{where}: {value} is outside {r.min:g}..{r.max:g}")
+            block.set_option(opt, float(value))
+        if name == "spatial" or (name == "temporal" and "spatial" not in spec):
+            blocks.append(rs.disparity_transform(True))
+        blocks.append(block)
+        if name == "temporal" or (name == "spatial" and "temporal" not in spec):
+            blocks.append(rs.disparity_transform(False))
+    return blocks
+
+
+def to_intrinsics(i) -> Intrinsics:
+    return Intrinsics(int(i.width), int(i.height), float(i.fx), float(i.fy), float(i.ppx), float(i.ppy),
+                      i.model.name, tuple(float(c) for c in i.coeffs))
+
+
+def extrinsics_matrix(e) -> np.ndarray:
+    """4x4 from an rs.extrinsics (whose rotation is stored column-major)."""
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(e.rotation, dtype=float).reshape(3, 3).T
+    T[:3, 3] = e.translation
+    return T
+
+
+def color_to_rgb(frame, rs) -> np.ndarray:
+    img = np.asanyarray(frame.get_data())
+    fmt = frame.get_profile().format()
+    if fmt == rs.format.rgb8:
+        return img.copy()
+    if fmt == rs.format.bgr8:
+        return img[..., ::-1].copy()
+    if fmt == rs.format.rgba8:
+        return img[..., :3].copy()
+    if fmt == rs.format.bgra8:
+        return img[..., 2::-1].copy()
+    if fmt == rs.format.yuyv:
+        import cv2
+        return cv2.cvtColor(img.reshape(frame.get_height(), frame.get_width(), 2), cv2.COLOR_YUV2RGB_YUYV)
+    raise DriverError(f"unsupported colour format {fmt} (use rgb8, bgr8, rgba8, bgra8 or yuyv)")
+
+
+class RealSenseCamera(Camera):
+    def __init__(self, width: int = 640, height: int = 480, fps: int = 30, serial: str | None = None,
+                 recording: str | Path | None = None, record_to: str | Path | None = None,
+                 timeout_s: float = 2.0, retries: int = 3, warmup_frames: int = 10,
+                 filters: dict[str, dict[str, float]] | None = None, loop: bool = False,
+                 reconnect_attempts: int = 5, backoff_s: float = 1.0):
+        self._rs = _rs()
+        self.width, self.height, self.fps = width, height, fps
+        self.wanted_serial = serial
+        self.serial = serial or ""
+        self.recording = Path(recording) if recording is not None else None
+        self.record_to = Path(record_to) if record_to is not None else None
+        if self.record_to is not None:
+            if self.recording is not None:
+                raise ValueError("camera.record_to: cannot record while playing camera.recording")
+            if self.record_to.suffix != ".db3":
+                raise ValueError(f"camera.record_to: {self.record_to} must end in .db3 (librealsense 2.59 "
+                                 "records .db3 only)")
+        self.timeout_s, self.warmup_frames, self.loop = timeout_s, warmup_frames, loop
+        self.reset_after = max(1, retries)  # consecutive timeouts before a hardware reset
+        self.reconnect_attempts, self.backoff_s = reconnect_attempts, backoff_s
+        self._filter_spec = dict(filters or {})
+        self._filters = build_filters(self._filter_spec, self._rs)
+        self._align = self._rs.align(self._rs.stream.color)
+        self._pipeline = None
+        self._playback = None
+        self._device = None
+        self._intrinsics: Intrinsics | None = None
+        self.depth_intrinsics: Intrinsics | None = None
+        self.T_color_depth: np.ndarray | None = None  # depth sensor frame -> colour sensor frame
+        self.depth_scale: float | None = None  # metres per depth unit
+        self._last: tuple | None = None
+        self._timeouts = 0
+        self.frames_read = 0
+        self.resets = 0
+
+    @classmethod
+    def from_config(cls, cfg) -> "RealSenseCamera":
+        c = cfg.camera
+        return cls(c.width, c.height, c.fps, serial=c.serial, recording=c.recording, record_to=c.record_to,
+                   timeout_s=c.timeout_s, retries=c.retries, warmup_frames=c.warmup_frames,
+                   filters=c.filters, loop=c.loop)
+
+    # ------------------------------------------------------------------------------------- connect
+    @property
+    def is_playback(self) -> bool:
+        return self.recording is not None
+
+    def connect(self) -> None:
+        if self._pipeline is not None:
+            return
+        if self.is_playback:
+            self._start_playback()
+        else:
+            self._start_live()
+            for _ in range(self.warmup_frames):  # auto-exposure settles; a recording is played as recorded
+                self.read()
+
+    def close(self) -> None:
+        pipeline, self._pipeline, self._playback = self._pipeline, None, None
+        if pipeline is not None:
+            try:
+                pipeline.stop()  # also closes a recording being written
+            except RuntimeError:
+                pass
+
+    def query_serials(self) -> list[str]:
+        """Serial numbers of the RealSense cameras attached now."""
+        rs = self._rs
+        return [d.get_info(rs.camera_info.serial_number) for d in rs.context().query_devices()
+                if d.supports(rs.camera_info.serial_number)]
+
+    def _start_live(self) -> None:
+        rs = self._rs
+        serials = self.query_serials()
+        if not serials:
+            raise Disconnected("no RealSense camera found (is it plugged in, on USB 3, and readable by this user?)")
+        serial = self.wanted_serial or serials[0]
+        if serial not in serials:
+            raise Disconnected(f"no RealSense camera with serial {serial}; found: {', '.join(serials)}")
+        config = rs.config()
+        config.enable_device(serial)
+        config.enable_stream(rs.stream.depth, self.width, self.height, rs.format.z16, self.fps)
+        config.enable_stream(rs.stream.color, self.width, self.height, rs.format.rgb8, self.fps)
+        if self.record_to is not None:
+            if not self.record_to.parent.is_dir():
+                raise DriverError(f"camera.record_to: folder {self.record_to.parent} does not exist")
+            config.enable_record_to_file(str(self.record_to))
+        pipeline = rs.pipeline()
+        try:
+            profile = pipeline.start(config)
+        except RuntimeError as exc:
+            raise DriverError(f"RealSense {serial}: cannot stream depth and colour at {self.width}x{self.height}"
+                              f" @ {self.fps} fps ({exc})") from None
+        self._started(pipeline, profile)
+
+    def _start_playback(self) -> None:
+        rs, path = self._rs, self.recording
+        if not path.exists():
+            raise RecordingError(f"{path}: no such recording")
+        if not path.is_file() or path.suffix.lower() not in RECORDING_SUFFIXES:
+            raise RecordingError(f"{path}: not a RealSense recording (expected a .db3 or .bag file)")
+        config = rs.config()
+        config.enable_device_from_file(str(path), repeat_playback=self.loop)
+        config.enable_stream(rs.stream.depth)
+        config.enable_stream(rs.stream.color)
+        pipeline = rs.pipeline()
+        try:
+            profile = pipeline.start(config)
+        except RuntimeError as exc:
+            raise RecordingError(f"{path}: cannot be played: it is damaged, or lacks a depth or colour "
+                                 f"stream ({exc})") from None
+        self._playback = profile.get_device().as_playback()
+        self._playback.set_real_time(False)  # every frame, at the reader's pace
+        self._started(pipeline, profile)
+
+    def _started(self, pipeline, profile) -> None:
+        rs = self._rs
+        try:
+            dev = profile.get_device()
+            if dev.supports(rs.camera_info.serial_number):
+                self.serial = dev.get_info(rs.camera_info.serial_number)
+            self.depth_scale = float(dev.first_depth_sensor().get_depth_scale())
+            color = profile.get_stream(rs.stream.color).as_video_stream_profile()
+            depth = profile.get_stream(rs.stream.depth).as_video_stream_profile()
+            self._intrinsics = to_intrinsics(color.get_intrinsics())
+            self.depth_intrinsics = to_intrinsics(depth.get_intrinsics())
+            self.T_color_depth = extrinsics_matrix(depth.get_extrinsics_to(color))
+            self.fps = int(color.fps())
+        except RuntimeError as exc:
+            pipeline.stop()
+            where = self.recording if self.is_playback else f"RealSense {self.serial}"
+            err = RecordingError if self.is_playback else DriverError
+            raise err(f"{where}: cannot read depth scale, intrinsics or extrinsics ({exc})") from None
+        self._pipeline, self._device, self._last, self._timeouts = pipeline, dev, None, 0
+
+    # ---------------------------------------------------------------------------------------- read
+    @property
+    def intrinsics(self) -> Intrinsics:
+        if self._intrinsics is None:
+            raise DriverError("RealSense camera: connect() first")
+        return self._intrinsics
+
+    def read(self, timeout: float | None = None) -> Frame:
+        if self._pipeline is None:
+            raise DriverError("RealSense camera: connect() first")
+        timeout = self.timeout_s if timeout is None else timeout
+        deadline = time.monotonic() + timeout
+        while True:
+            remaining = deadline - time.monotonic()
+            if self._playback is not None and self._ended():
+                raise EndOfRecording(f"{self.recording}: end of recording after {self.frames_read} frames")
+            ok, frames = (False, None) if remaining <= 0 else \
+                self._pipeline.try_wait_for_frames(max(1, int(remaining * 1000)))
+            if not ok:
+                return self._timed_out(timeout)
+            frame = self._convert(frames)
+            if frame is not None:
+                self._timeouts = 0
+                self.frames_read += 1
+                return frame
+
+    def _ended(self) -> bool:
+        return self._playback.current_status() == self._rs.playback_status.stopped
+
+    def _convert(self, frames) -> Frame | None:
+        """A Frame from a frameset, or None when it holds no new depth-and-colour pair (the syncer
+        re-sends the newer frame of a stream with the last one of the other)."""
+        depth, color = frames.get_depth_frame(), frames.get_color_frame()
+        if not depth or not color:
+            return None
+        key = ((depth.get_frame_number(), depth.get_timestamp()), (color.get_frame_number(), color.get_timestamp()))
+        if self._last is not None and (key[0] == self._last[0] or key[1] == self._last[1]):
+            return None
+        self._last = key
+        for block in self._filters:
+            frames = block.process(frames).as_frameset()
+        aligned = self._align.process(frames)
+        depth, color = aligned.get_depth_frame(), aligned.get_color_frame()
+        raw = np.asanyarray(depth.get_data())
+        metres = raw.astype(np.float32) * np.float32(self.depth_scale)
+        metres[raw == 0] = np.nan
+        return Frame(rgb=color_to_rgb(color, self._rs), depth=metres, intrinsics=self.intrinsics,
+                     serial=self.serial, timestamp=color.get_timestamp() / 1000.0,
+                     frame_number=int(color.get_frame_number()))
+
+    def _timed_out(self, timeout: float) -> Frame:
+        if self._playback is not None:
+            if self._ended():
+                raise EndOfRecording(f"{self.recording}: end of recording after {self.frames_read} frames")
+            raise CameraTimeout(f"{self.recording}: no frame within {timeout:g} s")
+        self._timeouts += 1
+        if self._timeouts < self.reset_after:
+            raise CameraTimeout(f"RealSense {self.serial}: no frame within {timeout:g} s "
+                                f"({self._timeouts} in a row)")
+        self.reset_and_reconnect()
+        raise CameraTimeout(f"RealSense {self.serial}: no frame within {timeout:g} s {self.reset_after} times "
+                            "in a row; the camera was reset and reconnected")
+
+    def hardware_reset(self) -> None:
+        try:
+            if self._device is not None:
+                self._device.hardware_reset()
+        except RuntimeError:  # already gone from the bus
+            pass
+
+    def reset_and_reconnect(self) -> None:
+        """Hardware-reset the camera, then reconnect with exponential backoff while it re-enumerates."""
+        self.resets += 1
+        self.close()
+        self.hardware_reset()
+        delay, errors = self.backoff_s, []
+        for _ in range(max(1, self.reconnect_attempts)):
+            time.sleep(delay)
+            delay *= 2
+            try:
+                self._start_live()
+                return
+            except (Disconnected, DriverError) as exc:
+                errors.append(str(exc))
+        raise Disconnected(f"RealSense {self.serial} did not come back after a hardware reset "
+                           f"({len(errors)} tries): {errors[-1]}")

@@ -1,0 +1,259 @@
+"""The emulated UR controller: registers, IO, safety, robot mode and the running program around one
+`EmulatedArm`, advanced one tick at a time by the server, under one lock shared with the socket threads.
+
+Safety: a protective stop (injected, triggered by the script, or a TCP force over `force_limit`) halts
+the arm and stops the program; the dashboard's `unlock protective stop` is refused until `holdoff`
+seconds (wall clock, 5 s on a real controller) after the stop.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from kinematics import matrix_to_rotvec
+from sim_drivers.ur_emulator.arm import EmulatedArm
+from sim_drivers.ur_emulator.motion import MotionError
+from sim_drivers.ur_emulator.protocol import INPUTS
+
+log = logging.getLogger("ur_emulator")
+
+VERSION = (5, 11, 1, 108318)  # the PolyScope / URControl version the emulator reports
+POLYSCOPE = "URSoftware 5.11.1.108318 (Mar 25 2021)"
+SERIAL = "20195500001"
+
+# RTDE enumerations (UR's RTDE guide).
+ROBOT_MODE = {"NO_CONTROLLER": -1, "DISCONNECTED": 0, "CONFIRM_SAFETY": 1, "BOOTING": 2, "POWER_OFF": 3,
+              "POWER_ON": 4, "IDLE": 5, "BACKDRIVE": 6, "RUNNING": 7}
+SAFETY_NORMAL, SAFETY_PROTECTIVE_STOP = 1, 3
+SAFETY_NAMES = {1: "NORMAL", 2: "REDUCED", 3: "PROTECTIVE_STOP", 4: "RECOVERY", 5: "SAFEGUARD_STOP",
+                6: "SYSTEM_EMERGENCY_STOP", 7: "ROBOT_EMERGENCY_STOP", 8: "VIOLATION", 9: "FAULT"}
+RUNTIME_STOPPED, RUNTIME_PLAYING = 1, 2
+JOINT_RUNNING, JOINT_POWER_OFF = 253, 239
+
+
+@dataclass(frozen=True)
+class VacuumWiring:
+    """How the emulated vacuum generator is wired (mirrors config `gripper:`)."""
+
+    valve_output: int = 0
+    tool_output: bool = True
+    vacuum_input: int = 0
+    tool_input: bool = True
+    analog_input: int | None = None
+    analog_full_scale: float = 10.0  # V at full vacuum
+    seal_threshold: float = 0.6
+
+
+class Controller:
+    def __init__(self, arm: EmulatedArm, wiring: VacuumWiring = VacuumWiring(), holdoff: float = 5.0,
+                 force_limit: float = 150.0, powered: bool = True):
+        self.arm, self.wiring = arm, wiring
+        self.holdoff, self.force_limit = float(holdoff), float(force_limit)
+        self.lock = threading.RLock()
+        self.inputs = {name: (0.0 if typ == "DOUBLE" else [0.0] * 6 if typ.startswith("VECTOR") else 0)
+                       for name, typ in INPUTS.items()}
+        self.out_int, self.out_double = [0] * 48, [0.0] * 48
+        self.out_bits = 0  # output_bit_registers 0..63
+        self.std_do = self.conf_do = self.tool_do = 0
+        self.std_di = self.conf_di = self.tool_di = 0
+        self.analog_in, self.analog_out = [0.0, 0.0], [0.0, 0.0]
+        self.speed_slider = 1.0
+        self.robot_mode = ROBOT_MODE["RUNNING"] if powered else ROBOT_MODE["POWER_OFF"]
+        self.safety_mode = SAFETY_NORMAL
+        self.pstop_at: float | None = None
+        self.pstop_reason = ""
+        self.program = None  # a ControlScript while one runs
+        self.messages: list[str] = []  # text messages the program and controller emitted (newest last)
+        self.time = 0.0
+        self.dt = 0.002
+        self.snapshot: dict = {}
+        self._refresh()
+
+    # --------------------------------------------------------------------------------- program
+    @property
+    def runtime_state(self) -> int:
+        return RUNTIME_PLAYING if self.program is not None else RUNTIME_STOPPED
+
+    def message(self, text: str) -> None:
+        log.info("%s", text)
+        self.messages = (self.messages + [text])[-200:]
+
+    def load_program(self, text: str) -> None:
+        """A script arrived on port 30003: the controller stops what runs and starts the new program."""
+        from sim_drivers.ur_emulator.script import ControlScript, program_name
+
+        name = program_name(text)
+        if name is None:
+            self.message(f"secondary or plain script ignored ({len(text)} bytes)")
+            return
+        if not ControlScript.understands(text):
+            self.message(f"program {name!r} is not ur_rtde's control script; the emulator does not run it")
+            return
+        self.stop_program("replaced by a new program")
+        if self.robot_mode != ROBOT_MODE["RUNNING"] or self.safety_mode != SAFETY_NORMAL:
+            self.message(f"program {name!r} not started: robot is not running (mode {self.robot_mode}, "
+                         f"safety {SAFETY_NAMES.get(self.safety_mode)})")
+            return
+        self.program = ControlScript(self, text)
+        self.message(f"program {name!r} started")
+
+    def stop_program(self, why: str) -> None:
+        if self.program is not None:
+            self.program = None
+            self.arm.halt()
+            self.message(f"program stopped: {why}")
+
+    # ---------------------------------------------------------------------------------- safety
+    def protective_stop(self, reason: str) -> None:
+        if self.safety_mode == SAFETY_PROTECTIVE_STOP:
+            return
+        self.safety_mode, self.pstop_at, self.pstop_reason = SAFETY_PROTECTIVE_STOP, time.monotonic(), reason
+        self.arm.halt()
+        self.stop_program(f"protective stop ({reason})")
+        self.message(f"PROTECTIVE STOP: {reason}")
+
+    def unlock(self) -> str:
+        if self.safety_mode != SAFETY_PROTECTIVE_STOP:
+            return "Protective stop releasing"
+        if time.monotonic() - self.pstop_at < self.holdoff:
+            return (f"Cannot unlock protective stop until {self.holdoff:g}s after occurrence. "
+                    "Always inspect cause of protective stop before unlocking")
+        self.safety_mode, self.pstop_at = SAFETY_NORMAL, None
+        self.message("protective stop released")
+        return "Protective stop releasing"
+
+    # -------------------------------------------------------------------------------------- IO
+    def apply_inputs(self, values: dict) -> None:
+        """An input data package: store the values, and drive the outputs the masks select."""
+        self.inputs.update(values)
+        v = self.inputs
+        pairs = (("standard_digital_output", "std_do"), ("configurable_digital_output", "conf_do"),
+                 ("tool_digital_output", "tool_do"))
+        for key, attr in pairs:
+            if key + "_mask" in values:
+                m = int(values[key + "_mask"])
+                setattr(self, attr, (getattr(self, attr) & ~m) | (int(v[key]) & m))
+        if "standard_analog_output_mask" in values:
+            m = int(values["standard_analog_output_mask"])
+            for i in (0, 1):
+                if m & (1 << i):
+                    self.analog_out[i] = float(v[f"standard_analog_output_{i}"])
+        if "speed_slider_mask" in values and int(values["speed_slider_mask"]) & 1:
+            self.speed_slider = float(np.clip(v["speed_slider_fraction"], 0.0, 1.0))
+
+    def in_int(self, i: int) -> int:
+        return int(self.inputs[f"input_int_register_{i}"])
+
+    def in_double(self, i: int) -> float:
+        return float(self.inputs[f"input_double_register_{i}"])
+
+    def _valve(self) -> bool:
+        w = self.wiring
+        return bool((self.tool_do if w.tool_output else self.std_do) >> w.valve_output & 1)
+
+    def _sense(self) -> None:
+        w = self.wiring
+        sealed = self.arm.vacuum >= w.seal_threshold
+        bit = 1 << w.vacuum_input
+        if w.tool_input:
+            self.tool_di = (self.tool_di | bit) if sealed else (self.tool_di & ~bit)
+        else:
+            self.std_di = (self.std_di | bit) if sealed else (self.std_di & ~bit)
+        if w.analog_input is not None:
+            self.analog_in[w.analog_input] = self.arm.vacuum * w.analog_full_scale
+
+    # ------------------------------------------------------------------------------------ tick
+    def step(self, dt: float) -> None:
+        self.dt, self.time = dt, self.time + dt
+        self.arm.valve = self._valve()
+        if self.program is not None:
+            try:
+                self.program.step(dt)
+            except MotionError as exc:
+                self.message(f"runtime error: {exc}")
+                self.stop_program(str(exc))
+        moving = self.robot_mode == ROBOT_MODE["RUNNING"] and self.safety_mode == SAFETY_NORMAL
+        if not moving:
+            self.arm.halt()
+        try:
+            self.arm.step(dt, self.wiring.seal_threshold)
+        except MotionError as exc:
+            self.message(f"runtime error: {exc}")
+            self.stop_program(str(exc))
+        if self.arm.force[2] > self.force_limit:
+            self.protective_stop(f"TCP force {self.arm.force[2]:.0f} N exceeded the limit of {self.force_limit:.0f} N")
+            self.arm.relax(self.force_limit)
+        self._sense()
+        self._refresh()
+
+    def _refresh(self) -> None:
+        """The RTDE outputs of this tick (registers are read live)."""
+        a = self.arm
+        T = a.tcp()
+        pose = [*T[:3, 3], *matrix_to_rotvec(T[:3, :3])]
+        speed = list(a.tool_velocity())
+        powered = self.robot_mode >= ROBOT_MODE["POWER_ON"]
+        q, qd = list(a.q), list(a.qd)
+        status = (1 if powered else 0) | (2 if self.program is not None else 0)
+        safety_bits = (1 << 0) if self.safety_mode == SAFETY_NORMAL else 0
+        if self.safety_mode == SAFETY_PROTECTIVE_STOP:
+            safety_bits |= 1 << 2
+        zeros = [0.0] * 6
+        force = list(a.force - self.arm.ft_offset)
+        self.snapshot = {
+            "timestamp": self.time, "target_q": q, "target_qd": qd, "target_qdd": zeros, "target_current": zeros,
+            "target_moment": zeros, "actual_q": q, "actual_qd": qd, "actual_qdd": zeros, "actual_current": zeros,
+            "actual_moment": zeros, "joint_control_output": zeros, "actual_TCP_pose": pose,
+            "actual_TCP_speed": speed, "actual_TCP_force": force, "target_TCP_pose": pose,
+            "target_TCP_speed": speed, "joint_temperatures": [30.0] * 6, "actual_execution_time": 0.1,
+            "robot_mode": self.robot_mode, "joint_mode": [JOINT_RUNNING if powered else JOINT_POWER_OFF] * 6,
+            "safety_mode": self.safety_mode, "safety_status": self.safety_mode,
+            "actual_tool_accelerometer": [0.0, 0.0, 9.81], "speed_scaling": 1.0,
+            "target_speed_fraction": self.speed_slider, "actual_momentum": 0.0, "actual_main_voltage": 48.0,
+            "actual_robot_voltage": 48.0 if powered else 0.0, "actual_robot_current": 0.5 if powered else 0.0,
+            "actual_joint_voltage": [48.0 if powered else 0.0] * 6,
+            "actual_digital_input_bits": self.std_di | self.conf_di << 8 | self.tool_di << 16,
+            "actual_digital_output_bits": self.std_do | self.conf_do << 8 | self.tool_do << 16,
+            "runtime_state": self.runtime_state, "elbow_position": [0.0] * 3, "elbow_velocity": [0.0] * 3,
+            "robot_status_bits": status, "safety_status_bits": safety_bits, "analog_io_types": 0,
+            "standard_analog_input0": self.analog_in[0], "standard_analog_input1": self.analog_in[1],
+            "standard_analog_output0": self.analog_out[0], "standard_analog_output1": self.analog_out[1],
+            "io_current": 0.0, "tool_mode": 0, "tool_analog_input_types": 0, "tool_analog_input0": 0.0,
+            "tool_analog_input1": 0.0, "tool_output_voltage": 24, "tool_output_current": 0.0,
+            "tool_temperature": 30.0, "tcp_force_scalar": float(np.linalg.norm(force[:3])),
+            "tool_output_mode": 0, "tool_digital_output0_mode": 1, "tool_digital_output1_mode": 1,
+            "payload": 0.0, "payload_cog": [0.0] * 3, "payload_inertia": zeros, "script_control_line": 0,
+            "ft_raw_wrench": list(a.force), "joint_position_deviation_ratio": 0.0,
+            "collision_detection_ratio": 0.0, "time_scale_source": 0,
+        }
+
+    def value(self, name: str):
+        """One RTDE output by name (the caller holds the lock)."""
+        if name in self.snapshot:
+            return self.snapshot[name]
+        if name.startswith("output_int_register_"):
+            return self.out_int[int(name.rsplit("_", 1)[1])]
+        if name.startswith("output_double_register_"):
+            return self.out_double[int(name.rsplit("_", 1)[1])]
+        if name.startswith("output_bit_register_"):
+            return bool(self.out_bits >> int(name.rsplit("_", 1)[1]) & 1)
+        if name == "output_bit_registers0_to_31":
+            return self.out_bits & 0xFFFFFFFF
+        if name == "output_bit_registers32_to_63":
+            return self.out_bits >> 32 & 0xFFFFFFFF
+        return self.inputs[name]
+
+    def status(self) -> dict:
+        """A summary for the admin port and the logs."""
+        a = self.arm
+        return {"time": self.time, "q": list(a.q), "tcp": a.tcp()[:3, 3].tolist(), "force": float(a.force[2]),
+                "vacuum": a.vacuum, "valve": a.valve, "press": a.press, "surface_z": a.surface.z,
+                "surface_item": a.surface.item, "carried": a.world.carried(), "safety_mode": self.safety_mode,
+                "robot_mode": self.robot_mode, "program": self.program is not None,
+                "motion": None if a.motion is None else a.motion.name, "tcp_offset": a.tcp_offset,
+                "messages": self.messages[-10:]}

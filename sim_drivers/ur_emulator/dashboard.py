@@ -1,0 +1,75 @@
+"""The dashboard server's text protocol (port 29999): one command per line, one reply line each, in the
+words an e-Series controller uses (ur_rtde compares some replies verbatim, e.g. "Stopped" and
+"Protective stop releasing")."""
+
+from __future__ import annotations
+
+from sim_drivers.ur_emulator.controller import POLYSCOPE, ROBOT_MODE, SAFETY_NAMES, SERIAL
+
+WELCOME = "Connected: Universal Robots Dashboard Server"
+_MODE_NAMES = {v: k for k, v in ROBOT_MODE.items()}
+
+
+def reply(ctl, line: str) -> tuple[str, bool]:
+    """(reply, close the connection afterwards) for one command line; the caller holds the lock."""
+    cmd = line.strip()
+    low = cmd.lower()
+    running = ctl.program is not None
+    if low == "polyscopeversion":
+        return POLYSCOPE, False
+    if low == "get serial number":
+        return SERIAL, False
+    if low == "get robot model":
+        return "UR5", False
+    if low == "robotmode":
+        return f"Robotmode: {_MODE_NAMES.get(ctl.robot_mode, 'UNKNOWN')}", False
+    if low in ("safetymode", "safetystatus"):
+        return f"{cmd[:1].upper()}{cmd[1:].lower()}: {SAFETY_NAMES.get(ctl.safety_mode, 'UNKNOWN')}", False
+    if low == "programstate":
+        return ("PLAYING rtde_control" if running else "STOPPED <unnamed>"), False
+    if low == "running":
+        return f"Program running: {'true' if running else 'false'}", False
+    if low == "is in remote control":
+        return "true", False
+    if low == "get loaded program":
+        return "No program loaded", False
+    if low == "isprogramsaved":
+        return "false <unnamed>", False
+    if low == "unlock protective stop":
+        return ctl.unlock(), False
+    if low == "close safety popup":
+        return "closing safety popup", False
+    if low == "close popup":
+        return "closing popup", False
+    if low.startswith("popup"):
+        return "showing popup", False
+    if low.startswith("addtolog"):
+        return "Added log message", False
+    if low == "power on":
+        if ctl.robot_mode < ROBOT_MODE["IDLE"]:
+            ctl.robot_mode = ROBOT_MODE["IDLE"]
+        return "Powering on", False
+    if low == "power off":
+        ctl.stop_program("powered off")
+        ctl.robot_mode = ROBOT_MODE["POWER_OFF"]
+        return "Powering off", False
+    if low == "brake release":
+        if ctl.robot_mode >= ROBOT_MODE["IDLE"]:
+            ctl.robot_mode = ROBOT_MODE["RUNNING"]
+        return "Brake releasing", False
+    if low == "stop":
+        ctl.stop_program("dashboard stop")
+        return "Stopped", False
+    if low == "pause":
+        return ("Pausing program" if running else "Failed to execute: pause"), False
+    if low == "play":
+        return "Failed to execute: play", False  # no .urp programs on the emulator
+    if low.startswith("load "):
+        return f"File not found: {cmd[5:]}", False
+    if low == "restart safety":
+        return "Restarting safety", False
+    if low == "quit":
+        return "Disconnected", True
+    if low == "shutdown":
+        return "Shutting down", True
+    return f"could not understand: '{cmd}'", False

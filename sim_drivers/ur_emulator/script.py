@@ -1,0 +1,217 @@
+"""ur_rtde's control script (rtde_control.script), emulated: no URScript interpreter, but its register
+protocol, tick for tick, so the unmodified RTDEControlInterface drives the emulated arm.
+
+The protocol (ur_rtde 1.6): the client writes a command id to input_int_register_0 (+ offset) with its
+arguments in input_double_register_0.. and input_int_register_1..; the script answers on
+output_int_register_0: 1 = ready for a command, 2 = done with it. Each tick (the script's sync()) the
+main loop reads the command: 'realtime' ones (speedl, servoj, tool_contact, ...) are processed and
+signal ready at once; others run once (blocking moves take many ticks), signal done, and are not run
+again until the client has cleared the register to 0. Results go to output_int_register_1 and
+output_double_register_0..5; async progress to output_int_register_2. Command 255 ends the script.
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+
+from kinematics import matrix_to_rotvec, pose_from_xyz_rotvec
+from sim_drivers.ur_emulator.motion import JointMove, LinearMove, SpeedJ, SpeedL, StopJ, StopL, UntilContact
+
+READY, DONE = 1, 2
+REALTIME = {6, 9, 10, 11, 24, 25, 26, 27, 38, 58, 66, 67, 68, 69, 70, 71}
+STOP_SCRIPT, CONTACT_DETECTED = 255, 254
+NAMES = {1: "movej", 2: "movej_ik", 3: "movel", 4: "movel_fk", 7: "force_mode_stop", 8: "zero_ftsensor",
+         9: "speedj", 10: "speedl", 15: "speed_stop", 16: "servo_stop", 17: "set_payload", 29: "set_tcp",
+         30: "get_inverse_kin_args", 31: "protective_stop", 33: "stopl", 34: "stopj", 35: "set_watchdog",
+         36: "is_pose_within_safety_limits", 37: "is_joints_within_safety_limits", 38: "get_joint_torques",
+         40: "get_tcp_offset", 43: "get_forward_kin", 44: "get_forward_kin_args", 46: "get_inverse_kin",
+         47: "is_steady", 51: "move_until_contact", 25: "tool_contact", 26: "get_steptime",
+         27: "get_actual_joint_positions_history", 58: "get_actual_tool_flange_pose", 255: "stop_script"}
+
+
+def program_name(text: str) -> str | None:
+    """The name of a URScript program (`def name():` at column 0), or None for plain script lines."""
+    m = re.search(r"^def\s+(\w+)\s*\(\s*\)\s*:", text, re.M)
+    return m.group(1) if m else None
+
+
+def _offset(text: str, kind: str) -> int:
+    # ur_rtde injects the offset right after the comment: "global reg_offset_int = # int register offset\n0"
+    m = re.search(rf"reg_offset_{kind}\s*=\s*#[^\n]*\n\s*(\d+)", text)
+    return int(m.group(1)) if m else 0
+
+
+def _T(pose) -> np.ndarray:
+    return pose_from_xyz_rotvec(pose[:3], pose[3:6])
+
+
+def _pose(T: np.ndarray) -> list[float]:
+    return [*T[:3, 3], *matrix_to_rotvec(T[:3, :3])]
+
+
+class ControlScript:
+    def __init__(self, ctl, text: str):
+        self.ctl, self.arm = ctl, ctl.arm
+        self.off_i, self.off_d = _offset(text, "int"), _offset(text, "float")
+        self.executing = False
+        self.blocking = None  # the motion process_cmd waits on
+        self.blocking_cmd = 0
+        self.internal_cmd = 0
+        self.speed = None  # the speed thread's motion while speeding
+        self.async_move = None
+        self.async_wr_count = self.async_op_id = 0
+        self._async_progress(-1)
+        self._write_int(0, READY)
+
+    @staticmethod
+    def understands(text: str) -> bool:
+        return "rtde_cmd()" in text and "signal_ready" in text
+
+    # ---------------------------------------------------------------------------- registers
+    def _i(self, k: int) -> int:
+        return self.ctl.in_int(k + self.off_i)
+
+    def _d(self, k: int) -> float:
+        return self.ctl.in_double(k + self.off_d)
+
+    def _ds(self, k: int, n: int = 6) -> list[float]:
+        return [self._d(k + j) for j in range(n)]
+
+    def _write_int(self, k: int, v: int) -> None:
+        self.ctl.out_int[k + self.off_i] = int(v)
+
+    def _write_doubles(self, values) -> None:
+        for j, v in enumerate(values):
+            self.ctl.out_double[j + self.off_d] = float(v)
+
+    def _async_progress(self, value: int) -> None:
+        """write_async_progress_register: op id, write count, running bit and progress in one int."""
+        self.async_wr_count = (self.async_wr_count + 1) % 128
+        if value == 0:
+            self.async_op_id = (self.async_op_id + 1) % 128
+        reg = self.async_wr_count * 65536 + self.async_op_id * 16777216
+        if value >= 0:
+            reg += min(value, 32767) + 32768
+        self._write_int(2, reg)
+
+    # ---------------------------------------------------------------------------------- loop
+    def step(self, dt: float) -> None:
+        """One sync() of the script's main loop."""
+        if self.async_move is not None and self.arm.motion is not self.async_move:
+            self.async_move = None
+            self._async_progress(-1)
+        if self.blocking is not None:
+            if self.arm.motion is self.blocking:
+                return  # still inside process_cmd
+            self.blocking = None
+            self._done(self.blocking_cmd)
+            return
+        cmd = self._i(0)
+        if cmd == 0:
+            cmd, self.internal_cmd = self.internal_cmd, 0
+        if cmd in REALTIME:
+            self._process(cmd)
+            self._write_int(0, READY)
+        elif cmd == 0:
+            self.executing = False
+            self._write_int(0, READY)
+        elif not self.executing:
+            self.executing = True
+            self._process(cmd)
+            if self.blocking is None:
+                self._done(cmd)
+
+    def _done(self, cmd: int) -> None:
+        if cmd == STOP_SCRIPT:
+            self.ctl.stop_program("received stop script")
+        else:
+            self._write_int(0, DONE)
+
+    def _block(self, cmd: int, motion) -> None:
+        self.arm.motion = motion
+        self.blocking, self.blocking_cmd = motion, cmd
+
+    def _stop_async(self) -> None:
+        if self.async_move is not None:
+            if self.arm.motion is self.async_move:
+                self.arm.halt()
+            self.async_move = None
+            self._async_progress(-1)
+
+    def _move(self, cmd: int, motion) -> None:
+        self._stop_async()
+        self.speed = None
+        if self._i(1) == 1:
+            self.arm.motion = self.async_move = motion
+            self._async_progress(0)
+        else:
+            self._block(cmd, motion)
+
+    def _speed(self, kind, target, a: float) -> None:
+        if isinstance(self.speed, kind) and self.arm.motion is self.speed:
+            self.speed.retarget(target, a)
+        else:
+            self._stop_async()
+            self.speed = self.arm.motion = kind(self.arm, target, a)
+
+    # ------------------------------------------------------------------------------ commands
+    def _process(self, cmd: int) -> None:
+        arm, ctl = self.arm, self.ctl
+        if cmd == 1:
+            self._move(cmd, JointMove(arm.q, self._ds(0), self._d(6), self._d(7)))
+        elif cmd == 2:
+            q = arm.ik(_T(self._ds(0)))
+            self._move(cmd, JointMove(arm.q, q, self._d(6), self._d(7)))
+        elif cmd == 3:
+            self._move(cmd, LinearMove(arm.tcp(), _T(self._ds(0)), self._d(6), self._d(7)))
+        elif cmd == 4:
+            self._move(cmd, LinearMove(arm.tcp(), arm.fk(self._ds(0)), self._d(6), self._d(7)))
+        elif cmd == 9:
+            self._speed(SpeedJ, self._ds(0), self._d(6))
+        elif cmd == 10:
+            self._speed(SpeedL, self._ds(0), self._d(6))
+        elif cmd in (15, 16, 7, 33, 34):
+            a = {7: 10.0}.get(cmd, self._d(0))
+            self._stop_async()
+            joint = cmd == 34 or (cmd == 15 and isinstance(self.speed, SpeedJ))
+            self.speed = None
+            self._block(cmd, (StopJ if joint else StopL)(arm, a))
+        elif cmd == 8:
+            arm.ft_offset = arm.force.copy()
+        elif cmd == 29:
+            arm.set_tcp(self._ds(0))
+        elif cmd == 31:
+            ctl.protective_stop("protective_stop() called by the program")
+        elif cmd in (36, 37, 47):
+            steady = cmd != 47 or float(np.max(np.abs(arm.qd))) < 1e-4
+            self._write_int(1, 1 if steady else 0)
+        elif cmd == 38:
+            self._write_doubles([0.0] * 6)
+        elif cmd == 40:
+            self._write_doubles(arm.tcp_offset)
+        elif cmd == 43:
+            self._write_doubles(_pose(arm.tcp()))
+        elif cmd == 44:
+            self._write_doubles(_pose(arm.fk(self._ds(0))))
+        elif cmd in (30, 46):
+            seed = self._ds(6) if cmd == 30 else None
+            self._write_doubles(arm.ik(_T(self._ds(0)), seed))
+        elif cmd == 51:
+            self._stop_async()
+            self.speed = None
+            self._block(cmd, UntilContact(arm, self._ds(0), self._d(12)))
+        elif cmd == 25:
+            self._write_int(1, arm.contact_steps())
+        elif cmd == 26:
+            self._write_doubles([ctl.dt])
+        elif cmd == 27:
+            self._write_doubles(arm.history(self._i(1)))
+        elif cmd == 58:
+            T = arm.tcp() @ np.linalg.inv(_T(arm.tcp_offset))
+            self._write_doubles(_pose(T))
+        elif cmd in (17, 35, STOP_SCRIPT):
+            pass  # payload and watchdog are accepted and not modelled; 255 ends the script in _done
+        else:
+            ctl.message(f"command {cmd} ({NAMES.get(cmd, 'unknown')}) is not emulated; signalled done")

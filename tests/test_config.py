@@ -1,0 +1,72 @@
+import subprocess
+import sys
+
+import pytest
+
+from cell.config import ConfigError, load_config
+from conftest import ROOT, sim_dict, write_config
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "cell.cli", *args], capture_output=True, text=True, cwd=ROOT)
+
+
+def test_shipped_configs_validate():
+    for name in ("sim.yaml", "ur5e_realsense.yaml"):
+        cfg = load_config(ROOT / "config" / name)
+        assert cfg.cell.id
+        assert cfg.safety.max_speed > 0
+
+
+@pytest.mark.parametrize("mutate, expected", [
+    (lambda d: d["camera"].__setitem__("width", -5), "camera.width: Input should be greater than 0"),
+    (lambda d: d["safety"]["workspace"].__setitem__("min", [0, 0]), "safety.workspace.min"),
+    (lambda d: d["arm"].__setitem__("kind", "kuka"), "arm.kind"),
+    (lambda d: d["camera"].__setitem__("colour", "red"), "camera.colour: unknown key"),
+    (lambda d: d.pop("bins"), "bins: required field is missing"),
+    (lambda d: d["bins"]["pick"].__setitem__("size", [0.3, 0, 0.1]), "bins.pick.size: every bin dimension must be > 0"),
+    (lambda d: d["safety"]["workspace"].__setitem__("max", [0, 0, 0]), "workspace min must be below max"),
+    (lambda d: d["camera"].pop("intrinsics"), "camera.intrinsics is required"),
+])
+def test_bad_field_is_named_by_dotted_path(tmp_path, mutate, expected):
+    d = sim_dict()
+    mutate(d)
+    with pytest.raises(ConfigError) as err:
+        load_config(write_config(tmp_path, d))
+    assert expected in str(err.value)
+
+
+def test_check_config_cli_exit_codes(tmp_path):
+    ok = run_cli("check-config", "config/sim.yaml")
+    assert ok.returncode == 0, ok.stderr
+    assert "kind: sim" in ok.stdout and "valid" in ok.stdout
+    d = sim_dict()
+    d["policy"]["descent_speed"] = "fast"
+    bad = run_cli("check-config", str(write_config(tmp_path, d)))
+    assert bad.returncode == 2
+    assert "policy.descent_speed" in bad.stderr and "Traceback" not in bad.stderr
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("cell: [unclosed\n")
+    res = run_cli("check-config", str(broken))
+    assert res.returncode == 2 and "not valid YAML at line" in res.stderr
+    missing = run_cli("check-config", str(tmp_path / "nope.yaml"))
+    assert missing.returncode == 2 and "no such config file" in missing.stderr
+
+
+def test_cli_help_lists_subcommands():
+    res = run_cli("--help")
+    assert res.returncode == 0
+    for cmd in ("version", "check-config", "run", "status", "pause", "resume", "stop", "reset-bins", "data"):
+        assert cmd in res.stdout
+    assert run_cli("version").stdout.startswith("cell 0.")
+
+
+def test_pose_matrix_is_rz_ry_rx():
+    from cell.config import Pose
+    import numpy as np
+    T = Pose(xyz=(1, 2, 3), rpy=(0.1, 0.2, 0.3)).matrix()
+    cx, sx, cy, sy, cz, sz = np.cos(.1), np.sin(.1), np.cos(.2), np.sin(.2), np.cos(.3), np.sin(.3)
+    Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    assert np.allclose(T[:3, :3], Rz @ Ry @ Rx) and np.allclose(T[:3, 3], [1, 2, 3])

@@ -1,0 +1,106 @@
+"""The one safety guard: nothing unsafe reaches the driver, and an unsafe config refuses to start."""
+
+import numpy as np
+import pytest
+
+from cell.config import load_config
+from cell.loop import TOOL_DOWN, build_robot
+from cell.safety import SafeArm, SafetyLimits, check_config
+from conftest import sim_dict, write_config
+from drivers.base import SafetyViolation
+from sim_drivers.instant import build_instant_cell
+
+
+class Recorder:
+    """Wraps an arm and records which commands reached it."""
+
+    def __init__(self, arm):
+        self.arm, self.calls = arm, []
+
+    def __getattr__(self, name):
+        attr = getattr(self.arm, name)
+        if name in ("move_to", "move_joints", "descend_until_contact"):
+            def record(*a, **k):
+                self.calls.append(name)
+                return attr(*a, **k)
+            return record
+        return attr
+
+
+@pytest.fixture
+def guarded(instant_config):
+    robot = build_robot(instant_config)
+    cam, arm, grip, _ = build_instant_cell(instant_config, robot)
+    rec = Recorder(arm)
+    return SafeArm(rec, SafetyLimits(instant_config), robot), rec, instant_config
+
+
+def pose(x, y, z):
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = TOOL_DOWN, (x, y, z)
+    return T
+
+
+def test_safe_moves_pass(guarded):
+    arm, rec, cfg = guarded
+    arm.move_to(pose(0.45, -0.2, 0.25), 0.5, 1.0)
+    arm.move_to(pose(0.45, -0.2, 0.05), 0.5, 1.0)  # inside the pick bin, below its rim
+    arm.descend_until_contact(0.05, 0.05, 15.0)
+    assert rec.calls == ["move_to", "move_to", "descend_until_contact"]
+
+
+@pytest.mark.parametrize("target, speed, acc, match", [
+    ((0.45, 0.0, 0.9), 0.5, 1.0, "outside the workspace"),  # up to the camera
+    ((0.9, 0.0, 0.3), 0.5, 1.0, "outside the workspace"),
+    ((0.45, 0.0, 0.05), 0.5, 1.0, "below the bins' rim"),  # between the bins, into the walls
+    ((0.45, -0.2, 0.25), 5.0, 1.0, "speed 5.0"),
+    ((0.45, -0.2, 0.25), 0.5, 50.0, "acceleration 50.0"),
+    ((float("nan"), 0.0, 0.3), 0.5, 1.0, "finite"),
+])
+def test_unsafe_moves_never_reach_the_driver(guarded, target, speed, acc, match):
+    arm, rec, cfg = guarded
+    with pytest.raises(SafetyViolation, match=match):
+        arm.move_to(pose(*target), speed, acc)
+    assert rec.calls == []
+
+
+def test_path_through_a_wall_is_refused(guarded):
+    arm, rec, cfg = guarded
+    arm.move_to(pose(0.45, -0.2, 0.05), 0.5, 1.0)
+    with pytest.raises(SafetyViolation, match="below the bins' rim"):
+        arm.move_to(pose(0.45, 0.2, 0.05), 0.5, 1.0)  # straight across to the other bin, low
+    assert rec.calls == ["move_to"]
+
+
+def test_descent_limits(guarded):
+    arm, rec, cfg = guarded
+    arm.move_to(pose(0.45, -0.2, 0.2), 0.5, 1.0)
+    with pytest.raises(SafetyViolation, match="speed 0.5"):
+        arm.descend_until_contact(0.5, 0.1, 15.0)
+    with pytest.raises(SafetyViolation, match="force threshold 500"):
+        arm.descend_until_contact(0.05, 0.1, 500.0)
+    with pytest.raises(SafetyViolation, match="outside the workspace"):
+        arm.descend_until_contact(0.05, 0.5, 15.0)  # through the floor
+    with pytest.raises(SafetyViolation, match="joint speed"):
+        arm.move_joints(np.asarray(cfg.arm.home_q), 9.0, 1.0)
+    assert rec.calls == ["move_to"]
+
+
+def test_unsafe_configs_are_refused(tmp_path):
+    cfg = load_config(write_config(tmp_path, sim_dict()))
+    assert check_config(cfg, build_robot(cfg)) == []
+    cases = [
+        (lambda d: d["bins"]["place"]["pose"].__setitem__("xyz", [0.45, -0.1, 0.0]), "overlap"),
+        (lambda d: d["bins"]["pick"]["pose"].__setitem__("xyz", [0.7, -0.2, 0.0]), "leaves the workspace"),
+        (lambda d: d["policy"].__setitem__("descent_speed", 0.5), "policy.descent_speed"),
+        (lambda d: d["policy"].__setitem__("force_threshold", 100.0), "policy.force_threshold"),
+        (lambda d: d["camera"]["T_base_cam"].__setitem__("xyz", [0.45, 0.0, 0.4]), "camera"),
+        (lambda d: d["safety"].__setitem__("clearance", 0.6), "travel height"),
+        (lambda d: d["arm"].__setitem__("home_q", [0, -1.57, 1.57, -1.57, -1.57, 0]), "arm.home_q"),
+    ]
+    for mutate, expected in cases:
+        d = sim_dict()
+        mutate(d)
+        cfg = load_config(write_config(tmp_path, d))
+        problems = check_config(cfg, build_robot(cfg))
+        assert any(expected in p for p in problems), (expected, problems)
