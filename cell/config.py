@@ -96,6 +96,10 @@ class ArmSection(Section):
     frequency_hz: float = Field(default=500.0, gt=0, le=1000)  # ur: RTDE control frequency
     encoder_noise_rad: float = Field(default=1e-5, ge=0, le=0.01)  # sim: joint encoder noise (std)
     home_q: tuple[float, float, float, float, float, float] = (2.8409, -1.6955, 1.9129, -1.7882, -1.5708, 1.2701)
+    # ur: the controller's hold-off after a protective stop before it may be unlocked (5 s on UR
+    # controllers); the UR emulator uses the same number.
+    protective_stop_holdoff_s: float = Field(default=5.0, ge=0, le=60)
+    emulator_port: int = Field(default=30200, gt=0, lt=65536)  # ur: the UR emulator's admin/frames port
 
 
 class GripperSection(Section):
@@ -108,6 +112,8 @@ class GripperSection(Section):
     vacuum_input: int = Field(default=0, ge=0, le=7)  # digital input that is high at seal
     vacuum_analog_input: int | None = Field(default=None, ge=0, le=1)  # analog vacuum sensor, if wired
     seal_threshold: float = Field(default=0.6, gt=0, le=1)  # vacuum fraction that counts as a seal
+    tool_input: bool = True  # ur: vacuum_input is a tool digital input (True) or a standard one (False)
+    vacuum_analog_full_scale: float = Field(default=10.0, gt=0, le=30)  # ur: sensor volts at full vacuum
 
 
 class RobotSection(Section):

@@ -149,7 +149,8 @@ class Daemon:
         hours = max(time.time() - self.started, 1e-6) / 3600
         status = {
             "state": self.state, "reason": self.fault, "cell_id": self.cfg.cell.id, "pid": os.getpid(),
-            "data_dir": str(self.data_dir), "picks": self.session_picks, "records": len(self.store),
+            "data_dir": str(self.data_dir), "picks": self.session_picks,
+            "records": len(self.store) + self.loop.writer.pending,
             "success_rate": self.session_successes / self.session_picks if self.session_picks else 0.0,
             "picks_per_hour": self.session_picks / hours, "pick_bin": s.pick_bin, "place_bin": s.place_bin,
             "episode": s.episode, "swaps": s.swaps, "last_pick": s.last_pick, "uptime_s": time.time() - self.started,
@@ -236,6 +237,7 @@ class Daemon:
             self.status_line.end()
             server.close()
             self.hw.close()
+            self.loop.close()
             self.store.close()
             self.log("stopped")
             self.log.close()

@@ -19,7 +19,7 @@ from cell.config import Config
 from cell.hardware import Hardware
 from cell.policy import EmptyBinDetector, Grasp, make_policy
 from cell.safety import SafeArm, SafetyLimits
-from cell.store import Store
+from cell.store import AsyncWriter, Store
 from drivers.base import CameraTimeout, Frame, StopReason
 from kinematics import CameraModel, contact_to_pixel, load_robot, read_ur_calibration
 
@@ -66,6 +66,11 @@ class PickLoop:
         s = cfg.safety
         self.speed, self.accel = s.max_speed, s.max_acceleration
         self.state = LoopState(**store.get_meta_json("loop_state", {}))
+        self.writer = AsyncWriter(store)
+
+    def close(self) -> None:
+        """Waits until every submitted record is on disk."""
+        self.writer.close()
 
     # ------------------------------------------------------------------------------- bookkeeping
     def _save_state(self) -> None:
@@ -149,8 +154,8 @@ class PickLoop:
         grasp = self.policy.choose(frame, self.limits.bins[self.state.pick_bin], self.T_base_cam)
         result, success = self._poke(grasp)
         record = self._label(frame, grasp, result, success)
-        uid = self.store.append(record["meta"], frame.rgb, frame.depth,
-                                frame.ground_truth.get("depth"), frame.ground_truth.get("segmentation"))
+        uid = self.writer.submit(record["meta"], frame.rgb, frame.depth,
+                                 frame.ground_truth.get("depth"), frame.ground_truth.get("segmentation"))
         s = self.state
         s.picks += 1
         s.successes += int(success)

@@ -47,25 +47,41 @@ class SafetyLimits:
         self.s = s
 
     def check_point(self, p: np.ndarray, what: str) -> None:
-        if not np.all(np.isfinite(p)):
-            raise SafetyViolation(f"{what}: non-finite position {p}")
-        if not self.workspace.contains(p):
-            raise SafetyViolation(f"{what}: tooltip {np.round(p, 3).tolist()} m is outside the workspace box "
-                                  f"{self.workspace.lo.tolist()}..{self.workspace.hi.tolist()}")
-        if p[2] < self.rim_z and not any(self._inside_walls(b, p) for b in self.bins.values()):
-            raise SafetyViolation(f"{what}: tooltip {np.round(p, 3).tolist()} m is below the bins' rim "
-                                  f"({self.rim_z:.3f} m) but not inside a bin")
+        self.check_points(np.asarray(p, float)[None, :], what)
 
-    def _inside_walls(self, b: Box, p: np.ndarray) -> bool:
+    def check_points(self, pts: np.ndarray, what: str) -> None:
+        """Raise SafetyViolation naming the first point (N x 3, tooltip positions) that breaks a rule."""
+        bad = ~np.all(np.isfinite(pts), axis=1)
+        if bad.any():
+            raise SafetyViolation(f"{what}: non-finite position {pts[np.argmax(bad)]}")
+        ws = self.workspace
+        out = ~np.all((pts >= ws.lo - 1e-9) & (pts <= ws.hi + 1e-9), axis=1)
+        if out.any():
+            p = pts[np.argmax(out)]
+            raise SafetyViolation(f"{what}: tooltip {np.round(p, 3).tolist()} m is outside the workspace box "
+                                  f"{ws.lo.tolist()}..{ws.hi.tolist()}")
+        low = pts[:, 2] < self.rim_z
+        if low.any():
+            inside = np.zeros(len(pts), bool)
+            for b in self.bins.values():
+                inside |= self._inside_walls(b, pts)
+            wall = low & ~inside
+            if wall.any():
+                p = pts[np.argmax(wall)]
+                raise SafetyViolation(f"{what}: tooltip {np.round(p, 3).tolist()} m is below the bins' rim "
+                                      f"({self.rim_z:.3f} m) but not inside a bin")
+
+    def _inside_walls(self, b: Box, pts: np.ndarray) -> np.ndarray:
         """Inside the bin's walls with the cup's radius to spare, and no deeper than just under its floor
         (the compliant cup may compress a little below the floor's surface)."""
         r = self.cup_radius
-        return bool(np.all(p[:2] >= b.lo[:2] + r) and np.all(p[:2] <= b.hi[:2] - r) and p[2] >= b.lo[2] - 0.02)
+        return (np.all((pts[:, :2] >= b.lo[:2] + r) & (pts[:, :2] <= b.hi[:2] - r), axis=1)
+                & (pts[:, 2] >= b.lo[2] - 0.02))
 
     def check_segment(self, a: np.ndarray, b: np.ndarray, what: str) -> None:
         n = max(1, int(np.ceil(np.linalg.norm(b - a) / PATH_STEP)))
-        for t in np.linspace(0.0, 1.0, n + 1):
-            self.check_point(a + t * (b - a), what)
+        t = np.linspace(0.0, 1.0, n + 1)[:, None]
+        self.check_points(a + t * (b - a), what)
 
     def check_speed(self, speed: float, acceleration: float, what: str, limit: float | None = None) -> None:
         limit = self.s.max_speed if limit is None else limit
@@ -118,8 +134,8 @@ class SafeArm(Arm):
             raise SafetyViolation(f"move_joints: joint speed {speed} is outside (0, {self.limits.s.max_joint_speed}]")
         # A joint move's tool path is not a line: check the FK of intermediate configurations.
         q0 = self.arm.joint_positions()
-        for t in np.linspace(0.0, 1.0, 21):
-            self.limits.check_point(self.robot.fk(q0 + t * (q - q0))[:3, 3], "move_joints")
+        path = np.array([self.robot.fk(q0 + t * (q - q0))[:3, 3] for t in np.linspace(0.0, 1.0, 21)])
+        self.limits.check_points(path, "move_joints")
         self.arm.move_joints(q, speed, acceleration)
 
     def descend_until_contact(self, speed: float, max_travel: float, force_threshold: float,

@@ -11,7 +11,9 @@ import hashlib
 import io
 import json
 import os
+import queue
 import sqlite3
+import threading
 import time
 import uuid
 from dataclasses import dataclass
@@ -96,7 +98,12 @@ class Store:
     (the daemon hands it from thread to thread, never shares it at once)."""
 
     def __init__(self, root: Path, conn: sqlite3.Connection, cell_id: str | None, writable: bool):
-        self.root, self._db, self.cell_id, self.writable = root, conn, cell_id, writable
+        self.root, self._conn, self.cell_id, self.writable = root, conn, cell_id, writable
+        self.lock = threading.RLock()
+
+    @property
+    def _db(self):
+        return _Locked(self._conn, self.lock)
 
     # ------------------------------------------------------------------------------------ opening
     @classmethod
@@ -139,7 +146,8 @@ class Store:
             raise StoreError(f"{self.root}: store format {version}, this software reads {FORMAT_VERSION}")
 
     def close(self) -> None:
-        self._db.close()
+        with self.lock:
+            self._conn.close()
 
     def __enter__(self) -> "Store":
         return self
@@ -185,7 +193,8 @@ class Store:
         for k in JSON_COLUMNS & set(row):
             row[k] = json.dumps(row[k])
         names = list(row)
-        self._db.execute(f"INSERT INTO records ({', '.join(names)}) VALUES ({', '.join('?' * len(names))})",
+        with self.lock:
+            self._conn.execute(f"INSERT INTO records ({', '.join(names)}) VALUES ({', '.join('?' * len(names))})",
                          [row[n] for n in names])
         return uid
 
@@ -223,7 +232,9 @@ class Store:
         if split is not None:
             sql += " AND split = ?"
             args.append(split)
-        for row in self._db.execute(sql + " ORDER BY id", args):
+        with self.lock:
+            rows = self._conn.execute(sql + " ORDER BY id", args).fetchall()
+        for row in rows:
             d = dict(row)
             for k in JSON_COLUMNS:
                 if d.get(k) is not None:
@@ -261,3 +272,77 @@ class Store:
             if digest != rec.frame_sha256:
                 problems.append(f"record {rec.id} ({rec.uid}): frame file {rec.frame_file} does not match its hash")
         return problems
+
+
+class _Locked:
+    """The connection, with every execute under the store's lock (the daemon writes on one thread while
+    the control thread reads counts)."""
+
+    def __init__(self, conn: sqlite3.Connection, lock: threading.RLock):
+        self._conn, self._lock = conn, lock
+
+    def execute(self, *args):
+        with self._lock:
+            return _Rows(self._conn.execute(*args).fetchall())
+
+
+class _Rows(list):
+    def fetchone(self):
+        return self[0] if self else None
+
+    def fetchall(self):
+        return list(self)
+
+
+class AsyncWriter:
+    """Appends records on a background thread so the pick loop never waits on fsync.
+
+    A submitted record becomes durable a few milliseconds later; a kill in between leaves it absent, never
+    partial (the store's own guarantee). `flush()` waits for everything submitted; an error on the writer
+    thread is raised by the next `submit` or `flush`, so a failing disk stops the cell instead of dropping
+    records silently.
+    """
+
+    def __init__(self, store: Store, max_pending: int = 64):
+        self.store = store
+        self._q: queue.Queue = queue.Queue(maxsize=max_pending)
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="store-writer", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            item = self._q.get()
+            try:
+                if item is None:
+                    return
+                if self._error is None:
+                    self.store.append(*item[0], **item[1])
+            except BaseException as exc:  # kept for the loop's thread to raise
+                self._error = exc
+            finally:
+                self._q.task_done()
+
+    def _raise(self) -> None:
+        if self._error is not None:
+            raise StoreError(f"writing to {self.store.root} failed: {self._error}") from self._error
+
+    def submit(self, meta: dict[str, Any], rgb: np.ndarray, depth: np.ndarray,
+               gt_depth: np.ndarray | None = None, gt_seg: np.ndarray | None = None) -> str:
+        self._raise()
+        meta = dict(meta, uid=meta.get("uid") or uuid.uuid4().hex)
+        self._q.put(((meta, rgb, depth), {"gt_depth": gt_depth, "gt_seg": gt_seg}))
+        return meta["uid"]
+
+    @property
+    def pending(self) -> int:
+        return self._q.unfinished_tasks
+
+    def flush(self) -> None:
+        self._q.join()
+        self._raise()
+
+    def close(self) -> None:
+        self.flush()
+        self._q.put(None)
+        self._thread.join(timeout=10)

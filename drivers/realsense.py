@@ -8,13 +8,15 @@ the colour camera's z by well under a millimetre at bin range.
 
 Live cameras: a read that times out raises `CameraTimeout`; after `reset_after` timeouts in a row the
 camera is hardware-reset and reconnected with exponential backoff (`Disconnected` if it never returns).
-Recordings play in non-real-time mode (every frame, as fast as they are read) and raise
-`EndOfRecording` at their end unless `loop` is set.
+Recordings play frame by frame in non-real-time mode (every frame, at the reader's pace: see
+`_Playback`) and raise `EndOfRecording` at their end unless `loop` is set.
 """
 
 from __future__ import annotations
 
+import queue
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -105,6 +107,159 @@ def color_to_rgb(frame, rs) -> np.ndarray:
     raise DriverError(f"unsupported colour format {fmt} (use rgb8, bgr8, rgba8, bgra8 or yuyv)")
 
 
+class _Live:
+    """A live camera through an rs.pipeline, whose syncer pairs depth and colour; `next` returns the
+    newest pair it has not returned before."""
+
+    def __init__(self, rs, serial: str, width: int, height: int, fps: int, record_to: Path | None):
+        self.rs = rs
+        config = rs.config()
+        config.enable_device(serial)
+        config.enable_stream(rs.stream.depth, width, height, rs.format.z16, fps)
+        config.enable_stream(rs.stream.color, width, height, rs.format.rgb8, fps)
+        if record_to is not None:
+            config.enable_record_to_file(str(record_to))
+        self.pipeline = rs.pipeline()
+        try:
+            profile = self.pipeline.start(config)
+        except RuntimeError as exc:
+            raise DriverError(f"RealSense {serial}: cannot stream depth and colour at {width}x{height} "
+                              f"@ {fps} fps ({exc})") from None
+        self.device = profile.get_device()
+        self.depth_profile = profile.get_stream(rs.stream.depth).as_video_stream_profile()
+        self.color_profile = profile.get_stream(rs.stream.color).as_video_stream_profile()
+        self._last = None
+
+    def next(self, timeout: float):
+        ok, frames = self.pipeline.try_wait_for_frames(max(1, int(timeout * 1000)))
+        if not ok:
+            return None
+        depth, color = frames.get_depth_frame(), frames.get_color_frame()
+        if not depth or not color:
+            return None
+        # The syncer re-sends the newer frame of one stream with the last one of the other: skip those.
+        key = ((depth.get_frame_number(), depth.get_timestamp()), (color.get_frame_number(), color.get_timestamp()))
+        if self._last is not None and (key[0] == self._last[0] or key[1] == self._last[1]):
+            return None
+        self._last = key
+        return frames
+
+    def ended(self) -> bool:
+        return False
+
+    def close(self) -> None:
+        try:
+            self.pipeline.stop()  # also closes a recording being written
+        except RuntimeError:
+            pass
+
+
+class _Playback:
+    """A recording played frame by frame. In non-real-time mode librealsense hands each frame to the
+    sensor callback and waits for it to return, so the callback blocks while our small hand-off queue
+    is full and no frame is ever dropped. (An rs.pipeline keeps only its newest frameset and drops the
+    rest whenever the reader is slower than the file.) Depth and colour are paired by timestamp."""
+
+    def __init__(self, rs, path: Path, fps: int = 30):
+        self.rs, self.path = rs, path
+        self.context = rs.context()
+        try:
+            self.device = self.context.load_device(str(path))
+        except RuntimeError as exc:
+            raise RecordingError(f"{path}: cannot be played: it is damaged or not a RealSense recording "
+                                 f"({exc})") from None
+        self.playback = self.device.as_playback()
+        self.playback.set_real_time(False)
+        streams = self._streams()
+        (self.depth_profile, dsensor), (self.color_profile, csensor) = streams["depth"], streams["color"]
+        self.tolerance_ms = 500.0 / max(1, self.color_profile.fps())
+        self._queue: queue.Queue = queue.Queue(maxsize=2)
+        self._pending = {True: deque(), False: deque()}  # is_depth -> frames waiting for a partner
+        self._closed = False
+        self._sensors = [dsensor] if dsensor is csensor else [dsensor, csensor]
+        self.playback.pause()  # start every sensor before the first frame is read, or its frames are lost
+        if dsensor is csensor:
+            dsensor.open([self.depth_profile, self.color_profile])
+        else:
+            dsensor.open(self.depth_profile)
+            csensor.open(self.color_profile)
+        for s in self._sensors:
+            s.start(self._on_frame)
+        self.playback.resume()
+
+    def _streams(self) -> dict:
+        rs, found = self.rs, {}
+        for sensor in self.device.query_sensors():
+            for p in sensor.get_stream_profiles():
+                kind = p.stream_type()
+                if kind == rs.stream.depth and p.format() == rs.format.z16:
+                    found.setdefault("depth", (p.as_video_stream_profile(), sensor))
+                elif kind == rs.stream.color:
+                    found.setdefault("color", (p.as_video_stream_profile(), sensor))
+        missing = [k for k in ("depth", "color") if k not in found]
+        if missing:
+            raise RecordingError(f"{self.path}: has no {' or '.join(missing)} stream")
+        # The same sensor comes back as a new Python object per query: compare by name.
+        if found["depth"][1].get_info(rs.camera_info.name) == found["color"][1].get_info(rs.camera_info.name):
+            found["color"] = (found["color"][0], found["depth"][1])
+        return found
+
+    def _on_frame(self, frame) -> None:  # on librealsense's playback thread
+        frame.keep()
+        while not self._closed:
+            try:
+                self._queue.put(frame, timeout=0.05)
+                return
+            except queue.Full:
+                pass
+
+    def _match(self):
+        """The oldest depth and colour frames within half a frame period of each other (frames with no
+        partner are dropped); clocks that differ by over a second pair in arrival order."""
+        depth, color = self._pending[True], self._pending[False]
+        while depth and color:
+            dt = depth[0].get_timestamp() - color[0].get_timestamp()
+            if abs(dt) <= self.tolerance_ms or abs(dt) > 1000.0:
+                return depth.popleft(), color.popleft()
+            (depth if dt < 0 else color).popleft()
+        return None
+
+    def next(self, timeout: float):
+        deadline = time.monotonic() + timeout
+        while True:
+            pair = self._match()
+            if pair is not None:
+                return self._compose(*pair)
+            try:
+                frame = self._queue.get(timeout=max(0.0, min(0.05, deadline - time.monotonic())))
+            except queue.Empty:
+                if time.monotonic() >= deadline:
+                    return None
+                continue
+            self._pending[frame.is_depth_frame()].append(frame)
+
+    def _compose(self, depth, color):
+        """One frameset of the pair, the input rs.align and the filters expect."""
+        out = self.rs.frame_queue(1)
+        block = self.rs.processing_block(lambda f, src: src.frame_ready(src.allocate_composite_frame([depth, color])))
+        block.start(out)
+        block.invoke(depth)
+        return out.wait_for_frame(1000).as_frameset()
+
+    def ended(self) -> bool:
+        stopped = self.playback.current_status() == self.rs.playback_status.stopped
+        return stopped and self._queue.empty() and self._match() is None
+
+    def close(self) -> None:
+        self._closed = True  # unblocks the playback thread
+        for s in self._sensors:
+            for step in (s.stop, s.close):
+                try:
+                    step()
+                except RuntimeError:
+                    pass
+
+
 class RealSenseCamera(Camera):
     def __init__(self, width: int = 640, height: int = 480, fps: int = 30, serial: str | None = None,
                  recording: str | Path | None = None, record_to: str | Path | None = None,
@@ -126,17 +281,13 @@ class RealSenseCamera(Camera):
         self.timeout_s, self.warmup_frames, self.loop = timeout_s, warmup_frames, loop
         self.reset_after = max(1, retries)  # consecutive timeouts before a hardware reset
         self.reconnect_attempts, self.backoff_s = reconnect_attempts, backoff_s
-        self._filter_spec = dict(filters or {})
-        self._filters = build_filters(self._filter_spec, self._rs)
+        self._filters = build_filters(dict(filters or {}), self._rs)
         self._align = self._rs.align(self._rs.stream.color)
-        self._pipeline = None
-        self._playback = None
-        self._device = None
+        self._source: _Live | _Playback | None = None
         self._intrinsics: Intrinsics | None = None
         self.depth_intrinsics: Intrinsics | None = None
         self.T_color_depth: np.ndarray | None = None  # depth sensor frame -> colour sensor frame
         self.depth_scale: float | None = None  # metres per depth unit
-        self._last: tuple | None = None
         self._timeouts = 0
         self.frames_read = 0
         self.resets = 0
@@ -154,22 +305,19 @@ class RealSenseCamera(Camera):
         return self.recording is not None
 
     def connect(self) -> None:
-        if self._pipeline is not None:
+        if self._source is not None:
             return
         if self.is_playback:
-            self._start_playback()
+            self._started(self._open_playback())
         else:
-            self._start_live()
-            for _ in range(self.warmup_frames):  # auto-exposure settles; a recording is played as recorded
+            self._started(self.open_live_source())
+            for _ in range(self.warmup_frames):  # auto-exposure settles; a recording plays as recorded
                 self.read()
 
     def close(self) -> None:
-        pipeline, self._pipeline, self._playback = self._pipeline, None, None
-        if pipeline is not None:
-            try:
-                pipeline.stop()  # also closes a recording being written
-            except RuntimeError:
-                pass
+        source, self._source = self._source, None
+        if source is not None:
+            source.close()
 
     def query_serials(self) -> list[str]:
         """Serial numbers of the RealSense cameras attached now."""
@@ -177,69 +325,44 @@ class RealSenseCamera(Camera):
         return [d.get_info(rs.camera_info.serial_number) for d in rs.context().query_devices()
                 if d.supports(rs.camera_info.serial_number)]
 
-    def _start_live(self) -> None:
-        rs = self._rs
+    def open_live_source(self) -> _Live:
+        """The live camera's stream (the seam tests replace: everything else runs on real frames)."""
         serials = self.query_serials()
         if not serials:
             raise Disconnected("no RealSense camera found (is it plugged in, on USB 3, and readable by this user?)")
         serial = self.wanted_serial or serials[0]
         if serial not in serials:
             raise Disconnected(f"no RealSense camera with serial {serial}; found: {', '.join(serials)}")
-        config = rs.config()
-        config.enable_device(serial)
-        config.enable_stream(rs.stream.depth, self.width, self.height, rs.format.z16, self.fps)
-        config.enable_stream(rs.stream.color, self.width, self.height, rs.format.rgb8, self.fps)
-        if self.record_to is not None:
-            if not self.record_to.parent.is_dir():
-                raise DriverError(f"camera.record_to: folder {self.record_to.parent} does not exist")
-            config.enable_record_to_file(str(self.record_to))
-        pipeline = rs.pipeline()
-        try:
-            profile = pipeline.start(config)
-        except RuntimeError as exc:
-            raise DriverError(f"RealSense {serial}: cannot stream depth and colour at {self.width}x{self.height}"
-                              f" @ {self.fps} fps ({exc})") from None
-        self._started(pipeline, profile)
+        if self.record_to is not None and not self.record_to.parent.is_dir():
+            raise DriverError(f"camera.record_to: folder {self.record_to.parent} does not exist")
+        return _Live(self._rs, serial, self.width, self.height, self.fps, self.record_to)
 
-    def _start_playback(self) -> None:
-        rs, path = self._rs, self.recording
+    def _open_playback(self) -> _Playback:
+        path = self.recording
         if not path.exists():
             raise RecordingError(f"{path}: no such recording")
         if not path.is_file() or path.suffix.lower() not in RECORDING_SUFFIXES:
             raise RecordingError(f"{path}: not a RealSense recording (expected a .db3 or .bag file)")
-        config = rs.config()
-        config.enable_device_from_file(str(path), repeat_playback=self.loop)
-        config.enable_stream(rs.stream.depth)
-        config.enable_stream(rs.stream.color)
-        pipeline = rs.pipeline()
-        try:
-            profile = pipeline.start(config)
-        except RuntimeError as exc:
-            raise RecordingError(f"{path}: cannot be played: it is damaged, or lacks a depth or colour "
-                                 f"stream ({exc})") from None
-        self._playback = profile.get_device().as_playback()
-        self._playback.set_real_time(False)  # every frame, at the reader's pace
-        self._started(pipeline, profile)
+        return _Playback(self._rs, path)
 
-    def _started(self, pipeline, profile) -> None:
+    def _started(self, source) -> None:
         rs = self._rs
         try:
-            dev = profile.get_device()
+            dev = source.device
             if dev.supports(rs.camera_info.serial_number):
                 self.serial = dev.get_info(rs.camera_info.serial_number)
             self.depth_scale = float(dev.first_depth_sensor().get_depth_scale())
-            color = profile.get_stream(rs.stream.color).as_video_stream_profile()
-            depth = profile.get_stream(rs.stream.depth).as_video_stream_profile()
+            color, depth = source.color_profile, source.depth_profile
             self._intrinsics = to_intrinsics(color.get_intrinsics())
             self.depth_intrinsics = to_intrinsics(depth.get_intrinsics())
             self.T_color_depth = extrinsics_matrix(depth.get_extrinsics_to(color))
             self.fps = int(color.fps())
         except RuntimeError as exc:
-            pipeline.stop()
+            source.close()
             where = self.recording if self.is_playback else f"RealSense {self.serial}"
             err = RecordingError if self.is_playback else DriverError
             raise err(f"{where}: cannot read depth scale, intrinsics or extrinsics ({exc})") from None
-        self._pipeline, self._device, self._last, self._timeouts = pipeline, dev, None, 0
+        self._source, self._timeouts = source, 0
 
     # ---------------------------------------------------------------------------------------- read
     @property
@@ -249,37 +372,26 @@ class RealSenseCamera(Camera):
         return self._intrinsics
 
     def read(self, timeout: float | None = None) -> Frame:
-        if self._pipeline is None:
+        if self._source is None:
             raise DriverError("RealSense camera: connect() first")
         timeout = self.timeout_s if timeout is None else timeout
         deadline = time.monotonic() + timeout
         while True:
-            remaining = deadline - time.monotonic()
-            if self._playback is not None and self._ended():
-                raise EndOfRecording(f"{self.recording}: end of recording after {self.frames_read} frames")
-            ok, frames = (False, None) if remaining <= 0 else \
-                self._pipeline.try_wait_for_frames(max(1, int(remaining * 1000)))
-            if not ok:
-                return self._timed_out(timeout)
-            frame = self._convert(frames)
-            if frame is not None:
+            frames = self._source.next(max(0.0, min(0.05, deadline - time.monotonic())))
+            if frames is not None:
                 self._timeouts = 0
                 self.frames_read += 1
-                return frame
+                return self._convert(frames)
+            if self._source.ended():
+                if not self.loop:
+                    raise EndOfRecording(f"{self.recording}: end of recording after {self.frames_read} frames")
+                self._source.close()
+                self._source = self._open_playback()
+                continue
+            if time.monotonic() >= deadline:
+                return self._timed_out(timeout)
 
-    def _ended(self) -> bool:
-        return self._playback.current_status() == self._rs.playback_status.stopped
-
-    def _convert(self, frames) -> Frame | None:
-        """A Frame from a frameset, or None when it holds no new depth-and-colour pair (the syncer
-        re-sends the newer frame of a stream with the last one of the other)."""
-        depth, color = frames.get_depth_frame(), frames.get_color_frame()
-        if not depth or not color:
-            return None
-        key = ((depth.get_frame_number(), depth.get_timestamp()), (color.get_frame_number(), color.get_timestamp()))
-        if self._last is not None and (key[0] == self._last[0] or key[1] == self._last[1]):
-            return None
-        self._last = key
+    def _convert(self, frames) -> Frame:
         for block in self._filters:
             frames = block.process(frames).as_frameset()
         aligned = self._align.process(frames)
@@ -292,9 +404,7 @@ class RealSenseCamera(Camera):
                      frame_number=int(color.get_frame_number()))
 
     def _timed_out(self, timeout: float) -> Frame:
-        if self._playback is not None:
-            if self._ended():
-                raise EndOfRecording(f"{self.recording}: end of recording after {self.frames_read} frames")
+        if self.is_playback:
             raise CameraTimeout(f"{self.recording}: no frame within {timeout:g} s")
         self._timeouts += 1
         if self._timeouts < self.reset_after:
@@ -306,24 +416,24 @@ class RealSenseCamera(Camera):
 
     def hardware_reset(self) -> None:
         try:
-            if self._device is not None:
-                self._device.hardware_reset()
+            if self._source is not None:
+                self._source.device.hardware_reset()
         except RuntimeError:  # already gone from the bus
             pass
 
     def reset_and_reconnect(self) -> None:
         """Hardware-reset the camera, then reconnect with exponential backoff while it re-enumerates."""
         self.resets += 1
-        self.close()
         self.hardware_reset()
+        self.close()
         delay, errors = self.backoff_s, []
         for _ in range(max(1, self.reconnect_attempts)):
             time.sleep(delay)
             delay *= 2
             try:
-                self._start_live()
+                self._started(self.open_live_source())
                 return
-            except (Disconnected, DriverError) as exc:
+            except DriverError as exc:
                 errors.append(str(exc))
         raise Disconnected(f"RealSense {self.serial} did not come back after a hardware reset "
                            f"({len(errors)} tries): {errors[-1]}")

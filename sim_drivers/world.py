@@ -238,7 +238,7 @@ class BinWorld:
             for it in wave:
                 self._add_item(it, *self._drop_pose(it, b, rng, pending))
             self._compile(items[:start + len(wave)])
-            self.settle(max_time=min(0.6, self.settle_max_s))
+            self.settle(max_time=min(0.5, self.settle_max_s), tol=0.03)  # roughly at rest is enough here
         self.settle()
         for attempt in range(3):  # an item that bounced out is dropped again onto the pile
             out = [it for it in items if not b.contains(self.item_position(it.index))[0]]

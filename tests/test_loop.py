@@ -24,12 +24,14 @@ def loop(instant_config, tmp_path):
     lp.park()
     lp.events = events
     yield lp
+    lp.close()
     store.close()
 
 
 def test_labels_come_from_fk_of_the_contact_joint_angles(loop):
     for _ in range(15):
         loop.attempt()
+    loop.writer.flush()
     recs = list(loop.store.records())
     assert len(recs) >= 10
     T_cam_base = invert_transform(loop.T_base_cam)
@@ -90,10 +92,14 @@ def test_camera_timeouts_retry_then_fault(loop):
 
 
 def test_protective_stop_surfaces_and_nothing_is_stored(loop):
+    loop.writer.flush()
     n = len(loop.store)
     loop.hw.arm.inject_protective_stop()
     with pytest.raises(ProtectiveStop):
         loop.attempt()
+    loop.writer.flush()
     assert len(loop.store) == n
     loop.hw.arm.recover()
-    assert loop.attempt() is not None and len(loop.store) == n + 1
+    assert loop.attempt() is not None
+    loop.writer.flush()
+    assert len(loop.store) == n + 1

@@ -17,7 +17,7 @@ rs = pytest.importorskip("pyrealsense2")
 
 from cell.config import parse_config  # noqa: E402
 from drivers.base import CameraTimeout, Disconnected, DriverError, EndOfRecording, RecordingError  # noqa: E402
-from drivers.realsense import RealSenseCamera  # noqa: E402
+from drivers.realsense import RealSenseCamera, _Playback  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -306,16 +306,11 @@ class FlakyLiveCamera(RealSenseCamera):
         super().__init__(**kw)
         self.source, self.comes_back, self.starts, self.reset_calls = source, comes_back, 0, 0
 
-    def _start_live(self):
+    def open_live_source(self):
         if self.starts and not self.comes_back:
             raise Disconnected("no RealSense camera found")
         self.starts += 1
-        config = rs.config()
-        config.enable_device_from_file(str(self.source), repeat_playback=False)
-        pipeline = rs.pipeline()
-        profile = pipeline.start(config)
-        profile.get_device().as_playback().set_real_time(False)
-        self._started(pipeline, profile)
+        return _Playback(rs, self.source)
 
     def hardware_reset(self):
         self.reset_calls += 1
