@@ -58,7 +58,8 @@ class IntrinsicsSection(Section):
 
 
 class CameraSection(Section):
-    kind: Literal["sim", "realsense", "oak", "replay", "instant"]  # instant: test double
+    # instant: test double; ur_emulator: frames of the UR emulator's sim world (arm.host, arm.emulator_port)
+    kind: Literal["sim", "realsense", "oak", "replay", "instant", "ur_emulator"]
     width: int = Field(gt=0, le=4096)
     height: int = Field(gt=0, le=4096)
     fps: int = Field(default=30, gt=0, le=300)

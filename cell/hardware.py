@@ -15,6 +15,7 @@ CAMERAS = {
     "realsense": "drivers.realsense:RealSenseCamera.from_config",
     "oak": "drivers.oak:OakCamera.from_config",
     "replay": "sim_drivers.replay:ReplayCamera.from_config",
+    "ur_emulator": "sim_drivers.ur_emulator.camera:EmulatorCamera.from_config",
 }
 ARMS = {
     "ur": "drivers.ur:URArm.from_config",

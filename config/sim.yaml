@@ -54,7 +54,7 @@ policy:
   wall_margin: 0.03
   descent_speed: 0.05
   force_threshold: 15.0
-  empty_after_failures: 8
+  empty_after_failures: 20
   empty_detection: any
 
 training:

@@ -14,7 +14,7 @@ Recordings play frame by frame in non-real-time mode (every frame, at the reader
 
 from __future__ import annotations
 
-import queue
+import threading
 import time
 from collections import deque
 from pathlib import Path
@@ -77,9 +77,14 @@ def build_filters(spec: dict[str, dict[str, float]], rs=None) -> list[Any]:
     return blocks
 
 
+def _f32(x: float) -> float:
+    """librealsense keeps float32: its shortest decimal (47.3, not 47.29999923706055)."""
+    return float(str(np.float32(x)))
+
+
 def to_intrinsics(i) -> Intrinsics:
-    return Intrinsics(int(i.width), int(i.height), float(i.fx), float(i.fy), float(i.ppx), float(i.ppy),
-                      i.model.name, tuple(float(c) for c in i.coeffs))
+    return Intrinsics(int(i.width), int(i.height), _f32(i.fx), _f32(i.fy), _f32(i.ppx), _f32(i.ppy),
+                      i.model.name, tuple(_f32(c) for c in i.coeffs))
 
 
 def extrinsics_matrix(e) -> np.ndarray:
@@ -131,7 +136,10 @@ class _Live:
         self._last = None
 
     def next(self, timeout: float):
-        ok, frames = self.pipeline.try_wait_for_frames(max(1, int(timeout * 1000)))
+        try:
+            ok, frames = self.pipeline.try_wait_for_frames(max(1, int(timeout * 1000)))
+        except RuntimeError:  # the device dropped off the bus: a timeout, which ends in a reset
+            return None
         if not ok:
             return None
         depth, color = frames.get_depth_frame(), frames.get_color_frame()
@@ -160,6 +168,8 @@ class _Playback:
     is full and no frame is ever dropped. (An rs.pipeline keeps only its newest frameset and drops the
     rest whenever the reader is slower than the file.) Depth and colour are paired by timestamp."""
 
+    HANDOFF = 2  # frames waiting for read(): the playback thread waits beyond this
+
     def __init__(self, rs, path: Path, fps: int = 30):
         self.rs, self.path = rs, path
         self.context = rs.context()
@@ -173,7 +183,9 @@ class _Playback:
         streams = self._streams()
         (self.depth_profile, dsensor), (self.color_profile, csensor) = streams["depth"], streams["color"]
         self.tolerance_ms = 500.0 / max(1, self.color_profile.fps())
-        self._queue: queue.Queue = queue.Queue(maxsize=2)
+        self._arrived: deque = deque()  # frames from the playback thread, at most HANDOFF once started
+        self._cv = threading.Condition()
+        self._bounded = False  # until every sensor runs, never block librealsense (resume() waits for it)
         self._pending = {True: deque(), False: deque()}  # is_depth -> frames waiting for a partner
         self._closed = False
         self._sensors = [dsensor] if dsensor is csensor else [dsensor, csensor]
@@ -186,32 +198,41 @@ class _Playback:
         for s in self._sensors:
             s.start(self._on_frame)
         self.playback.resume()
+        self._bounded = True
 
     def _streams(self) -> dict:
         rs, found = self.rs, {}
-        for sensor in self.device.query_sensors():
+        sensors = list(self.device.query_sensors())
+        for index, sensor in enumerate(sensors):
             for p in sensor.get_stream_profiles():
                 kind = p.stream_type()
                 if kind == rs.stream.depth and p.format() == rs.format.z16:
-                    found.setdefault("depth", (p.as_video_stream_profile(), sensor))
+                    found.setdefault("depth", (p.as_video_stream_profile(), index))
                 elif kind == rs.stream.color:
-                    found.setdefault("color", (p.as_video_stream_profile(), sensor))
+                    found.setdefault("color", (p.as_video_stream_profile(), index))
         missing = [k for k in ("depth", "color") if k not in found]
         if missing:
             raise RecordingError(f"{self.path}: has no {' or '.join(missing)} stream")
-        # The same sensor comes back as a new Python object per query: compare by name.
-        if found["depth"][1].get_info(rs.camera_info.name) == found["color"][1].get_info(rs.camera_info.name):
-            found["color"] = (found["color"][0], found["depth"][1])
-        return found
+        # One Python object per sensor, so that "the same sensor" is an identity test.
+        return {k: (prof, sensors[i]) for k, (prof, i) in found.items()}
 
     def _on_frame(self, frame) -> None:  # on librealsense's playback thread
         frame.keep()
-        while not self._closed:
-            try:
-                self._queue.put(frame, timeout=0.05)
-                return
-            except queue.Full:
-                pass
+        with self._cv:
+            while self._bounded and len(self._arrived) >= self.HANDOFF and not self._closed:
+                self._cv.wait(0.05)
+            self._arrived.append(frame)
+            self._cv.notify_all()
+
+    def _take(self, timeout: float):
+        with self._cv:
+            if not self._arrived:
+                self._cv.wait(timeout)
+            if not self._arrived:
+                return None
+            frame = self._arrived.popleft()
+            self._cv.notify_all()
+            return frame
 
     def _match(self):
         """The oldest depth and colour frames within half a frame period of each other (frames with no
@@ -230,9 +251,8 @@ class _Playback:
             pair = self._match()
             if pair is not None:
                 return self._compose(*pair)
-            try:
-                frame = self._queue.get(timeout=max(0.0, min(0.05, deadline - time.monotonic())))
-            except queue.Empty:
+            frame = self._take(max(0.0, min(0.05, deadline - time.monotonic())))
+            if frame is None:
                 if time.monotonic() >= deadline:
                     return None
                 continue
@@ -248,10 +268,13 @@ class _Playback:
 
     def ended(self) -> bool:
         stopped = self.playback.current_status() == self.rs.playback_status.stopped
-        return stopped and self._queue.empty() and self._match() is None
+        with self._cv:  # next() has already paired whatever could be paired
+            return stopped and not self._arrived
 
     def close(self) -> None:
-        self._closed = True  # unblocks the playback thread
+        with self._cv:
+            self._closed = True  # unblocks the playback thread
+            self._cv.notify_all()
         for s in self._sensors:
             for step in (s.stop, s.close):
                 try:
@@ -382,7 +405,7 @@ class RealSenseCamera(Camera):
                 self._timeouts = 0
                 self.frames_read += 1
                 return self._convert(frames)
-            if self._source.ended():
+            if self.is_playback and self._source.ended():
                 if not self.loop:
                     raise EndOfRecording(f"{self.recording}: end of recording after {self.frames_read} frames")
                 self._source.close()

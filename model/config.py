@@ -38,6 +38,7 @@ class TrainConfig:
     nll_beta: float = 0.5  # LL-DbP: beta-NLL exponent (0 = plain Gaussian NLL)
     warmup_epochs: int = 0  # LL-DbP: epochs of J_Z alone before the likelihood
     depth_scale: float = 0.1  # m: the network's output unit (see model/network.py)
+    input_skip: bool = True  # RGB-D: feed the sensor depth to the full-resolution convs too
     augment: bool = True  # flips (g moves along) and colour jitter
     jitter: float = 0.2  # colour jitter strength
     grad_clip: float = 1.0  # max gradient norm (0: off)

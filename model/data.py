@@ -6,8 +6,8 @@ A sample is one record at the training resolution:
 The grasp pixel is kept in normalised coordinates `x = 2 (u + 0.5) / W - 1` (and `y` from `v`, `H`), which
 do not change when the image is resized and simply change sign when it is flipped.
 
-The training size keeps the first record's aspect ratio: width `image_size`, height rounded to a multiple
-of 8. Depth is resized by normalised convolution (holes do not bleed in; a pixel stays a hole when less
+The training size keeps the first record's aspect ratio: width `image_size`, height in proportion (the
+network pads to its stride itself). Depth is resized by normalised convolution (holes do not bleed in; a pixel stays a hole when less
 than half its footprint was valid). Records with no contact (`reason` in `exclude_reasons`) or no label
 are left out: their `z_cam` is where the descent gave up, not a surface.
 """
@@ -93,7 +93,7 @@ def normalise_pixels(u, v, width: int, height: int) -> tuple:
 
 def train_size(width: int, height: int, image_size: int) -> tuple[int, int]:
     """(h, w) at which a width x height camera is trained and served."""
-    return max(8, int(round(image_size * height / width / 8)) * 8), int(image_size)
+    return max(8, int(round(image_size * height / width))), int(image_size)
 
 
 def resize_rgb(rgb: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:

@@ -15,16 +15,20 @@ whatever the camera distance: `r = (z_hat - z) / s`, `v_n = v_hat / s^2`.
 
 from __future__ import annotations
 
+import os
+
 import torch
 import torch.nn.functional as F
 
+GATHER = os.environ.get("DBP_GATHER", "bilinear")
 
-def gather_at(maps: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+
+def gather_at(maps: torch.Tensor, g: torch.Tensor, mode: str = GATHER) -> torch.Tensor:
     """Bilinear sample (B,C,H,W) maps at one point per image. `g` is (B,2) in normalised coordinates
     (`x = 2 (u + 0.5) / W - 1`, `y` likewise with `v` and `H`; see `model.data.normalise_pixels`), which
     do not depend on the resolution. Returns (B,C)."""
     grid = g.to(maps.dtype).view(-1, 1, 1, 2)
-    return F.grid_sample(maps, grid, mode="bilinear", padding_mode="border", align_corners=False)[:, :, 0, 0]
+    return F.grid_sample(maps, grid, mode=mode, padding_mode="border", align_corners=False)[:, :, 0, 0]
 
 
 def _pick_weights(y: torch.Tensor, lam_pos: float, lam_neg: float) -> torch.Tensor:

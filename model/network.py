@@ -46,6 +46,7 @@ class NetConfig:
     depth_scale: float = 0.1  # m: one output unit
     depth_ref: float = 1.0  # m: reference when no sensor depth is used or available
     var_eps: float = 1e-6  # in units of depth_scale^2
+    input_skip: bool = True  # RGB-D: the normalised depth and validity also enter the full-resolution convs
 
     def __post_init__(self):
         if self.backbone not in BACKBONES:
@@ -108,18 +109,21 @@ def _conv3(cin: int, cout: int) -> nn.Sequential:
 class Decoder(nn.Module):
     """Top-down over the pyramid (stride 32 -> 4, adding each level), then to full resolution."""
 
-    def __init__(self, c: int):
+    def __init__(self, c: int, skip_channels: int = 0):
         super().__init__()
         self.lateral_up = nn.ModuleList([_up(c, c) for _ in range(3)])
         self.to_full = nn.Sequential(_up(c, c // 2), _up(c // 2, c // 4))
-        self.refine = nn.Sequential(_conv3(c // 4, c // 4), _conv3(c // 4, c // 4))
+        self.refine = nn.Sequential(_conv3(c // 4 + skip_channels, c // 4), _conv3(c // 4, c // 4))
         self.out_channels = c // 4
 
-    def forward(self, feats: list[torch.Tensor]) -> torch.Tensor:
+    def forward(self, feats: list[torch.Tensor], skip: torch.Tensor | None = None) -> torch.Tensor:
         x = feats[-1]
-        for up, skip in zip(self.lateral_up, reversed(feats[:-1])):
-            x = up(x) + skip
-        return self.refine(self.to_full(x))
+        for up, lateral in zip(self.lateral_up, reversed(feats[:-1])):
+            x = up(x) + lateral
+        x = self.to_full(x)
+        if skip is not None:
+            x = torch.cat([x, skip.to(x.dtype)], 1)
+        return self.refine(x)
 
 
 class DbPNet(nn.Module):
@@ -130,7 +134,8 @@ class DbPNet(nn.Module):
         self.cfg = cfg
         self.rgb_encoder = make_encoder(cfg.backbone, 3)
         self.depth_encoder = make_encoder(cfg.backbone, 2) if cfg.use_depth else None
-        self.decoder = Decoder(BACKBONES[cfg.backbone][1])
+        self.skip = cfg.use_depth and cfg.input_skip
+        self.decoder = Decoder(BACKBONES[cfg.backbone][1], 2 if self.skip else 0)
         c = self.decoder.out_channels
         self.head_z = nn.Conv2d(c, 1, 1)
         self.head_v = nn.Conv2d(c, 1, 1)
@@ -173,7 +178,10 @@ class DbPNet(nn.Module):
             xd = F.pad(torch.cat([dn, valid.to(dn.dtype)], 1), (0, pw, 0, ph))  # padding reads as holes
             fd = self.depth_encoder(xd)
             feats = [f + fd[k] for f, k in zip(feats, ("0", "1", "2", "3"))]
-        y = self.decoder(feats)[:, :, :h, :w]
+            skip = xd if self.skip else None
+        else:
+            skip = None
+        y = self.decoder(feats, skip)[:, :, :h, :w]
         s = self.cfg.depth_scale
         z = ref.view(b, 1, 1, 1) + s * self.head_z(y).float()
         v = (s * s) * (F.softplus(self.head_v(y).float()) + self.cfg.var_eps)
@@ -245,8 +253,9 @@ def load_pretrained(net: DbPNet, path: str | Path) -> dict:
 
 
 def build_network(backbone: str = "small", use_depth: bool = True, depth_scale: float = 0.1,
-                  depth_ref: float = 1.0, pretrained: str | Path | None = None) -> DbPNet:
-    net = DbPNet(NetConfig(backbone=backbone, use_depth=use_depth, depth_scale=depth_scale, depth_ref=depth_ref))
+                  depth_ref: float = 1.0, pretrained: str | Path | None = None, input_skip: bool = True) -> DbPNet:
+    net = DbPNet(NetConfig(backbone=backbone, use_depth=use_depth, depth_scale=depth_scale, depth_ref=depth_ref,
+                           input_skip=input_skip))
     if pretrained:
         load_pretrained(net, pretrained)
     return net

@@ -181,10 +181,11 @@ def _load_checkpoint(path: Path, identity: dict, log) -> dict | None:
 
 def train(data, cfg: TrainConfig = TrainConfig(), out: str | Path | None = None, registry=None,
           promote: str = "if_better", resume: bool = True, progress: bool = True, log=None,
-          stop_after_epochs: int | None = None) -> dict:
+          stop_after_epochs: int | None = None, on_finish=None) -> dict:
     """Train and evaluate; see the module doc. `registry`: None (don't register), True (the first
     store's `registry/`) or a directory. `stop_after_epochs` ends the run early, as an interruption would
-    (tests of resuming). Returns the summary (also in OUT/status.json); rank 0's is the complete one."""
+    (tests of resuming). `on_finish(net)` is called on every rank with the final network. Returns the
+    summary (also in OUT/status.json); rank 0's is the complete one."""
     roots = [str(Path(d)) for d in ([data] if isinstance(data, (str, Path)) else data)]
     dd = init_distributed(cfg.device)
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
@@ -192,13 +193,14 @@ def train(data, cfg: TrainConfig = TrainConfig(), out: str | Path | None = None,
     out = Path(out) if out is not None else Path(roots[0]) / "training" / "current"
     try:
         with _out_lock(out, dd.main):
-            return _train(roots, cfg, out, registry, promote, resume, progress, say, stop_after_epochs, dd)
+            return _train(roots, cfg, out, registry, promote, resume, progress, say, stop_after_epochs, dd,
+                          on_finish)
     finally:
         if dd.owns_group:
             dist.destroy_process_group()
 
 
-def _train(roots, cfg, out, registry, promote, resume, progress, say, stop_after, dd: Dist) -> dict:
+def _train(roots, cfg, out, registry, promote, resume, progress, say, stop_after, dd: Dist, on_finish) -> dict:
     device = dd.device
     identity = _identity(cfg, roots)
     ck = _load_checkpoint(out / "checkpoint.pt", identity, say) if resume else None
@@ -213,7 +215,7 @@ def _train(roots, cfg, out, registry, promote, resume, progress, say, stop_after
     depth_ref = float(sum(r["z_cam"] for r in train_ds.records) / len(train_ds))
     torch.manual_seed(cfg.seed)
     net = build_network(cfg.backbone, cfg.use_depth, cfg.depth_scale, depth_ref,
-                        None if ck else cfg.pretrained).to(device)
+                        None if ck else cfg.pretrained, cfg.input_skip).to(device)
     snaps = [s.to_dict() for s in train_ds.snapshots()]
     for s, t in zip(snaps, test_ds.snapshots()):
         s.update(test=t.records, records=s["records"] + t.records)
@@ -309,6 +311,8 @@ def _train(roots, cfg, out, registry, promote, resume, progress, say, stop_after
         dd.barrier()
     finished = bool(history) and history[-1]["epoch"] == cfg.epochs
     _sync_buffers(net, dd)  # BatchNorm statistics: every rank ends with rank 0's
+    if on_finish is not None:
+        on_finish(net)
     result = {"status": "trained" if finished else "interrupted", "exit_code": EXIT_OK, "out": str(out),
               "epochs_done": history[-1]["epoch"] if history else start_epoch, "data": snaps}
     if not dd.main:

@@ -16,7 +16,7 @@ items:
     texture: {kind: stripes, colour: [1, 1, 1], scale: 0.02}   # optional: checker | stripes | label
     optical: diffuse            # diffuse | shiny | transparent | mirror: what the depth sensor sees
     suction: {seal_prob: 0.95, leak: 0.0}   # seal odds on a flat level patch; leak = porosity 0..1
-    friction: 0.8
+    friction: 0.5                # sliding friction (MuJoCo takes the larger of two touching surfaces)
     weight: 1.0                 # relative frequency when drawing a bin's contents
 ```
 
@@ -97,7 +97,7 @@ class ItemType(_Spec):
     texture: TextureSpec | None = None
     optical: Literal["diffuse", "shiny", "transparent", "mirror"] = "diffuse"
     suction: SuctionSpec = SuctionSpec()
-    friction: float = Field(default=0.8, gt=0, le=5)
+    friction: float = Field(default=0.5, gt=0, le=5)
     weight: float = Field(default=1.0, gt=0)
 
     @field_validator("radius", "height", "scale", "mass", mode="before")

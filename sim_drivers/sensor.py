@@ -17,6 +17,15 @@ wrong is what this module reproduces, each from the geometry of the scene rather
 
 Parameters come from the config's free-form `camera.sensor` dict; every key, its default and meaning
 is in `PARAMS` below (defaults: a RealSense D415-like sensor at its native 1280x720 resolution).
+
+What the defaults give over bin piles at ~0.85 m (valid returns against the true surface; holes apart),
+the ranges tests/test_sim_sensor.py holds them to, and typical values (`python bench/sim.py --rmse`):
+
+    class        RMSE range     holes range   typical RMSE / holes
+    diffuse      < 5 mm         < 15 %        2 mm / 8 %
+    shiny        5 - 80 mm      2 - 35 %      20 mm / 14 %
+    transparent  30 - 250 mm    20 - 65 %     75-100 mm / 40 %
+    mirror       0.3 - 5 m      15 - 65 %     1.5-2.6 m / 36 %
 """
 
 from __future__ import annotations
@@ -45,8 +54,9 @@ PARAMS: dict[str, tuple[Any, str, str]] = {
     "incidence_noise_gain": (1.0, "nonneg", "noise grows by 1 + gain * (1/cos(incidence) - 1)"),
     "min_depth": (0.28, "pos", "closest depth (m) the sensor reports; nearer is a hole"),
     "max_depth": (10.0, "pos", "farthest depth (m) the sensor reports; farther is a hole"),
-    "edge_threshold": (0.01, "pos", "depth jump (m) within a 3x3 window that counts as a depth edge"),
-    "edge_dropout": (0.5, "prob", "fraction of depth-edge pixels with no depth"),
+    "edge_threshold": (0.01, "pos", "depth jump (m) across an occlusion boundary that counts as a depth edge"),
+    "edge_width_px": (6.0, "pos", "width (native px) of the band around depth edges where matching may fail"),
+    "edge_dropout": (0.5, "prob", "fraction of depth-edge band pixels with no depth"),
     "random_dropout": (0.002, "prob", "fraction of pixels with no depth anywhere (speckle)"),
     "shadow_tolerance": (0.003, "pos", "occlusion margin (m) of the projector shadow test"),
     "transparent_hole": (0.35, "prob", "fraction of transparent-surface pixels with no depth"),
@@ -59,7 +69,10 @@ PARAMS: dict[str, tuple[Any, str, str]] = {
                   "camera-projector half vector are saturated by glare"),
     "glare_hole": (0.9, "prob", "fraction of glare pixels with no depth"),
     "shiny_noise_scale": (3.0, "pos", "disparity noise multiplier on shiny surfaces"),
-    "shiny_reflect": (0.15, "prob", "fraction of shiny pixels that report a reflected path like a mirror"),
+    "shiny_reflect": (0.15, "prob", "fraction of shiny pixels that report an inter-reflection: the path via "
+                      "the surface the reflected ray meets, if that is near"),
+    "shiny_reflect_range": (0.3, "pos", "farthest reflected leg (m) a shiny surface's inter-reflection "
+                            "outshines its own pattern at"),
     "blob_px": (3.0, "pos", "size (output px) of the patches in which holes and returns come on "
                 "transparent, mirror and shiny surfaces"),
     "rgb": ("raycast", ("raycast", "egl"), "colour image renderer: ray-cast shading (runs anywhere) or "
@@ -81,6 +94,7 @@ class SensorParams:
     min_depth: float = 0.28
     max_depth: float = 10.0
     edge_threshold: float = 0.01
+    edge_width_px: float = 6.0
     edge_dropout: float = 0.5
     random_dropout: float = 0.002
     shadow_tolerance: float = 0.003
@@ -92,6 +106,7 @@ class SensorParams:
     glare_hole: float = 0.9
     shiny_noise_scale: float = 3.0
     shiny_reflect: float = 0.15
+    shiny_reflect_range: float = 0.3
     blob_px: float = 3.0
     rgb: str = "raycast"
     rgb_noise: float = 2.0
@@ -262,8 +277,8 @@ def simulate_depth(world: BinWorld, tr: Trace, T_base_cam: np.ndarray, p: Sensor
     if r.size:
         u = blob[r]
         is_mirror = tr.optical[r] == MIRROR
-        reflect = np.where(is_mirror, u >= p.mirror_hole, u < p.shiny_reflect)
         leg2 = tr.refl[0]
+        reflect = np.where(is_mirror, u >= p.mirror_hole, (u < p.shiny_reflect) & (leg2 < p.shiny_reflect_range))
         path[r[reflect]] = tr.dist[r[reflect]] + leg2[reflect]
         hole[r[reflect & ~np.isfinite(leg2)]] = True
         hole[r[is_mirror & ~reflect]] = True
@@ -295,16 +310,29 @@ def simulate_depth(world: BinWorld, tr: Trace, T_base_cam: np.ndarray, p: Sensor
         z = fb / disp
     z = z + extra_sigma * rng.standard_normal(N)
 
-    # Dropouts at depth edges of the true scene, speckle, and the working range.
+    # Dropouts along occlusion boundaries (a change of surface with a depth jump), in a band as wide
+    # as the matching window, then speckle and the working range.
     zt = tr.true_depth()
     zfill = np.where(np.isfinite(zt), zt, np.float32(p.max_depth))
-    k = np.ones((3, 3), np.uint8)
-    edge = (cv2.dilate(zfill, k) - cv2.erode(zfill, k)).ravel() > p.edge_threshold
-    hole |= edge & (rng.random(N) < p.edge_dropout)
+    gimg = tr.geom.reshape(h, w).astype(np.float32)
+    band = p.edge_width_px * float(np.mean(_focal_out(tr))) / p.focal_px  # in output pixels
+    r = max(1, int(round(band / 2)))
+    k = np.ones((2 * r + 1,) * 2, np.uint8)
+    boundary = (cv2.dilate(gimg, k) != cv2.erode(gimg, k)).ravel()
+    edge = boundary & ((cv2.dilate(zfill, k) - cv2.erode(zfill, k)).ravel() > p.edge_threshold)
+    # the window's band (2r px across the boundary) may be wider than the sensor's: thin the odds
+    hole |= edge & (rng.random(N) < p.edge_dropout * min(1.0, band / (2 * r)))
     hole |= rng.random(N) < p.random_dropout
     hole |= ~(z >= p.min_depth) | ~(z <= p.max_depth) | (disp <= 0)
     z[hole] = np.nan
     return z.astype(np.float32).reshape(h, w)
+
+
+def _focal_out(tr: Trace) -> float:
+    """Focal length (px) of the output image, from the angle between neighbouring centre rays."""
+    c = (tr.height // 2) * tr.width + tr.width // 2
+    cosang = float(np.clip(tr.dirs[c] @ tr.dirs[c + 1], -1.0, 1.0))
+    return 1.0 / max(np.tan(np.arccos(cosang)), 1e-9)
 
 
 def sensor_params(cfg) -> SensorParams:

@@ -5,7 +5,8 @@ and geometry queries by ray casting (the camera's rays, the cup's footprint). Th
 physically: a held item follows the tool kinematically and is handed back to physics on release.
 
 Geom groups say who sees what: 0 static scenery (table, bins), 1 opaque items, 2 transparent items,
-3 a ceiling that only reflected sensor rays (mirrors) can reach.
+3 a ceiling that only reflected sensor rays (mirrors) can reach, 5 the suction cup (a physical body only
+while it presses on the pile after a failed poke; no ray sees it).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from sim_drivers.items import ItemInstance, ItemType, load_library, sample_items
 
 log = logging.getLogger(__name__)
 
-GROUP_STATIC, GROUP_OPAQUE, GROUP_TRANSPARENT, GROUP_CEILING = 0, 1, 2, 3
+GROUP_STATIC, GROUP_OPAQUE, GROUP_TRANSPARENT, GROUP_CEILING, GROUP_TOOL = 0, 1, 2, 3, 5
 SCENE = np.array([1, 1, 1, 0, 0, 0], np.uint8)  # what the camera and the cup touch
 OPAQUE = np.array([1, 1, 0, 0, 0, 0], np.uint8)  # what blocks light (transparent items let it through)
 REFLECTED = np.array([1, 1, 1, 1, 0, 0], np.uint8)  # what a ray bounced off a mirror can reach
@@ -30,6 +31,8 @@ OPTICAL_CODE = {"diffuse": 0, "shiny": 1, "transparent": 2, "mirror": 3}
 WALL, FLOOR = 0.015, 0.015  # bin wall and floor thickness (m)
 CEILING_Z = 2.4  # room ceiling above the base (m): what mirrors facing up show the sensor
 _WAVE = 4  # items dropped together when filling a bin
+_CUP_HALF_H = 0.01  # the suction cup as a short cylinder, for pressing on the pile
+_CUP_PARKED = np.array([0.0, 0.0, 50.0])
 _GEOM_TYPES = {"box": mujoco.mjtGeom.mjGEOM_BOX, "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
                "sphere": mujoco.mjtGeom.mjGEOM_SPHERE, "ellipsoid": mujoco.mjtGeom.mjGEOM_ELLIPSOID,
                "mesh": mujoco.mjtGeom.mjGEOM_MESH}
@@ -88,7 +91,8 @@ class BinWorld:
     bin_names = ("A", "B")
 
     def __init__(self, bins: dict[str, Bin], library: list[ItemType], *, seed: int = 0,
-                 n_items: tuple[int, int] = (10, 16), timestep: float = 0.005, settle_max_s: float = 3.0):
+                 n_items: tuple[int, int] = (10, 16), timestep: float = 0.005, settle_max_s: float = 3.0,
+                 cup_radius: float = 0.017):
         if set(bins) != set(self.bin_names):
             raise ValueError(f"bins must be named {self.bin_names}, got {sorted(bins)}")
         self.bins = bins
@@ -97,8 +101,10 @@ class BinWorld:
         self.n_items = n_items
         self.timestep = timestep
         self.settle_max_s = settle_max_s
+        self.cup_radius = cup_radius
         self.items: list[ItemInstance] = []
         self.held: tuple[int, np.ndarray] | None = None  # (item index, T_tool_item) while the cup holds one
+        self.pile_disturbed = False  # an item was just taken off the pile: settle once it is lifted
         self.escaped: list[str] = []  # names of items that came to rest outside both bins after a release
         self.resets = 0
         self.m: mujoco.MjModel | None = None
@@ -113,7 +119,8 @@ class BinWorld:
         if lo < 0 or hi < lo:
             raise ValueError(f"sim.n_items must be [lo, hi] with 0 <= lo <= hi, got {[lo, hi]}")
         return cls(bins, load_library([cfg.resolve(p) for p in cfg.sim.items]), seed=cfg.sim.seed,
-                   n_items=(lo, hi), timestep=cfg.sim.timestep, settle_max_s=cfg.sim.settle_max_s)
+                   n_items=(lo, hi), timestep=cfg.sim.timestep, settle_max_s=cfg.sim.settle_max_s,
+                   cup_radius=cfg.gripper.cup_diameter / 2)
 
     # ------------------------------------------------------------------------------------ building
     def _add_bin(self, wb, b: Bin) -> None:
@@ -127,7 +134,7 @@ class BinWorld:
             p = b.T[:3, :3] @ np.array(pos) + b.T[:3, 3]
             wb.add_geom(name=f"bin{b.name}_{k}", type=mujoco.mjtGeom.mjGEOM_BOX, size=half, pos=p, quat=quat,
                         rgba=[0.25, 0.35, 0.55, 1] if b.name == "A" else [0.3, 0.5, 0.35, 1], group=GROUP_STATIC,
-                        condim=3, friction=[0.6, 0.005, 0.0001])
+                        condim=3, friction=[0.4, 0.005, 0.0001])  # smooth plastic tote
 
     def _static_spec(self) -> mujoco.MjSpec:
         spec = mujoco.MjSpec()
@@ -143,6 +150,9 @@ class BinWorld:
                     quat=[0, 1, 0, 0], rgba=[0.9, 0.9, 0.88, 1], group=GROUP_CEILING, contype=0, conaffinity=0)
         for name in self.bin_names:
             self._add_bin(wb, self.bins[name])
+        cup = wb.add_body(name="cup", mocap=True, pos=_CUP_PARKED)
+        cup.add_geom(name="cup", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[self.cup_radius, _CUP_HALF_H, 0],
+                     group=GROUP_TOOL, rgba=[0.2, 0.2, 0.2, 1], condim=3)
         return spec
 
     def _add_item(self, it: ItemInstance, pos: np.ndarray, quat: np.ndarray) -> None:
@@ -273,7 +283,8 @@ class BinWorld:
         """Step physics until every free item is at rest (below `tol` m/s and 10 `tol` rad/s for a few
         steps in a row, or `settle_max_s`); returns the simulated time it took.
 
-        A held item is kept in place kinematically, so the pile around it can slump."""
+        A held item is kept in place kinematically, so the pile around it can slump. Should the solver
+        ever diverge (MuJoCo then resets its data), the pile is put back as it was before this call."""
         m, d = self.m, self.d
         if not self.items:
             return 0.0
@@ -282,10 +293,16 @@ class BinWorld:
         if self.held is not None:
             a = self._qadr[self.held[0]]
             held_q = d.qpos[a:a + 7].copy()
-        t0 = d.time
+        t0, q0 = d.time, d.qpos.copy()
+        bad = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
         quiet = 0
         while d.time - t0 < limit:
             mujoco.mj_step(m, d)
+            if d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number != bad:
+                log.warning("physics diverged at t=%.3f s; the pile is put back as it was", t0)
+                d.qpos[:], d.qvel[:], d.time = q0, 0.0, t0 + limit
+                self.park_cup()
+                break
             if held_q is not None:
                 d.qpos[a:a + 7] = held_q
                 self._hold()
@@ -296,9 +313,50 @@ class BinWorld:
                     break
             else:
                 quiet = 0
-        d.qvel[:] = 0.0
+        if tol > 0:
+            d.qvel[:] = 0.0
         mujoco.mj_forward(m, d)
         return float(d.time - t0)
+
+    def press(self, tip: np.ndarray, force: float, max_depth: float = 0.02) -> float:
+        """The cup, its tip at `tip` (base), pushed on down into the pile until the pile pushes back with
+        `force` N or it went `max_depth` deeper: a failed poke nudges what it touched as a real one
+        does (a wedged item resists at once, a loose one slides away). The cup is a physical body only
+        for this moment, driven kinematically; the rest of the settling happens when the tool next
+        moves. Returns the contact force reached (N)."""
+        b = self.m.body("cup").mocapid[0]
+        cup = self.m.geom("cup").id
+        pos = np.asarray(tip, float) + [0.0, 0.0, _CUP_HALF_H]
+        self.d.mocap_quat[b] = [1.0, 0.0, 0.0, 0.0]
+        f6, reached = np.zeros(6), 0.0
+        try:
+            for _ in range(int(max_depth / 0.001) + 1):
+                self.d.mocap_pos[b] = pos
+                self.settle(max_time=2 * self.timestep, tol=0.0)
+                reached = 0.0
+                for k in range(self.d.ncon):
+                    c = self.d.contact[k]
+                    if cup in (c.geom1, c.geom2):
+                        mujoco.mj_contactForce(self.m, self.d, k, f6)
+                        reached += abs(f6[0])
+                if reached >= force:
+                    break
+                pos[2] -= 0.001
+        finally:
+            self.park_cup()
+        self.pile_disturbed = True
+        return reached
+
+    def park_cup(self) -> None:
+        """Out of the way of everything."""
+        self.d.mocap_pos[self.m.body("cup").mocapid[0]] = _CUP_PARKED
+
+    def set_item_pose(self, i: int, T_base_item: np.ndarray, settle: bool = True) -> None:
+        """Put item `i` at a pose (a scripted scene, a test); then let it settle unless told not to."""
+        T = np.asarray(T_base_item, float)
+        self._set_free_pose(i, T[:3, 3], _quat(T[:3, :3]))
+        if settle:
+            self.settle()
 
     def _set_free_pose(self, i: int, pos, quat) -> None:
         a = self._qadr[i]
@@ -312,6 +370,7 @@ class BinWorld:
         """The cup sealed on item `i`: from now on it moves rigidly with the tool."""
         T_tool_item = np.linalg.inv(T_base_tool) @ self.item_pose(i)
         self.held = (int(i), T_tool_item)
+        self.pile_disturbed = True
 
     def carry(self, T_base_tool: np.ndarray) -> None:
         """The tool moved to `T_base_tool`: a held item goes with it."""
@@ -459,8 +518,16 @@ def camera_rays(camera, T_base_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     the optical axis (depth = distance * cosine)."""
     key = (camera.width, camera.height, camera.fx, camera.fy, camera.ppx, camera.ppy, camera.model,
            tuple(camera.coeffs))
+    R = np.ascontiguousarray(np.asarray(T_base_cam, float)[:3, :3])
+    return _rays_base(key, R.tobytes())
+
+
+@lru_cache(maxsize=8)
+def _rays_base(key, R_bytes: bytes) -> tuple[np.ndarray, np.ndarray]:
     r_cam, zfac = _rays_cam(key)
-    return r_cam @ np.asarray(T_base_cam)[:3, :3].T, zfac
+    dirs = r_cam @ np.frombuffer(R_bytes).reshape(3, 3).T
+    dirs.flags.writeable = False  # shared between frames
+    return dirs, zfac
 
 
 @lru_cache(maxsize=8)
@@ -472,4 +539,6 @@ def _rays_cam(key) -> tuple[np.ndarray, np.ndarray]:
     v, u = np.mgrid[0:h, 0:w].astype(float)
     r = cam.rays(np.column_stack([u.ravel(), v.ravel()]))
     norm = np.linalg.norm(r, axis=1)
-    return r / norm[:, None], 1.0 / norm
+    r, zfac = r / norm[:, None], 1.0 / norm
+    r.flags.writeable = zfac.flags.writeable = False  # cached: shared by every caller
+    return r, zfac

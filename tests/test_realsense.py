@@ -207,8 +207,7 @@ def test_frames_play_in_order_with_their_timestamps(recording):
     with RealSenseCamera(recording=recording, warmup_frames=10) as cam:  # no warm-up on a recording
         frames = read_all(cam)
     numbers = [f.frame_number for f in frames]
-    # Non-real-time playback sometimes drops the first frameset; every other frame comes once, in order.
-    assert numbers in (list(range(N_FRAMES)), list(range(1, N_FRAMES)))
+    assert numbers == list(range(N_FRAMES))  # every frame once, in order: none dropped
     for f in frames:
         i = f.frame_number
         assert f.timestamp == pytest.approx((T0_MS + i * DT_MS) / 1000.0, abs=1e-6)
@@ -319,15 +318,14 @@ class FlakyLiveCamera(RealSenseCamera):
 def test_timeouts_then_hardware_reset_and_reconnect(recording):
     cam = FlakyLiveCamera(recording, retries=2, warmup_frames=1, backoff_s=0.01, timeout_s=0.05)
     with cam:  # the warm-up frame is discarded
-        first = [cam.read().frame_number for _ in range(N_FRAMES - 2)]
-        assert first[-1] == N_FRAMES - 1
+        assert [cam.read().frame_number for _ in range(N_FRAMES - 1)] == list(range(1, N_FRAMES))
         with pytest.raises(CameraTimeout, match="1 in a row"):
             cam.read()
         assert cam.reset_calls == 0
         with pytest.raises(CameraTimeout, match="reset and reconnected"):
             cam.read()
         assert (cam.reset_calls, cam.starts, cam.resets) == (1, 2, 1)
-        assert cam.read().frame_number <= 1  # streaming again from the restarted device
+        assert cam.read().frame_number == 0  # streaming again from the restarted device
         with pytest.raises(CameraTimeout, match="1 in a row"):  # the count started again
             for _ in range(N_FRAMES + 1):
                 cam.read()

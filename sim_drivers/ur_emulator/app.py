@@ -43,6 +43,9 @@ def build_emulator(cfg=None, host: str = "127.0.0.1", holdoff: float | None = No
         ports = {"admin": cfg.arm.emulator_port, **(ports or {})}
     ctl = Controller(arm, wiring, holdoff=hold if holdoff is None else holdoff)
     em = Emulator(ctl, host, ports, time_scale, admin=admin_command)
+    if getattr(arm.world, "camera", None) is not None:
+        from sim_drivers.ur_emulator.camera import FrameServer
+        em.camera = FrameServer(arm.world.camera, ctl.lock)
     em.home_q = arm.q.copy()
     em.config = cfg
     return em
@@ -52,7 +55,7 @@ def admin_command(em: Emulator, req: dict):
     """(reply, binary blob or None) for one admin request."""
     ctl, cmd = em.controller, req.get("cmd")
     if cmd == "drop_connections":
-        return {"dropped": em.drop_connections()}, None
+        return {"dropped": em.drop_connections(outage=float(req.get("outage", 1.0)))}, None
     if cmd == "frame":
         camera = getattr(em, "camera", None)
         if camera is None:

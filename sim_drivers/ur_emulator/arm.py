@@ -24,7 +24,7 @@ HISTORY = 2000  # joint positions kept (ticks) for get_actual_joint_positions_hi
 
 
 class EmulatedArm:
-    def __init__(self, model: str = "ur5e", calibration=None, q0=(0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0),
+    def __init__(self, model: str = "ur5e", calibration=None, q0=(2.8409, -1.6955, 1.9129, -1.7882, -1.5708, 1.2701),
                  world=None, cup_radius: float = 0.017, compression: float = 0.004):
         self.model, self.calibration = model, calibration
         self.world = world if world is not None else FlatWorld()
@@ -42,6 +42,7 @@ class EmulatedArm:
         self.vacuum = 0.0
         self.valve = False
         self.contact_since: int | None = None  # tick at which the cup first touched, while it touches
+        self.hold_press = 0.0  # cup compression when it sealed on the item it now holds
         self.update_contact()
 
     # ------------------------------------------------------------------------------ kinematics
@@ -85,13 +86,23 @@ class EmulatedArm:
     def update_contact(self) -> None:
         T = self.tcp()
         x, y, z = T[:3, 3]
-        self.surface = self.world.surface(x, y, self.cup_radius)
-        c = self.surface.z - z
+        if self.world.carried() is not None:
+            # The cup holds an item: it stays compressed while the item still rests on something, and
+            # extends as the arm lifts until the item hangs free (gap > hold_press).
+            self.surface = Surface(z + self.hold_press, self.world.carried(), True)
+            c = self.hold_press - self.world.carried_gap()
+        else:
+            self.surface = self.world.surface(x, y, self.cup_radius)
+            c = self.surface.z - z
+            if c > 0 and self.contact_since is None:  # landed: the world decides now whether it can seal
+                self.surface = self.world.begin_touch(x, y, self.surface)
         if c > 0:
             f = K_SOFT * min(c, self.compression) + K_HARD * max(c - self.compression, 0.0)
             if self.contact_since is None:
                 self.contact_since = self.tick
         else:
+            if self.contact_since is not None:
+                self.world.end_touch()
             f, self.contact_since = 0.0, None
         self.press = max(c, 0.0)
         self.force = np.array([0.0, 0.0, f, 0.0, 0.0, 0.0])
@@ -109,9 +120,13 @@ class EmulatedArm:
         carried = self.world.carried()
         if carried is None and self.vacuum >= seal_threshold and self.surface.item is not None and self.sealing():
             self.world.attach(self.surface.item, T)
+            self.hold_press = self.press
         elif carried is not None and self.vacuum < seal_threshold:
             self.world.release()
         self.world.carry(T)
+        if self.world.carried() is not None and not self.world.holds(self.vacuum):
+            self.world.release()  # too heavy for the vacuum: it falls off as the arm lifts
+            self.vacuum *= 0.5
 
     def step(self, dt: float, seal_threshold: float) -> None:
         """Advance one controller tick: the motion (if any), then contact and vacuum."""

@@ -60,6 +60,15 @@ class FlatWorld:
                 best = Surface(b.top, b.name, b.covers(x, y, radius), b.leak)
         return best
 
+    def begin_touch(self, x: float, y: float, s: Surface) -> Surface:
+        return s  # the box world seals wherever a whole top face is under the cup
+
+    def end_touch(self) -> None:
+        pass
+
+    def holds(self, vacuum: float) -> bool:
+        return True  # boxes weigh nothing here
+
     def _box(self, name: str) -> Box:
         for b in self.boxes:
             if b.name == name:
@@ -90,6 +99,13 @@ class FlatWorld:
 
     def carried(self) -> str | None:
         return None if self.held is None else self.held[0].name
+
+    def carried_gap(self) -> float:
+        """Height of the carried box's bottom over what is under it (< 0: pressed into it)."""
+        b = self.held[0]
+        r = 0.5 * min(b.size[:2])
+        support = max([self.floor_z] + [o.top for o in self.boxes if o is not b and o.overlaps(*b.center, r)])
+        return b.base_z - support
 
     def describe(self) -> dict:
         return {"floor_z": self.floor_z, "carried": self.carried(),

@@ -62,9 +62,17 @@ class _Handler(socketserver.BaseRequestHandler):
         self.ctl: Controller = self.em.controller
         self.request.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.em._track(self.server.kind, self.request, True)
+        self.refused = self.server.kind != "admin" and time.monotonic() < self.em.refuse_until
+        log.info("%s client %s from %s", self.server.kind, "refused" if self.refused else "connected",
+                 self.client_address)
+
+    def handle(self) -> None:
+        if not self.refused:  # during an injected outage a connection is closed at once
+            self.serve()
 
     def finish(self) -> None:
         self.em._track(self.server.kind, self.request, False)
+        log.info("%s client %s disconnected", self.server.kind, self.client_address)
 
     def lines(self):
         buf = b""
@@ -82,7 +90,7 @@ class _Handler(socketserver.BaseRequestHandler):
 
 
 class DashboardHandler(_Handler):
-    def handle(self) -> None:
+    def serve(self) -> None:
         self.request.sendall((dashboard.WELCOME + "\n").encode())
         for line in self.lines():
             with self.ctl.lock:
@@ -96,7 +104,7 @@ class DashboardHandler(_Handler):
 class ScriptHandler(_Handler):
     """Collects programs (`def name():` ... `end` at column 0) and plain script lines."""
 
-    def handle(self) -> None:
+    def serve(self) -> None:
         program: list[str] | None = None
         for line in self.lines():
             if program is None:
@@ -116,7 +124,7 @@ class ScriptHandler(_Handler):
 
 
 class RTDEHandler(_Handler):
-    def handle(self) -> None:
+    def serve(self) -> None:
         sock, buf = self.request, bytearray()
         sock.settimeout(2.0)  # a client that stops reading is dropped, as a real controller does
         self.outputs: rtde.Recipe | None = None
@@ -194,7 +202,7 @@ class RTDEHandler(_Handler):
 class AdminHandler(_Handler):
     """One JSON object per line in, one per line out: the emulator's own test and camera interface."""
 
-    def handle(self) -> None:
+    def serve(self) -> None:
         for line in self.lines():
             if not line.strip():
                 continue
@@ -225,6 +233,7 @@ class Emulator:
         self._threads: list[threading.Thread] = []
         self._clients: dict[str, set[socket.socket]] = {k: set() for k in HANDLERS}
         self._clients_lock = threading.Lock()
+        self.refuse_until = 0.0
 
     def _track(self, kind: str, sock: socket.socket, add: bool) -> None:
         with self._clients_lock:
@@ -260,8 +269,10 @@ class Emulator:
                     self.controller.step(dt)
             time.sleep(max(0.0, last + TICK - time.monotonic()))
 
-    def drop_connections(self, kinds=("rtde", "dashboard", "script")) -> int:
-        """Close every client connection of these kinds (the listeners stay up): a network glitch."""
+    def drop_connections(self, kinds=("rtde", "dashboard", "script"), outage: float = 0.0) -> int:
+        """Close every client connection of these kinds: a network failure. For `outage` seconds after it,
+        new connections are closed as soon as they are accepted (the admin port stays up)."""
+        self.refuse_until = time.monotonic() + outage
         with self._clients_lock:
             socks = [s for k in kinds for s in self._clients[k]]
         for s in socks:

@@ -1,0 +1,85 @@
+"""`cell arm check` (connect to the configured arm, print its state, move nothing) and `cell ur-emulator`
+(a UR controller emulator in the foreground, for running the real UR driver without a robot)."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from cell.errors import UserError
+from cell.config import load_config
+
+
+def _fmt(v, digits: int = 4) -> str:
+    return "[" + ", ".join(f"{x:+.{digits}f}" for x in np.asarray(v, float).ravel()) + "]"
+
+
+def _arm_check(args) -> int:
+    cfg = load_config(args.config)
+    if cfg.arm.kind != "ur":
+        raise UserError(f"{args.config}: arm.kind is {cfg.arm.kind!r}; `cell arm check` talks to a real arm (kind ur)")
+    from drivers.base import DriverError
+    from drivers.ur import URArm, URGripper
+    from kinematics import load_robot, read_ur_calibration
+
+    arm = URArm.from_config(cfg, read_only=True)  # dashboard + receive only: nothing uploaded, nothing moves
+    gripper = URGripper.from_config(cfg, arm=arm) if cfg.gripper.kind == "ur" else None
+    try:
+        arm.connect()
+    except DriverError as exc:
+        raise UserError(str(exc)) from None
+    try:
+        calib = read_ur_calibration(cfg.robot.calibration) if cfg.robot.calibration else None
+        robot = load_robot(cfg.robot.model, tool_offset=list(cfg.robot.tool_offset), calibration=calib)
+        q = arm.joint_positions()
+        T = arm.tcp_pose()
+        wrench = arm.tcp_force()
+        print(f"arm: UR at {cfg.arm.host} ({arm.state()})")
+        print(f"joint positions (rad): {_fmt(q)}")
+        print(f"TCP pose, controller (m): {_fmt(T[:3, 3])}  rotation vector {_fmt(arm.connection.receive.getActualTCPPose()[3:])}")
+        print(f"tooltip by FK ({cfg.robot.model}, tool offset {list(cfg.robot.tool_offset)}): {_fmt(robot.fk(q)[:3, 3])}")
+        print(f"protective stop: {'yes' if arm.is_protective_stopped() else 'no'} (safety mode {arm.safety_mode()})")
+        print(f"TCP force (N, N m): {_fmt(wrench, 2)}  |F| = {np.linalg.norm(wrench[:3]):.2f} N")
+        if gripper is not None:
+            src = (f"analog input {cfg.gripper.vacuum_analog_input}" if cfg.gripper.vacuum_analog_input is not None
+                   else f"{'tool' if cfg.gripper.tool_input else 'standard'} digital input {cfg.gripper.vacuum_input}")
+            valve = arm.connection.receive.getDigitalOutState(cfg.gripper.valve_output + (16 if cfg.gripper.tool_output else 0))
+            print(f"vacuum: {gripper.vacuum_level():.2f} of full, seal {'yes' if gripper.has_seal() else 'no'} ({src}); "
+                  f"valve {'open' if valve else 'closed'}")
+    finally:
+        arm.close()
+    return 0
+
+
+def _ur_emulator(args) -> int:
+    from sim_drivers.ur_emulator.app import build_emulator, run_foreground
+    from sim_drivers.ur_emulator.server import EmulatorError
+
+    logging.basicConfig(level=getattr(logging, args.log_level.upper()), format="%(asctime)s %(name)s: %(message)s")
+    cfg = load_config(args.config) if args.config else None
+    try:
+        em = build_emulator(cfg, args.host, holdoff=args.holdoff, time_scale=args.time_scale, world=args.world)
+        run_foreground(em)
+    except EmulatorError as exc:
+        raise UserError(str(exc), status=2) from None
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("arm", help="bring-up commands for the arm")
+    arm_sub = p.add_subparsers(dest="arm_command", metavar="SUBCOMMAND", required=True)
+    c = arm_sub.add_parser("check", help="connect to the arm and print its state; moves nothing")
+    c.add_argument("--config", required=True, help="cell config naming the arm (arm.kind ur)")
+    c.set_defaults(func=_arm_check)
+
+    e = sub.add_parser("ur-emulator", help="run a UR controller emulator (RTDE, dashboard, script ports) in the foreground")
+    e.add_argument("--host", default="127.0.0.1", help="loopback address to listen on (default 127.0.0.1)")
+    e.add_argument("--config", help="cell config: robot model, tool, vacuum wiring, bins and home pose")
+    e.add_argument("--holdoff", type=float, default=None,
+                   help="seconds before a protective stop may be unlocked (default: arm.protective_stop_holdoff_s, 5)")
+    e.add_argument("--time-scale", type=float, default=1.0, help="simulated seconds per wall-clock second")
+    e.add_argument("--world", choices=("flat", "bins"), default="flat",
+                   help="flat: the bin floor as a plane (boxes set over the admin port); bins: the MuJoCo bin world")
+    e.add_argument("--log-level", default="warning", choices=("debug", "info", "warning", "error"))
+    e.set_defaults(func=_ur_emulator)

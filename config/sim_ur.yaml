@@ -1,0 +1,85 @@
+# The simulated cell driven through the real UR driver: `drivers.ur` (ur_rtde) talks to the UR controller
+# emulator, whose UR5e pokes the MuJoCo bin world; the camera reads frames of that same world from the
+# emulator. Start the emulator first, then the cell:
+#   cell ur-emulator --config config/sim_ur.yaml --world bins
+#   cell run --config config/sim_ur.yaml
+cell:
+  id: sim-ur-cell-1
+  data_dir: data/sim_ur
+
+camera:
+  kind: ur_emulator  # frames from the emulator (arm.host, arm.emulator_port); the rest configures its sim camera
+  width: 128
+  height: 128
+  fps: 30
+  timeout_s: 2.0
+  retries: 3
+  warmup_frames: 0
+  intrinsics: {fx: 135.0, fy: 135.0, ppx: 63.5, ppy: 63.5, model: brown_conrady, coeffs: [0, 0, 0, 0, 0]}
+  # Looking straight down from 0.9 m over the middle of the two bins: optical z = -base z.
+  T_base_cam: {xyz: [0.45, 0.0, 0.9], rpy: [3.141592653589793, 0.0, 0.0]}
+  sensor: {}  # structured-light model parameters; defaults documented in sim_drivers/sensor.py
+
+arm:
+  kind: ur
+  host: 127.0.0.1  # the emulator listens on loopback only
+  connect_retries: 5
+  frequency_hz: 125.0  # RTDE rate: 8 ms between samples, 0.4 mm of descent at 0.05 m/s
+  protective_stop_holdoff_s: 5.0  # as on a UR controller; the emulator enforces the same hold-off
+  emulator_port: 30200
+  home_q: [2.8409, -1.6955, 1.9129, -1.7882, -1.5708, 1.2701]  # tool down, 0.25 m above the middle of the bins
+
+gripper:
+  kind: ur
+  cup_diameter: 0.034
+  compression: 0.004
+  valve_output: 0  # tool digital output 0 opens the suction valve
+  tool_output: true
+  vacuum_input: 0  # tool digital input 0: the vacuum switch, high at seal
+  tool_input: true
+  seal_threshold: 0.6
+
+robot:
+  model: ur5e
+  tool_offset: [0.0, 0.0, 0.15, 0.0, 0.0, 0.0]  # suction tool: 150 mm along the flange z axis
+
+bins:
+  pick:
+    pose: {xyz: [0.45, -0.2, 0.0], rpy: [0, 0, 0]}
+    size: [0.30, 0.34, 0.12]
+  place:
+    pose: {xyz: [0.45, 0.2, 0.0], rpy: [0, 0, 0]}
+    size: [0.30, 0.34, 0.12]
+
+safety:
+  workspace: {min: [0.20, -0.45, -0.005], max: [0.75, 0.45, 0.60]}
+  max_speed: 1.0
+  max_acceleration: 3.0
+  max_joint_speed: 2.0
+  max_descent_speed: 0.1
+  clearance: 0.08
+  max_force: 60.0
+
+policy:
+  kind: random
+  wall_margin: 0.03
+  descent_speed: 0.05
+  force_threshold: 15.0
+  empty_after_failures: 8
+  empty_detection: any
+
+training:
+  retrain_every: 500
+  backbone: small
+  image_size: 64
+  epochs: 20
+  batch_size: 32
+  loss: mdbp
+  use_depth: true
+
+sim:
+  seed: 0
+  items: [config/items/consumer.yaml]
+  n_items: [10, 16]
+  auto_reset_after_swaps: 4
+  early_retract_fraction: 0.05

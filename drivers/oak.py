@@ -1,0 +1,240 @@
+"""Luxonis OAK RGB-D camera (depthai 3.x): the colour camera plus StereoDepth, depth aligned to colour.
+
+The device pipeline (`DeviceSession`) is the only part that needs hardware; it sits behind a narrow
+seam, `session_factory(serial, width, height, fps) -> session`, where a session has `serial`,
+`calibration` (a dai.CalibrationHandler), `get(timeout) -> (rgb ImgFrame, depth ImgFrame) | None` and
+`close()`. Everything else (intrinsics from the calibration, frame conversion, timeouts, reconnect)
+runs on real depthai objects whatever the session is.
+
+The colour output is undistorted on the device, so the intrinsics carry no distortion and the depth,
+which StereoDepth (RVC2) or ImageAlign (RVC4) maps into that undistorted image, lines up pixel for
+pixel. Depth arrives as uint16 millimetres with 0 for no return; the Frame holds float32 metres, NaN
+for holes. An OAK has no hardware-reset call: closing the device and opening it again reboots it, so
+after `reset_after` timeouts in a row (or at once when the link drops) the session is reopened with
+exponential backoff.
+"""
+
+from __future__ import annotations
+
+import time
+from datetime import timedelta
+from typing import Any, Callable
+
+import numpy as np
+
+from drivers.base import Camera, CameraTimeout, Disconnected, DriverError, Frame, Intrinsics
+
+INSTALL_HINT = "pip install 'dbp-cell[oak]'"
+STEREO_SIZE = (640, 400)  # the OV9282 mono pair's native 400p: StereoDepth's usual input
+
+
+def _dai():
+    try:
+        import depthai as dai
+    except ImportError as exc:
+        raise DriverError(f"the OAK driver needs depthai 3.x, which is not installed: {INSTALL_HINT}") from exc
+    return dai
+
+
+# ------------------------------------------------------------------------------------- conversions
+def intrinsics_from_calibration(calibration, width: int, height: int, undistorted: bool = True,
+                                socket=None) -> Intrinsics:
+    """Intrinsics of the colour camera (CAM_A unless `socket`) at the output size, from the device's
+    calibration; `undistorted` (the driver's output) drops the lens model."""
+    dai = _dai()
+    socket = dai.CameraBoardSocket.CAM_A if socket is None else socket
+    try:
+        K = np.asarray(calibration.getCameraIntrinsics(socket, width, height), dtype=float)
+    except RuntimeError as exc:
+        raise DriverError(f"OAK calibration has no intrinsics for {socket.name} ({exc})") from None
+    if undistorted:
+        return Intrinsics(width, height, K[0, 0], K[1, 1], K[0, 2], K[1, 2], "none", (0.0,) * 5)
+    coeffs = list(calibration.getDistortionCoefficients(socket))
+    n = next((k for k in (5, 8, 12, 14) if not any(coeffs[k:])), 14)  # OpenCV order; drop unused tail
+    return Intrinsics(width, height, K[0, 0], K[1, 1], K[0, 2], K[1, 2], "brown_conrady", tuple(coeffs[:n]))
+
+
+def depth_to_metres(frame) -> np.ndarray:
+    """A depth ImgFrame (uint16 mm, 0 = no return) as float32 metres with NaN holes."""
+    raw = np.asarray(frame.getFrame())
+    if raw.dtype != np.uint16 or raw.ndim != 2:
+        raise DriverError(f"OAK depth frame must be uint16 millimetres, got {raw.dtype} {raw.shape}")
+    metres = raw.astype(np.float32) * np.float32(0.001)
+    metres[raw == 0] = np.nan
+    return metres
+
+
+def colour_to_rgb(frame) -> np.ndarray:
+    """A colour ImgFrame (NV12, YUV, BGR or RGB; depthai converts) as H x W x 3 uint8 RGB."""
+    bgr = np.asarray(frame.getCvFrame())
+    if bgr.ndim != 3 or bgr.shape[2] != 3:
+        raise DriverError(f"OAK colour frame must have 3 channels, got shape {bgr.shape}")
+    return np.ascontiguousarray(bgr[..., ::-1])
+
+
+# -------------------------------------------------------------------------------------- device seam
+def list_devices() -> list[str]:
+    """Device ids (the OAK's serial, its MX id) of the OAKs visible now."""
+    return [info.getDeviceId() for info in _dai().Device.getAllAvailableDevices()]
+
+
+class DeviceSession:
+    """A running device pipeline: colour camera + StereoDepth aligned to colour, synchronised by Sync."""
+
+    def __init__(self, serial: str | None, width: int, height: int, fps: int):
+        dai = _dai()
+        infos = dai.Device.getAllAvailableDevices()
+        ids = [i.getDeviceId() for i in infos]
+        if not ids:
+            raise Disconnected("no OAK camera found (is it plugged in, and readable by this user? udev rules)")
+        if serial is not None and serial not in ids:
+            raise Disconnected(f"no OAK camera with serial {serial}; found: {', '.join(ids)}")
+        info = infos[ids.index(serial)] if serial is not None else infos[0]
+        try:
+            self.device = dai.Device(info)
+        except RuntimeError as exc:
+            raise Disconnected(f"OAK {info.getDeviceId()}: cannot open ({exc})") from None
+        self.serial = self.device.getDeviceId()
+        self.calibration = self.device.readCalibration()
+        self.pipeline = dai.Pipeline(self.device)
+        self.queue = self._build(dai, self.pipeline, width, height, fps)
+        self.pipeline.start()
+
+    def _build(self, dai, p, width: int, height: int, fps: int):
+        S = dai.CameraBoardSocket
+        colour = p.create(dai.node.Camera).build(S.CAM_A)
+        rgb = colour.requestOutput((width, height), fps=fps, enableUndistortion=True)
+        left = p.create(dai.node.Camera).build(S.CAM_B)
+        right = p.create(dai.node.Camera).build(S.CAM_C)
+        stereo = p.create(dai.node.StereoDepth)
+        stereo.setDefaultProfilePreset(dai.node.StereoDepth.PresetMode.DEFAULT)
+        stereo.setLeftRightCheck(True)  # drops occluded pixels rather than guessing them
+        left.requestOutput(STEREO_SIZE, fps=fps).link(stereo.left)
+        right.requestOutput(STEREO_SIZE, fps=fps).link(stereo.right)
+        sync = p.create(dai.node.Sync)
+        sync.setSyncThreshold(timedelta(seconds=0.5 / fps))
+        rgb.link(sync.inputs["rgb"])
+        if self.device.getPlatform() == dai.Platform.RVC4:  # no on-chip depth alignment there
+            align = p.create(dai.node.ImageAlign)
+            stereo.depth.link(align.input)
+            rgb.link(align.inputAlignTo)
+            align.outputAligned.link(sync.inputs["depth"])
+        else:
+            rgb.link(stereo.inputAlignTo)
+            stereo.depth.link(sync.inputs["depth"])
+        return sync.out.createOutputQueue(maxSize=4, blocking=False)
+
+    def get(self, timeout: float):
+        group = self.queue.get(timedelta(seconds=timeout))
+        if group is None:
+            return None
+        return group["rgb"], group["depth"]
+
+    def close(self) -> None:
+        for step in (self.pipeline.stop, self.device.close):
+            try:
+                step()
+            except RuntimeError:
+                pass
+
+
+# -------------------------------------------------------------------------------------------- camera
+class OakCamera(Camera):
+    def __init__(self, width: int = 640, height: int = 400, fps: int = 30, serial: str | None = None,
+                 timeout_s: float = 2.0, retries: int = 3, warmup_frames: int = 10,
+                 reconnect_attempts: int = 5, backoff_s: float = 1.0,
+                 session_factory: Callable[..., Any] | None = None):
+        self._dai = _dai()
+        self.width, self.height, self.fps = width, height, fps
+        self.wanted_serial = serial
+        self.serial = serial or ""
+        self.timeout_s, self.warmup_frames = timeout_s, warmup_frames
+        self.reset_after = max(1, retries)
+        self.reconnect_attempts, self.backoff_s = reconnect_attempts, backoff_s
+        self.session_factory = session_factory or DeviceSession
+        self._session = None
+        self._intrinsics: Intrinsics | None = None
+        self.calibration = None
+        self.depth_scale = 0.001  # the device's depth unit (mm), for reports
+        self._timeouts = 0
+        self.frames_read = 0
+        self.reconnects = 0
+
+    @classmethod
+    def from_config(cls, cfg) -> "OakCamera":
+        c = cfg.camera
+        return cls(c.width, c.height, c.fps, serial=c.serial, timeout_s=c.timeout_s, retries=c.retries,
+                   warmup_frames=c.warmup_frames)
+
+    def connect(self) -> None:
+        if self._session is not None:
+            return
+        self._open()
+        for _ in range(self.warmup_frames):  # auto-exposure and the stereo pipeline settle
+            self.read()
+
+    def _open(self) -> None:
+        session = self.session_factory(self.wanted_serial, self.width, self.height, self.fps)
+        try:
+            self._intrinsics = intrinsics_from_calibration(session.calibration, self.width, self.height)
+        except DriverError:
+            session.close()
+            raise
+        self.calibration, self.serial = session.calibration, session.serial
+        self._session, self._timeouts = session, 0
+
+    def close(self) -> None:
+        session, self._session = self._session, None
+        if session is not None:
+            session.close()
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        if self._intrinsics is None:
+            raise DriverError("OAK camera: connect() first")
+        return self._intrinsics
+
+    def read(self, timeout: float | None = None) -> Frame:
+        if self._session is None:
+            raise DriverError("OAK camera: connect() first")
+        timeout = self.timeout_s if timeout is None else timeout
+        try:
+            pair = self._session.get(timeout)
+        except RuntimeError as exc:  # XLink error or closed queue: the device has gone
+            self.reconnect(f"link lost ({exc})")
+            raise CameraTimeout(f"OAK {self.serial}: link lost and reconnected; no frame this time") from None
+        if pair is None:
+            self._timeouts += 1
+            if self._timeouts < self.reset_after:
+                raise CameraTimeout(f"OAK {self.serial}: no frame within {timeout:g} s ({self._timeouts} in a row)")
+            self.reconnect(f"no frame within {timeout:g} s {self._timeouts} times in a row")
+            raise CameraTimeout(f"OAK {self.serial}: no frame within {timeout:g} s {self.reset_after} times in "
+                                "a row; the device was rebooted and reconnected")
+        self._timeouts = 0
+        self.frames_read += 1
+        return self._convert(*pair)
+
+    def _convert(self, rgb_frame, depth_frame) -> Frame:
+        rgb, depth = colour_to_rgb(rgb_frame), depth_to_metres(depth_frame)
+        want = (self.height, self.width)
+        if rgb.shape[:2] != want or depth.shape != want:
+            raise DriverError(f"OAK {self.serial}: frames are rgb {rgb.shape[:2]} and depth {depth.shape}, "
+                              f"expected {want} (depth must be aligned to colour)")
+        return Frame(rgb=rgb, depth=depth, intrinsics=self.intrinsics, serial=self.serial,
+                     timestamp=rgb_frame.getTimestampDevice().total_seconds(),
+                     frame_number=int(rgb_frame.getSequenceNum()))
+
+    def reconnect(self, why: str) -> None:
+        """Close the device (an OAK reboots on the next open) and open it again, with backoff."""
+        self.reconnects += 1
+        self.close()
+        delay, errors = self.backoff_s, []
+        for _ in range(max(1, self.reconnect_attempts)):
+            time.sleep(delay)
+            delay *= 2
+            try:
+                self._open()
+                return
+            except DriverError as exc:
+                errors.append(str(exc))
+        raise Disconnected(f"OAK {self.serial} did not come back ({why}; {len(errors)} tries): {errors[-1]}")

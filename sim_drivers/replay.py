@@ -1,0 +1,263 @@
+"""Replay drivers: a dataset store (docs/store.md) played back so the whole loop runs on a recording.
+
+`ReplayCamera` returns the stored frames in record order; `ReplayArm` and `ReplayGripper` return the
+stored contact results (joint angles, stop reason, force, vacuum) in the same order, one per
+`descend_until_contact`. With the original config (same policy seed) the loop commands the same pokes
+and rebuilds the same labels from the replayed joint angles. Motions are instantaneous no-ops.
+
+The store is read directly with sqlite3 (read-only) and numpy, per docs/store.md format 1: sim_drivers
+do not depend on `cell`. Every frame file is checked against its SHA-256 before it is used. At the end
+each driver raises `EndOfRecording`, or starts again from the first record with `camera.loop`.
+All three take their store from `camera.recording` (one directory holds images and contacts).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import sqlite3
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.base import (Arm, Camera, ContactResult, DriverError, EndOfRecording, Frame, Gripper, Intrinsics,
+                          RecordingError, StopReason)
+
+FORMAT_VERSION = 1
+JSON_COLUMNS = ("intrinsics", "T_base_cam", "contact", "q", "extra")
+
+
+class StoreTape:
+    """The records of one store in id order, like a tape: `next()` gives the following one."""
+
+    def __init__(self, root: str | Path, loop: bool = False):
+        self.root, self.loop = Path(root), loop
+        self._db: sqlite3.Connection | None = None
+        self._last_id = 0
+        self.played = 0
+
+    def open(self) -> None:
+        if self._db is not None:
+            return
+        db = self.root / "store.sqlite"
+        if not self.root.is_dir():
+            raise RecordingError(f"{self.root}: no such store directory")
+        if not db.is_file():
+            raise RecordingError(f"{self.root}: not a dataset store (no store.sqlite)")
+        try:
+            conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=30)
+            conn.row_factory = sqlite3.Row
+            row = conn.execute("SELECT value FROM meta WHERE key = 'format_version'").fetchone()
+            count = conn.execute("SELECT COUNT(*) FROM records").fetchone()[0]
+        except sqlite3.DatabaseError as exc:
+            raise RecordingError(f"{db}: damaged or not a store database ({exc})") from None
+        if row is None or int(row[0]) != FORMAT_VERSION:
+            conn.close()
+            raise RecordingError(f"{self.root}: store format {row[0] if row else 'unknown'}, replay reads "
+                                 f"{FORMAT_VERSION}")
+        if count == 0:
+            conn.close()
+            raise RecordingError(f"{self.root}: the store has no records to replay")
+        self._db, self._last_id = conn, 0
+
+    def close(self) -> None:
+        if self._db is not None:
+            self._db.close()
+            self._db = None
+
+    def first(self) -> dict[str, Any]:
+        """The first record's cell and intrinsics, without moving the tape."""
+        row = self._db.execute("SELECT cell_id, intrinsics FROM records ORDER BY id LIMIT 1").fetchone()
+        return {"cell_id": row["cell_id"], "intrinsics": json.loads(row["intrinsics"])}
+
+    def next(self) -> dict[str, Any]:
+        if self._db is None:
+            raise DriverError(f"replay of {self.root}: connect() first")
+        row = self._db.execute("SELECT * FROM records WHERE id > ? ORDER BY id LIMIT 1", (self._last_id,)).fetchone()
+        if row is None and self.loop and self._last_id:
+            self._last_id = 0
+            return self.next()
+        if row is None:
+            raise EndOfRecording(f"{self.root}: end of recording after {self.played} records")
+        rec = dict(row)
+        for k in JSON_COLUMNS:
+            if rec.get(k) is not None:
+                rec[k] = json.loads(rec[k])
+        self._last_id = rec["id"]
+        self.played += 1
+        return rec
+
+    def arrays(self, rec: dict[str, Any]) -> dict[str, np.ndarray]:
+        """The record's images, after checking the frame file against its hash."""
+        where = f"{self.root}: record {rec['id']} ({rec['uid']}): frame file {rec['frame_file']}"
+        try:
+            data = (self.root / rec["frame_file"]).read_bytes()
+        except FileNotFoundError:
+            raise RecordingError(f"{where} is missing") from None
+        if hashlib.sha256(data).hexdigest() != rec["frame_sha256"]:
+            raise RecordingError(f"{where} does not match its hash (damaged)")
+        with np.load(io.BytesIO(data)) as npz:
+            return {k: npz[k] for k in npz.files}
+
+
+def _store_dir(cfg) -> Path:
+    if cfg.camera.recording is None:
+        raise RecordingError("replay drivers read the store named by camera.recording, which is not set")
+    return Path(cfg.camera.recording)
+
+
+class ReplayCamera(Camera):
+    def __init__(self, store: str | Path, loop: bool = False):
+        self.tape = StoreTape(store, loop)
+        self.serial = ""
+        self._intrinsics: Intrinsics | None = None
+        self.T_base_cam: np.ndarray | None = None  # as recorded with the current frame
+
+    @classmethod
+    def from_config(cls, cfg) -> "ReplayCamera":
+        return cls(_store_dir(cfg), loop=cfg.camera.loop)
+
+    def connect(self) -> None:
+        self.tape.open()
+        first = self.tape.first()
+        self.serial = f"replay:{first['cell_id']}"
+        self._intrinsics = Intrinsics.from_dict(first["intrinsics"])
+
+    def close(self) -> None:
+        self.tape.close()
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        if self._intrinsics is None:
+            raise DriverError("replay camera: connect() first")
+        return self._intrinsics
+
+    def read(self, timeout: float | None = None) -> Frame:
+        rec = self.tape.next()
+        arrays = self.tape.arrays(rec)
+        self._intrinsics = Intrinsics.from_dict(rec["intrinsics"])
+        self.T_base_cam = np.asarray(rec["T_base_cam"], float).reshape(4, 4)
+        gt = {"uid": rec["uid"]}
+        if "gt_depth" in arrays:
+            gt["depth"] = arrays["gt_depth"]
+        if "gt_seg" in arrays:
+            gt["segmentation"] = arrays["gt_seg"]
+        try:
+            return Frame(arrays["rgb"], arrays["depth"].astype(np.float32, copy=False), self._intrinsics,
+                         self.serial, float(rec["time"]), int(rec["id"]), gt)
+        except (KeyError, ValueError) as exc:
+            raise RecordingError(f"{self.tape.root}: record {rec['id']} ({rec['uid']}): bad frame ({exc})") from None
+
+
+class ReplayGripper(Gripper):
+    """Vacuum as recorded: after a contact that `ReplayArm` replayed (the loop hands the gripper to the
+    descent), sealed exactly when that attempt succeeded, at its recorded vacuum level."""
+
+    def __init__(self):
+        self.on, self.record = False, None
+
+    @classmethod
+    def from_config(cls, cfg) -> "ReplayGripper":
+        _store_dir(cfg)
+        return cls()
+
+    def connect(self) -> None: ...
+
+    def close(self) -> None: ...
+
+    def contact(self, rec: dict[str, Any]) -> None:
+        """Called by `ReplayArm` at each replayed contact."""
+        self.record = rec
+
+    def vacuum_on(self) -> None:
+        self.on, self.record = True, None
+
+    def vacuum_off(self) -> None:
+        self.on, self.record = False, None
+
+    def has_seal(self) -> bool:
+        return self.on and self.record is not None and bool(self.record["y"])
+
+    def vacuum_level(self) -> float:
+        if not self.on or self.record is None:
+            return 0.0
+        return float(self.record["vacuum"] or 0.0)
+
+
+class ReplayArm(Arm):
+    """Moves are instantaneous; each descent returns the next stored contact, its pose from FK of q."""
+
+    def __init__(self, store: str | Path, robot, home_q, loop: bool = False):
+        self.tape = StoreTape(store, loop)
+        self.robot = robot
+        self.q = np.asarray(home_q, float)
+        self.pose = robot.fk(self.q)
+
+    @classmethod
+    def from_config(cls, cfg) -> "ReplayArm":
+        from kinematics import load_robot, read_ur_calibration
+        r = cfg.robot
+        calib = read_ur_calibration(r.calibration) if r.calibration else None
+        robot = load_robot(r.model, tool_offset=list(r.tool_offset), calibration=calib)
+        return cls(_store_dir(cfg), robot, cfg.arm.home_q, loop=cfg.camera.loop)
+
+    def connect(self) -> None:
+        self.tape.open()
+
+    def close(self) -> None:
+        self.tape.close()
+
+    def joint_positions(self) -> np.ndarray:
+        return self.q.copy()  # the last commanded or replayed joint angles (moves are not solved by IK)
+
+    def tcp_pose(self) -> np.ndarray:
+        return self.pose.copy()
+
+    def move_to(self, pose: np.ndarray, speed: float, acceleration: float) -> None:
+        self.pose = np.array(pose, float)
+
+    def move_joints(self, q: np.ndarray, speed: float, acceleration: float) -> None:
+        self.q = np.array(q, float)
+        self.pose = self.robot.fk(self.q)
+
+    def descend_until_contact(self, speed: float, max_travel: float, force_threshold: float,
+                              gripper: Gripper | None = None) -> ContactResult:
+        rec = self.tape.next()
+        where = f"{self.tape.root}: record {rec['id']} ({rec['uid']})"
+        try:
+            q = np.asarray(rec["q"], float)
+            reason = StopReason(rec["reason"])
+            pose = self.robot.fk(q)
+        except (TypeError, ValueError) as exc:
+            raise RecordingError(f"{where}: no usable contact (q {rec['q']!r}, reason {rec['reason']!r}: "
+                                 f"{exc})") from None
+        start_z = self.pose[2, 3]
+        self.q, self.pose = q, pose
+        if isinstance(gripper, ReplayGripper):
+            gripper.contact(rec)
+        gt: dict[str, Any] = {"replayed_uid": rec["uid"]}
+        surface_z = self._surface_z(rec)
+        if surface_z is not None:
+            gt["surface_z"] = surface_z
+        return ContactResult(q.copy(), pose.copy(), float(rec["force"] or 0.0), reason,
+                             max(0.0, float(start_z - pose[2, 3])), float(rec["vacuum"] or 0.0), gt)
+
+    @staticmethod
+    def _surface_z(rec: dict[str, Any]) -> float | None:
+        """The true surface height under the contact (sim stores), recovered from `gt_z_cam`: the loop
+        labels it as the depth of (contact x, y, surface_z), which is affine in surface_z."""
+        if rec.get("gt_z_cam") is None or rec.get("contact") is None:
+            return None
+        T = np.linalg.inv(np.asarray(rec["T_base_cam"], float).reshape(4, 4))
+        x, y = rec["contact"][:2]
+        slope = T[2, 2]
+        if abs(slope) < 1e-9:  # a camera looking sideways: depth does not depend on height
+            return None
+        return float((rec["gt_z_cam"] - (T[2, 0] * x + T[2, 1] * y + T[2, 3])) / slope)
+
+    def is_protective_stopped(self) -> bool:
+        return False
+
+    def recover(self) -> None: ...

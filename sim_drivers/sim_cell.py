@@ -1,0 +1,125 @@
+"""The simulated cell: the bin world with a structured-light camera, a UR5e and a suction gripper.
+
+`build_sim_cell(cfg)` is the one entry point: it builds the world from `bins`, `sim` and the item
+library, the drivers from `camera`, `arm`, `gripper` and `robot`, and drops a first pile into bin A.
+Everything random flows from `sim.seed`: the same seed gives the same scenes and the same frames.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cell.config import Config, ConfigError
+from drivers.base import Camera, CameraTimeout, Frame, Intrinsics
+from kinematics import load_robot
+from kinematics.camera import CameraModel
+from sim_drivers.sensor import SensorParams, simulate_depth, trace_scene
+from sim_drivers.shading import EglRenderer, shade
+from sim_drivers.sim_robot import SimArm, SimGripper
+from sim_drivers.world import BinWorld
+
+
+class SimCamera(Camera):
+    """An overhead RGB-D camera: ray-cast colour and the structured-light sensor model's depth, with
+    ground truth in `Frame.ground_truth`: "depth" (exact, float32 m), "segmentation" (int16 item index,
+    -1 for bins and table; `world.items[i].name` names it) and "optical_class" (int8 0 diffuse, 1 shiny,
+    2 transparent, 3 mirror, -1 bins and table)."""
+
+    def __init__(self, world: BinWorld, intrinsics: Intrinsics, T_base_cam: np.ndarray,
+                 params: SensorParams | None = None, serial: str = "sim-camera", fps: float = 30.0):
+        self.world = world
+        self._intrinsics = intrinsics
+        self.model = CameraModel.from_intrinsics(intrinsics)
+        self.T_base_cam = np.asarray(T_base_cam, dtype=float)
+        self.params = params or SensorParams()
+        self.serial = serial
+        self.period = 1.0 / fps
+        self.frame_number = 0
+        self._timeouts = 0
+        self._egl = EglRenderer(world, self.model, self.T_base_cam) if self.params.rgb == "egl" else None
+
+    def connect(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return self._intrinsics
+
+    def inject_timeouts(self, n: int) -> None:
+        """The next `n` reads raise CameraTimeout (a cable fault, a USB reset)."""
+        if n < 0:
+            raise ValueError("n must be >= 0")
+        self._timeouts = int(n)
+
+    def read(self, timeout: float | None = None) -> Frame:
+        if self._timeouts > 0:
+            self._timeouts -= 1
+            raise CameraTimeout(f"{self.serial}: no frame within {timeout or 'the'} s (injected timeout)")
+        self.frame_number += 1
+        self.world.advance(self.period)
+        # The sensor's noise depends on the world seed and the frame number only: replays are exact.
+        rng = np.random.default_rng([self.world.seed, self.frame_number])
+        tr = trace_scene(self.world, self.model, self.T_base_cam)
+        depth = simulate_depth(self.world, tr, self.T_base_cam, self.params, rng)
+        rgb = self._egl.render() if self._egl is not None else shade(self.world, tr, self.params, rng)
+        optical = np.where(tr.item >= 0, tr.optical, -1).astype(np.int8).reshape(tr.height, tr.width)
+        return Frame(rgb=rgb, depth=depth, intrinsics=self._intrinsics, serial=self.serial,
+                     timestamp=self.world.time, frame_number=self.frame_number,
+                     ground_truth={"depth": tr.true_depth(), "segmentation": tr.segmentation(),
+                                   "optical_class": optical})
+
+
+@dataclass
+class SimCell:
+    camera: SimCamera
+    arm: SimArm
+    gripper: SimGripper
+    world: BinWorld
+    config: Config | None = None
+
+    def reset_bins(self, pick_bin: str = "A", seed: int | None = None) -> None:
+        """The operator's reset: clear both bins and drop a fresh random pile (sim.n_items of the
+        sim.items kinds) into `pick_bin`, settled with physics. A held item is simply taken away."""
+        g = self.gripper
+        self.world.held = None
+        g.sealed_on, g.touch, g.contact_force = None, None, 0.0
+        g.level = 0.02 if g.on else 0.0
+        self.world.reset(pick_bin, seed)
+
+    @property
+    def escaped(self) -> list[str]:
+        """Items that came to rest outside both bins after a release."""
+        return self.world.escaped
+
+
+def camera_intrinsics(cfg: Config, width: int | None = None, height: int | None = None) -> Intrinsics:
+    """The sim camera's intrinsics from the config, optionally rescaled to another image size."""
+    i = cfg.camera.intrinsics
+    if i is None:
+        raise ConfigError("camera.intrinsics: required for the simulated camera")
+    w, h = width or cfg.camera.width, height or cfg.camera.height
+    sx, sy = w / cfg.camera.width, h / cfg.camera.height
+    # Pixel centres sit at integer coordinates: scale the image edges, not the centres.
+    return Intrinsics(w, h, i.fx * sx, i.fy * sy, (i.ppx + 0.5) * sx - 0.5, (i.ppy + 0.5) * sy - 0.5,
+                      i.model, tuple(i.coeffs))
+
+
+def build_sim_cell(cfg: Config, width: int | None = None, height: int | None = None) -> SimCell:
+    """The simulated cell for a config (`width`/`height` override the camera's image size)."""
+    params = SensorParams.from_dict(cfg.camera.sensor)
+    world = BinWorld.from_config(cfg)
+    robot = load_robot(cfg.robot.model, tool_offset=list(cfg.robot.tool_offset),
+                       calibration=None if cfg.robot.calibration is None else cfg.resolve(cfg.robot.calibration))
+    arm_seq, grip_seq = np.random.SeedSequence([cfg.sim.seed, 7]).spawn(2)
+    camera = SimCamera(world, camera_intrinsics(cfg, width, height), cfg.camera.T_base_cam.matrix(), params,
+                       serial=f"sim-{cfg.cell.id}", fps=cfg.camera.fps)
+    gripper = SimGripper(world, cfg, np.random.default_rng(grip_seq))
+    arm = SimArm(world, robot, cfg, gripper, np.random.default_rng(arm_seq))
+    cell = SimCell(camera, arm, gripper, world, cfg)
+    cell.reset_bins("A")
+    return cell

@@ -1,0 +1,328 @@
+"""The simulated UR arm and suction gripper, acting on the bin world.
+
+The arm is kinematic: a move checks the safety limits and reachability (IK within joint limits), then
+teleports and lets simulated time pass (distance / speed). A descent ray-casts the cup's footprint (a disc
+under the tooltip) to find where it first touches, stops after the compliant cup has compressed, and
+reports joint angles from IK of that true contact pose plus encoder noise. Whether the cup seals depends
+on the surface under it; a sealed item rides along with the tool until the vacuum is switched off.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cell.config import Config
+from drivers.base import Arm, ContactResult, Gripper, ProtectiveStop, SafetyViolation, StopReason
+from kinematics import IKError, RobotModel
+from sim_drivers.world import SCENE, BinWorld
+
+G = 9.81
+_OPTICAL = ("diffuse", "shiny", "transparent", "mirror")
+
+
+def disc_samples(radius: float, rings: int = 3) -> np.ndarray:
+    """Points (N, 2) covering a disc: the centre and `rings` rings of 6, 12, 18... points."""
+    pts = [np.zeros(2)]
+    for k in range(1, rings + 1):
+        a = np.arange(6 * k) * 2 * np.pi / (6 * k) + (k % 2) * np.pi / (6 * k)
+        pts.extend(radius * k / rings * np.column_stack([np.cos(a), np.sin(a)]))
+    return np.array(pts)
+
+
+@dataclass
+class Touch:
+    """The cup resting on a surface: what it touches, and the odds of a seal there."""
+
+    item: int  # item index, -1 for a bin or the table
+    seal_prob: float
+    leak: float  # porosity of the surface: vacuum lost through it
+    T_base_tool: np.ndarray = field(repr=False)
+
+
+class SimGripper(Gripper):
+    """Vacuum suction cup. The vacuum level is 0..1 of the generator's full vacuum; `has_seal` when it
+    reaches gripper.seal_threshold."""
+
+    def __init__(self, world: BinWorld, cfg: Config, rng: np.random.Generator):
+        self.world, self.rng = world, rng
+        self.diameter = cfg.gripper.cup_diameter
+        self.compression = cfg.gripper.compression
+        self.seal_threshold = cfg.gripper.seal_threshold
+        self.vacuum_kpa = cfg.sim.vacuum_kpa
+        self.safety_factor = cfg.sim.lift_safety_factor
+        self.on = False
+        self.level = 0.0  # current vacuum level
+        self.touch: Touch | None = None  # set by the arm while the cup rests on a surface
+        self.sealed_on: int | None = None  # item index (-1: a static surface) the cup is sealed to
+        self.contact_force = 0.0
+        self.dropped: list[str] = []  # items too heavy for the cup, lost on the way up
+
+    def connect(self) -> None:
+        pass
+
+    def close(self) -> None:
+        self.vacuum_off()
+
+    # --- the physics of sealing
+    def try_seal(self) -> bool:
+        """The vacuum is on and the cup rests on a surface: does it seal?"""
+        t = self.touch
+        if not self.on or t is None or self.sealed_on is not None:
+            return self.sealed_on is not None
+        if self.rng.random() < t.seal_prob:
+            # Air drawn through a porous skin varies from spot to spot (folds, seams, print).
+            leak = t.leak * self.rng.uniform(0.5, 1.5)
+            self.level = float(np.clip(0.9 * (1.0 - leak) + 0.02 * self.rng.standard_normal(), 0.0, 1.0))
+        else:  # leaking: some vacuum builds but not enough
+            self.level = float(np.clip(0.15 + 0.3 * t.seal_prob * self.rng.random(), 0.0, 1.0))
+        if self.level < self.seal_threshold:
+            return False
+        self.sealed_on = t.item
+        if t.item >= 0:
+            self.world.attach(t.item, t.T_base_tool)
+        return True
+
+    def hold_force(self) -> float:
+        """What the cup can hold at the current vacuum (N): pressure difference times the cup's area."""
+        return self.level * self.vacuum_kpa * 1e3 * np.pi * (self.diameter / 2) ** 2
+
+    def on_lift(self) -> None:
+        """The tool leaves the surface it rests on: a seal on a bin lets go, a heavy item drops off."""
+        self.touch = None
+        self.contact_force = 0.0
+        if self.sealed_on is None:
+            if self.on:
+                self.level = 0.02
+            return
+        if self.sealed_on < 0:  # sealed on a bin floor or wall: nothing comes along
+            self._unseal()
+            return
+        it = self.world.items[self.sealed_on]
+        if it.mass * G * self.safety_factor > self.hold_force():
+            self.dropped.append(it.name)
+            self._unseal()
+
+    def _unseal(self) -> None:
+        if self.sealed_on is not None and self.sealed_on >= 0:
+            self.world.release()
+        self.sealed_on = None
+        self.level = 0.02 if self.on else 0.0
+
+    # --- the Gripper contract
+    def vacuum_on(self) -> None:
+        self.on = True
+        self.level = max(self.level, 0.02)
+        self.try_seal()
+
+    def vacuum_off(self) -> None:
+        self.on = False
+        self._unseal()
+        self.level = 0.0
+
+    def has_seal(self) -> bool:
+        return self.level >= self.seal_threshold
+
+    def vacuum_level(self) -> float:
+        return float(self.level)
+
+    def force(self) -> float | None:
+        return float(self.contact_force)
+
+
+class SimArm(Arm):
+    def __init__(self, world: BinWorld, robot: RobotModel, cfg: Config, gripper: SimGripper,
+                 rng: np.random.Generator):
+        self.world, self.robot, self.gripper, self.rng = world, robot, gripper, rng
+        self.safety = cfg.safety
+        self.encoder_noise = cfg.arm.encoder_noise_rad
+        self.early_retract = cfg.sim.early_retract_fraction
+        self.max_tilt = np.radians(cfg.sim.max_seal_tilt_deg)
+        self.q = np.array(cfg.arm.home_q, dtype=float)
+        self.disc = disc_samples(cfg.gripper.cup_diameter / 2)
+        self._stopped = False
+        self._stop_pending = False
+
+    def connect(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    # --- fault injection
+    def inject_protective_stop(self, now: bool = False) -> None:
+        """The next motion (or, with `now`, this instant) ends in a protective stop."""
+        if now:
+            self._stopped = True
+        else:
+            self._stop_pending = True
+
+    def is_protective_stopped(self) -> bool:
+        return self._stopped
+
+    def recover(self) -> None:
+        self._stopped = False
+        self._stop_pending = False
+
+    def _motion_allowed(self) -> None:
+        if self._stop_pending:
+            self._stop_pending, self._stopped = False, True
+        if self._stopped:
+            raise ProtectiveStop("protective stop (injected); call recover() to resume")
+
+    # --- state
+    def joint_positions(self) -> np.ndarray:
+        return self.q + self.encoder_noise * self.rng.standard_normal(self.q.shape)
+
+    def tcp_pose(self) -> np.ndarray:
+        return self.robot.fk(self.q)
+
+    def tcp_force(self) -> np.ndarray:
+        return np.array([0.0, 0.0, self.gripper.contact_force, 0.0, 0.0, 0.0])
+
+    # --- motion
+    def _check_limits(self, speed: float, acceleration: float, max_speed: float) -> None:
+        if not (0 < speed <= max_speed):
+            raise SafetyViolation(f"speed {speed} is outside (0, {max_speed}]")
+        if not (0 < acceleration <= self.safety.max_acceleration):
+            raise SafetyViolation(f"acceleration {acceleration} is outside (0, {self.safety.max_acceleration}]")
+
+    def _check_workspace(self, p: np.ndarray) -> None:
+        lo, hi = np.array(self.safety.workspace.min), np.array(self.safety.workspace.max)
+        if np.any(p < lo - 1e-9) or np.any(p > hi + 1e-9):
+            raise SafetyViolation(f"target {np.round(p, 4).tolist()} leaves the workspace {lo.tolist()}..{hi.tolist()}")
+
+    def _go(self, q: np.ndarray, duration: float) -> None:
+        self.q = q
+        self.world.advance(duration)
+        T = self.robot.fk(q)
+        self.world.carry(T)
+        if self.gripper.touch is not None:
+            self.gripper.on_lift()
+        if self.world.pile_disturbed:  # an item was taken off or pushed: the pile slumps
+            self.world.pile_disturbed = False
+            self.world.settle(max_time=0.5)
+
+    def move_to(self, pose: np.ndarray, speed: float, acceleration: float) -> None:
+        pose = np.asarray(pose, dtype=float)
+        if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+            raise ValueError("pose must be a finite 4x4 transform")
+        self._check_limits(speed, acceleration, self.safety.max_speed)
+        self._check_workspace(pose[:3, 3])  # the box is convex: both ends inside -> the line inside
+        self._motion_allowed()
+        try:
+            q = self.robot.ik(pose, self.q)
+        except IKError as exc:
+            raise SafetyViolation(f"pose {np.round(pose[:3, 3], 4).tolist()} is unreachable: {exc}") from None
+        dist = float(np.linalg.norm(pose[:3, 3] - self.robot.fk(self.q)[:3, 3]))
+        self._go(q, dist / speed + speed / acceleration)
+
+    def move_joints(self, q: np.ndarray, speed: float, acceleration: float) -> None:
+        q = np.asarray(q, dtype=float)
+        if q.shape != (self.robot.nq,) or not np.all(np.isfinite(q)):
+            raise ValueError(f"q must be {self.robot.nq} finite joint angles")
+        if not self.robot.within_limits(q):
+            raise SafetyViolation(f"joint target {np.round(q, 4).tolist()} is outside the joint limits")
+        if not (0 < speed <= self.safety.max_joint_speed):
+            raise SafetyViolation(f"joint speed {speed} is outside (0, {self.safety.max_joint_speed}]")
+        if acceleration <= 0:
+            raise SafetyViolation("joint acceleration must be > 0")
+        self._motion_allowed()
+        self._go(q, float(np.max(np.abs(q - self.q))) / speed + speed / acceleration)
+
+    def descend_until_contact(self, speed: float, max_travel: float, force_threshold: float,
+                              gripper: Gripper | None = None) -> ContactResult:
+        if not (0 < speed <= self.safety.max_descent_speed):
+            raise SafetyViolation(f"descent speed {speed} is outside (0, {self.safety.max_descent_speed}]")
+        if not (0 < force_threshold <= self.safety.max_force):
+            raise SafetyViolation(f"force threshold {force_threshold} is outside (0, {self.safety.max_force}]")
+        if max_travel <= 0:
+            raise ValueError("max_travel must be > 0")
+        T0 = self.robot.fk(self.q)
+        if T0[:3, 2] @ np.array([0.0, 0.0, -1.0]) < np.cos(np.radians(5.0)):
+            raise SafetyViolation("descend_until_contact needs the tool pointing down (tool z within 5 deg of -z)")
+        self._motion_allowed()
+        grip = self.gripper  # the cup is ours, whoever monitors it
+        tip = T0[:3, 3]
+        held = -1 if self.world.held is None else self.world.items[self.world.held[0]].body_id
+        z_hit, geom, normal = self.world.cast_down(tip[:2] + self.disc, tip[2], SCENE, held)
+        hit = np.isfinite(z_hit)
+        comp = grip.compression
+        gt = {"item": None, "optical_class": None, "item_index": -1, "early_retract": False}
+        if hit[0]:  # the true surface under the cup's centre (the table is below everything)
+            gt["surface_z"] = float(z_hit[0])
+        z_lowest = max(tip[2] - max_travel, self.safety.workspace.min[2])
+        if hit.any():
+            k = int(np.nanargmax(np.where(hit, z_hit, -np.inf)))  # where the rim touches first
+            z_top = float(z_hit[k])
+            item = int(self.world.geom_item[geom[k]])
+            gt.update(contact_z=z_top, item_index=item)
+            if item >= 0:
+                it = self.world.items[item]
+                gt.update(item=it.name, optical_class=it.optical)
+            touch = self._touch(z_hit, geom, normal, z_top, item, comp, gt)
+        if not hit.any() or z_top - comp < z_lowest:  # nothing within reach: stop at the travel limit
+            z_stop, reason = z_lowest, StopReason.TRAVEL_LIMIT
+            grip.contact_force = 0.0 if not hit.any() or z_top < z_lowest else force_threshold * (
+                z_top - z_lowest) / max(comp, 1e-6)
+            touch = None
+        else:
+            z_stop, reason = z_top - comp, StopReason.FORCE
+        T = T0.copy()
+        T[2, 3] = z_stop
+        if touch is not None:
+            grip.touch = Touch(touch.item, touch.seal_prob, touch.leak, T.copy())
+            if grip.on and grip.try_seal():
+                reason = StopReason.VACUUM_SEAL
+                grip.contact_force = 0.5 * force_threshold * (0.8 + 0.4 * self.rng.random())
+            elif self.rng.random() < self.early_retract:
+                # a faulty force reading stops the descent before the cup touches: a noisy label
+                T[2, 3] = min(z_top + self.rng.uniform(0.003, 0.03), tip[2])
+                gt["early_retract"] = True
+                grip.touch = None
+                grip.contact_force = force_threshold * (1.0 + 0.05 * self.rng.random())
+            else:
+                grip.contact_force = force_threshold * (1.0 + 0.1 * self.rng.random())
+                if touch.item >= 0:  # pressing on an item that did not seal nudges it
+                    self.world.press(T[:3, 3], grip.contact_force)
+        try:
+            q = self.robot.ik(T, self.q)
+        except IKError as exc:
+            raise SafetyViolation(f"contact pose at z={T[2, 3]:.4f} is unreachable: {exc}") from None
+        travel = float(tip[2] - T[2, 3])
+        self.q = q
+        self.world.advance(travel / speed)
+        self.world.carry(T)
+        q_meas = q + self.encoder_noise * self.rng.standard_normal(q.shape)
+        return ContactResult(q=q_meas, tcp_pose=self.robot.fk(q_meas), force=float(grip.contact_force),
+                             reason=reason, travel=travel, vacuum=grip.vacuum_level(), ground_truth=gt)
+
+    def _touch(self, z_hit, geom, normal, z_top, item, comp, gt) -> Touch:
+        """Seal odds for the cup pressed onto the surface below. The whole footprint must lie on one
+        item; a bellows cup tilts to meet a plane but its lip only bends so far, so what counts is the
+        surface's departure from its best-fit plane (curvature, steps) and the plane's tilt; then the
+        item's own seal odds and porosity."""
+        hit = np.isfinite(z_hit)
+        same = bool(hit.all()) and bool(np.all(self.world.geom_item[geom] == item))
+        if hit.sum() >= 3:
+            A = np.column_stack([self.disc[hit], np.ones(int(hit.sum()))])
+            coef, *_ = np.linalg.lstsq(A, z_hit[hit], rcond=None)
+            resid = z_hit[hit] - A @ coef
+            spread = float(resid.max() - resid.min())
+            tilt = float(np.arctan(np.hypot(coef[0], coef[1])))
+        else:
+            spread, tilt = np.inf, np.pi / 2
+        # The lip conforms fully within the cup's compression and not at all beyond 2.5 times it.
+        conform = max(comp, 1e-3)
+        f_flat = float(np.clip(1.0 - (spread - conform) / (1.5 * conform), 0.0, 1.0))
+        f_tilt = float(np.clip((self.max_tilt - tilt) / (0.5 * self.max_tilt), 0.0, 1.0))
+        if item >= 0:
+            it = self.world.items[item]
+            base, leak = it.type.suction.seal_prob, it.type.suction.leak
+        else:
+            base, leak = 0.9, 0.0  # smooth plastic bin or table
+        p = base * f_flat * f_tilt * (1.0 if same else 0.0)
+        gt.update(flatness=spread if np.isfinite(spread) else None, tilt_deg=float(np.degrees(tilt)),
+                  seal_prob=p)
+        return Touch(item, p, leak, np.eye(4))

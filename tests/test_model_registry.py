@@ -1,0 +1,75 @@
+"""The model registry: versions, promotion only on a better test RMSE, the atomic current pointer."""
+
+import json
+
+import pytest
+
+from model.inference import NoModel, resolve_model_path
+from model.registry import Registry, RegistryError
+
+
+@pytest.fixture
+def model_file(tmp_path):
+    p = tmp_path / "model.pt"
+    p.write_bytes(b"weights")
+    return p
+
+
+def _metrics(rmse):
+    return {"test_rmse_mm": rmse, "sensor_rmse_mm": 30.0, "test_n": 40, "train_n": 360}
+
+
+def test_promotes_only_a_better_test_rmse(tmp_path, model_file):
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "store.sqlite").touch()
+    reg = Registry(data)
+    assert reg.root == data / "registry" and reg.current() is None
+    snap = [{"path": str(data), "max_id": 400, "records": 400, "train": 360, "test": 40}]
+    a = reg.register(model_file, {"epochs": 3}, _metrics(12.0), snap)
+    assert (a["version"], a["promoted"]) == ("v0001", True) and "first model" in a["reason"]
+    b = reg.register(model_file, {"epochs": 3}, _metrics(12.5), snap)
+    assert not b["promoted"] and "does not beat v0001" in b["reason"]
+    assert reg.current()["version"] == "v0001"
+    c = reg.register(model_file, {"epochs": 9}, _metrics(8.0), snap)
+    assert c["promoted"] and reg.current()["version"] == "v0003"
+    d = reg.register(model_file, {}, {**_metrics(None), "test_n": 0}, snap)
+    assert not d["promoted"] and "no test RMSE" in d["reason"]
+    # what the daemon reads: an atomic pointer with the metrics
+    cur = json.loads((reg.root / "current.json").read_text())
+    assert cur["version"] == "v0003" and cur["metrics"]["test_rmse_mm"] == 8.0
+    assert cur["model"] == "v0003/model.pt" and (reg.root / cur["model"]).read_bytes() == b"weights"
+    # versions keep their config, metrics and the data they saw
+    meta = reg.get("v0002")
+    assert meta["config"] == {"epochs": 3} and meta["data"] == snap and meta["max_ids"] == {str(data): 400}
+    assert [v["version"] for v in reg.versions()] == ["v0001", "v0002", "v0003", "v0004"]
+    assert len((reg.root / "history.jsonl").read_text().splitlines()) == 4
+    assert not list(reg.root.glob("*.tmp"))
+
+
+def test_rollback_and_forced_promotion(tmp_path, model_file):
+    reg = Registry(tmp_path / "registry")
+    reg.register(model_file, {}, _metrics(5.0), [])
+    reg.register(model_file, {}, _metrics(9.0), [], promote="always")
+    assert reg.current()["version"] == "v0002"
+    reg.promote("v0001")
+    assert reg.current()["version"] == "v0001"
+    with pytest.raises(RegistryError, match="no version v0009"):
+        reg.promote("v0009")
+    with pytest.raises(ValueError, match="promote"):
+        reg.register(model_file, {}, _metrics(1.0), [], promote="maybe")
+
+
+def test_model_paths_resolve_from_data_dir_registry_or_file(tmp_path, model_file):
+    data = tmp_path / "data"
+    (data / "registry").mkdir(parents=True)
+    with pytest.raises(NoModel, match="no promoted model"):
+        resolve_model_path(data)
+    Registry(data).register(model_file, {}, _metrics(3.0), [])
+    want = data / "registry" / "v0001" / "model.pt"
+    assert resolve_model_path(data) == want
+    assert resolve_model_path(data / "registry") == want
+    assert resolve_model_path(data / "registry" / "v0001") == want
+    assert resolve_model_path(model_file) == model_file
+    with pytest.raises(NoModel, match="no such"):
+        resolve_model_path(tmp_path / "missing")

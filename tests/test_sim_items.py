@@ -1,0 +1,108 @@
+"""The item library: the shipped sets, validation messages, and mesh items in the world."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from sim_drivers.items import ItemLibraryError, load_library, load_library_file, sample_items
+
+ROOT = Path(__file__).resolve().parents[1]
+CONSUMER = ROOT / "config/items/consumer.yaml"
+ADVERSARIAL = ROOT / "config/items/adversarial.yaml"
+
+
+def _share(types, optical: str) -> float:
+    w = np.array([t.weight for t in types])
+    return float(w[[t.optical == optical for t in types]].sum() / w.sum())
+
+
+def test_shipped_sets_are_like_the_papers():
+    consumer, adversarial = load_library_file(CONSUMER), load_library_file(ADVERSARIAL)
+    assert {"box", "bottle", "cylinder", "clamshell", "ellipsoid"} <= {t.shape for t in consumer}
+    assert _share(consumer, "diffuse") > 0.7
+    assert any(t.suction.leak > 0 for t in consumer)  # porous pouches
+    for optical in ("transparent", "mirror", "shiny"):
+        assert _share(adversarial, optical) > 0.1
+    assert _share(adversarial, "diffuse") == 0.0
+
+
+def _write(tmp_path: Path, items) -> Path:
+    p = tmp_path / "lib.yaml"
+    p.write_text(yaml.safe_dump({"items": items}))
+    return p
+
+
+GOOD = {"name": "box", "shape": "box", "size": [0.1, 0.08, [0.03, 0.05]], "mass": 0.2, "colours": [[1, 0, 0]]}
+
+
+@pytest.mark.parametrize("change, expect", [
+    ({"size": None}, "items.0: Value error, shape 'box' needs size"),
+    ({"optical": "glossy"}, "items.0.optical"),
+    ({"mass": [0.5, 0.2]}, "items.0.mass: range must be [lo, hi] with lo <= hi"),
+    ({"colours": [[2, 0, 0]]}, "items.0.colours: colour components must be in 0..1"),
+    ({"radius": 0.03}, "does not take radius"),
+    ({"suction": {"seal_prob": 0.9, "porous": True}}, "items.0.suction.porous: unknown key"),
+])
+def test_bad_library_names_file_and_field(tmp_path, change, expect):
+    item = {**GOOD, **change}
+    item = {k: v for k, v in item.items() if v is not None}
+    path = _write(tmp_path, [item])
+    with pytest.raises(ItemLibraryError) as err:
+        load_library_file(path)
+    msg = str(err.value).replace("Value error, ", "")
+    assert str(path) in msg and expect.replace("Value error, ", "") in msg
+
+
+def test_duplicate_names_and_missing_files(tmp_path):
+    with pytest.raises(ItemLibraryError, match="repeated: box"):
+        load_library_file(_write(tmp_path, [GOOD, GOOD]))
+    with pytest.raises(ItemLibraryError, match="no such item library file"):
+        load_library([tmp_path / "nope.yaml"])
+    mesh_item = {k: v for k, v in GOOD.items() if k != "size"} | {"shape": "mesh", "mesh": "x.obj"}
+    with pytest.raises(ItemLibraryError, match="items.0.mesh: no such mesh file"):
+        load_library_file(_write(tmp_path, [mesh_item]))
+
+
+def test_sampling_is_seeded_and_within_ranges():
+    types = load_library([CONSUMER])
+    a = sample_items(types, 30, np.random.default_rng(5))
+    b = sample_items(types, 30, np.random.default_rng(5))
+    assert [(i.name, i.mass, i.extents) for i in a] == [(i.name, i.mass, i.extents) for i in b]
+    for it in a:
+        lo, hi = it.type.mass
+        assert lo <= it.mass <= hi
+
+
+OCTAHEDRON = """v 0.04 0 0
+v -0.04 0 0
+v 0 0.03 0
+v 0 -0.03 0
+v 0 0 0.02
+v 0 0 -0.02
+f 1 3 5
+f 3 2 5
+f 2 4 5
+f 4 1 5
+f 3 1 6
+f 2 3 6
+f 4 2 6
+f 1 4 6
+"""
+
+
+def test_mesh_items_drop_into_the_bin(tmp_path):
+    from cell.config import load_config
+    from sim_drivers.world import BinWorld
+
+    (tmp_path / "gem.obj").write_text(OCTAHEDRON)
+    lib = _write(tmp_path, [{"name": "gem", "shape": "mesh", "mesh": "gem.obj", "scale": [0.9, 1.2],
+                             "mass": 0.1, "colours": [[0.2, 0.8, 0.2]]}])
+    cfg = load_config(ROOT / "config/sim.yaml", {"sim.items": [str(lib)]})
+    w = BinWorld.from_config(cfg)
+    w.reset("A", seed=1, n=4)
+    assert len(w.items_in_bin("A")) == 4
+    assert all(0.015 < max(it.extents) < 0.06 for it in w.items)
