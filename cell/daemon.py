@@ -23,7 +23,7 @@ from cell.loop import CameraFault, PickLoop, build_robot
 from cell.retrain import RetrainScheduler
 from cell.safety import check_config
 from cell.store import Store
-from drivers.base import DriverError, ProtectiveStop, SafetyViolation
+from drivers.base import DriverError, EndOfRecording, ProtectiveStop, SafetyViolation
 
 
 class UnsafeConfig(ValueError):
@@ -208,6 +208,10 @@ class Daemon:
     def _attempt(self) -> None:
         try:
             rec = self.loop.attempt()
+        except EndOfRecording as exc:  # a replayed cell has nothing more to do
+            self.log("end_of_recording", error=str(exc))
+            self._stop_requested = True
+            return
         except ProtectiveStop as exc:
             self._set_state("paused", f"protective stop: {exc}. Clear the cause, then `cell resume`")
             return

@@ -152,19 +152,22 @@ class PickLoop:
             self.swap_bins()
             return None
         grasp = self.policy.choose(frame, self.limits.bins[self.state.pick_bin], self.T_base_cam)
-        result, success = self._poke(grasp)
+        result, success, carried = self._poke(grasp)
         record = self._label(frame, grasp, result, success)
+        record["meta"]["extra"]["carried"] = carried
         uid = self.writer.submit(record["meta"], frame.rgb, frame.depth,
                                  frame.ground_truth.get("depth"), frame.ground_truth.get("segmentation"))
         s = self.state
         s.picks += 1
         s.successes += int(success)
-        s.consecutive_failures = 0 if success else s.consecutive_failures + 1
-        s.last_pick = {"uid": uid, **record["summary"]}
+        # "Empty" means nothing comes out any more, so only a carried item resets the count.
+        s.consecutive_failures = 0 if carried else s.consecutive_failures + 1
+        s.last_pick = {"uid": uid, "carried": carried, **record["summary"]}
         self.log("pick", **s.last_pick)
         return s.last_pick
 
     def _poke(self, grasp: Grasp):
+        """Returns (contact result, y = seal at contact, whether an item came along on the lift)."""
         p, b = self.cfg.policy, self.limits.bins[self.state.pick_bin]
         self._rise_and_go(grasp.target[0], grasp.target[1])
         self.hw.gripper.vacuum_on()
@@ -173,16 +176,16 @@ class PickLoop:
         result = self.arm.descend_until_contact(p.descent_speed, travel, p.force_threshold, self.hw.gripper)
         success = result.reason == StopReason.VACUUM_SEAL and self.hw.gripper.has_seal()
         self._rise_and_go(*self.arm.tcp_pose()[:2, 3])
-        if success:
+        # A seal on the bin floor (or an item too heavy to hold) lets go on the lift: the label is still a
+        # success (the cup sealed where it touched), but nothing was picked.
+        carried = success and self.hw.gripper.has_seal()
+        if carried:
             target = self.bin_centre(self.state.place_bin)
             self._rise_and_go(target[0], target[1])
-            held = self.hw.gripper.has_seal()
-            self.hw.gripper.vacuum_off()
-            if not held:
+            if not self.hw.gripper.has_seal():
                 self.log("dropped", note="item lost its seal on the way to the place bin")
-        else:
-            self.hw.gripper.vacuum_off()
-        return result, success
+        self.hw.gripper.vacuum_off()
+        return result, success, carried
 
     def _label(self, frame: Frame, grasp: Grasp, result, success: bool) -> dict[str, Any]:
         """The paper's tuple: FK of the joint angles at contact gives the label, never the commanded pose."""

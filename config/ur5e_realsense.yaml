@@ -13,6 +13,8 @@ camera:
   height: 720
   fps: 15
   recording: null             # a .db3/.bag file to play instead of the live camera (bring-up, debugging)
+  record_to: null             # live only: also record the stream to this .db3 file
+  loop: false                 # recordings: start again at the end instead of stopping the cell
   timeout_s: 2.0              # a read with no frame for this long is a camera timeout
   retries: 3                  # timeouts retried with backoff before the cell pauses with a camera fault
   warmup_frames: 30           # frames dropped after connecting, while auto-exposure settles

@@ -2,9 +2,9 @@
 so a missing SDK never breaks another driver."""
 
 from drivers.base import (Arm, Camera, CameraTimeout, ContactResult, Disconnected, DriverError,
-                          DriverTimeout, Frame, Gripper, Intrinsics, ProtectiveStop, RecordingError,
+                          DriverTimeout, EndOfRecording, Frame, Gripper, Intrinsics, ProtectiveStop, RecordingError,
                           SafetyViolation, StopReason)
 
 __all__ = ["Arm", "Camera", "CameraTimeout", "ContactResult", "Disconnected", "DriverError",
-           "DriverTimeout", "Frame", "Gripper", "Intrinsics", "ProtectiveStop", "RecordingError",
+           "DriverTimeout", "EndOfRecording", "Frame", "Gripper", "Intrinsics", "ProtectiveStop", "RecordingError",
            "SafetyViolation", "StopReason"]

@@ -51,15 +51,19 @@ def sensor_baselines(train: Split, test: Split, sigmas=GF_SIGMAS_PX) -> dict[str
     bias = fit_bias(raw_tr, train.z)
     out = {"sls_raw": point_metrics(raw_te, test.z),
            "sls_bc": {**point_metrics(raw_te + bias, test.z), "bias_correction_mm": bias * 1000}}
-    best = None
-    for s in sigmas:
-        tr = at_points([gaussian_filter_depth(d, s) for d in train.depths], train.g)
-        rmse = point_metrics(tr, train.z)["rmse_mm"]
-        if rmse is not None and (best is None or rmse < best[1]):
-            best = (s, rmse, tr)
-    s, _, gf_tr = best
-    gf_te = at_points([gaussian_filter_depth(d, s) for d in test.depths], test.g)
-    out["sls_gf"] = {**point_metrics(gf_te, test.z), "sigma_px": s}
-    b2 = fit_bias(gf_tr, train.z)
-    out["sls_gf_bc"] = {**point_metrics(gf_te + b2, test.z), "sigma_px": s, "bias_correction_mm": b2 * 1000}
+    # Each filtered baseline picks its own best width on the train split (GF alone, and GF after BC).
+    filtered = {s: at_points([gaussian_filter_depth(d, s) for d in train.depths], train.g) for s in sigmas}
+    s_gf = min(sigmas, key=lambda s: _rmse(filtered[s], train.z))
+    s_bc = min(sigmas, key=lambda s: _rmse(filtered[s] + fit_bias(filtered[s], train.z), train.z))
+    for key, s, bc in (("sls_gf", s_gf, False), ("sls_gf_bc", s_bc, True)):
+        te = at_points([gaussian_filter_depth(d, s) for d in test.depths], test.g)
+        b = fit_bias(filtered[s], train.z) if bc else 0.0
+        out[key] = {**point_metrics(te + b, test.z), "sigma_px": s}
+        if bc:
+            out[key]["bias_correction_mm"] = b * 1000
     return out
+
+
+def _rmse(pred: np.ndarray, z: np.ndarray) -> float:
+    r = point_metrics(pred, z)["rmse_mm"]
+    return np.inf if r is None else r

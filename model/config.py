@@ -22,6 +22,7 @@ class ConfigError(ValueError):
 class TrainConfig:
     retrain_every: int = 500  # (daemon) new records between retrainings
     enabled: bool = True  # (daemon) retrain at all
+    command: tuple[str, ...] | None = None  # (daemon) the retraining command line, if not model.train
     backbone: str = "small"  # small | resnet18 | resnet34 | resnet50 | resnet101
     image_size: int = 64  # training width (px); the height keeps the camera's aspect ratio
     epochs: int = 20
@@ -84,7 +85,7 @@ class TrainConfig:
         for k, v in data.items():
             default = known[k].default
             try:
-                clean[k] = _coerce(v, default)
+                clean[k] = _coerce(v, ()) if k == "command" and v is not None else _coerce(v, default)
             except (TypeError, ValueError):
                 bad.append(f"training.{k}: expected {type(default).__name__}, got {v!r}")
         if bad:
@@ -94,6 +95,7 @@ class TrainConfig:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["exclude_reasons"] = list(self.exclude_reasons)
+        d["command"] = None if self.command is None else list(self.command)
         return d
 
     def replace(self, **changes) -> "TrainConfig":

@@ -36,7 +36,7 @@ CAMERA_HEIGHT = 0.90  # m above the floor
 
 
 def render_scene(rng: np.random.Generator, width: int = 64, height: int = 64, adversarial: bool = True,
-                 n_items: tuple[int, int] = (3, 6)) -> dict:
+                 n_items: tuple[int, int] = (2, 5)) -> dict:
     """One scene: rgb (uint8), gt depth, sensor depth (NaN holes), gt_seg (item index or -1), items."""
     names = ADVERSARIAL if adversarial else CONSUMER
     vv, uu = np.mgrid[0:height, 0:width].astype(np.float64)
@@ -58,7 +58,7 @@ def render_scene(rng: np.random.Generator, width: int = 64, height: int = 64, ad
         name = names[rng.integers(len(names))]
         h_item, colour, cls = ITEMS[name]
         for _try in range(20):  # non-overlapping placement
-            w_i, h_i = (rng.uniform(0.14, 0.3, 2) * (width, height)).astype(int) + 2
+            w_i, h_i = (rng.uniform(0.2, 0.4, 2) * (width, height)).astype(int) + 2
             u0, v0 = rng.integers(rim, width - rim - w_i), rng.integers(rim, height - rim - h_i)
             box = (slice(v0, v0 + h_i), slice(u0, u0 + w_i))
             if (seg[box] < 0).all():

@@ -37,7 +37,9 @@ import cv2
 import numpy as np
 
 from cell.config import ConfigError
-from sim_drivers.world import OPAQUE, REFLECTED, SCENE, BinWorld, camera_rays
+from sim_drivers.raycast import camera_rays
+from sim_drivers.scene import OPAQUE, REFLECTED, SCENE
+from sim_drivers.world import BinWorld
 
 DIFFUSE, SHINY, TRANSPARENT, MIRROR = 0, 1, 2, 3
 
@@ -315,7 +317,7 @@ def simulate_depth(world: BinWorld, tr: Trace, T_base_cam: np.ndarray, p: Sensor
     zt = tr.true_depth()
     zfill = np.where(np.isfinite(zt), zt, np.float32(p.max_depth))
     gimg = tr.geom.reshape(h, w).astype(np.float32)
-    band = p.edge_width_px * float(np.mean(_focal_out(tr))) / p.focal_px  # in output pixels
+    band = p.edge_width_px * _focal_out(tr) / p.focal_px  # in output pixels
     r = max(1, int(round(band / 2)))
     k = np.ones((2 * r + 1,) * 2, np.uint8)
     boundary = (cv2.dilate(gimg, k) != cv2.erode(gimg, k)).ravel()

@@ -19,7 +19,6 @@ from kinematics import IKError, RobotModel
 from sim_drivers.world import SCENE, BinWorld
 
 G = 9.81
-_OPTICAL = ("diffuse", "shiny", "transparent", "mirror")
 
 
 def disc_samples(radius: float, rings: int = 3) -> np.ndarray:

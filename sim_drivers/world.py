@@ -4,85 +4,25 @@ The world owns physics (items dropped into a bin settle under gravity; released 
 and geometry queries by ray casting (the camera's rays, the cup's footprint). The arm is not simulated
 physically: a held item follows the tool kinematically and is handed back to physics on release.
 
-Geom groups say who sees what: 0 static scenery (table, bins), 1 opaque items, 2 transparent items,
-3 a ceiling that only reflected sensor rays (mirrors) can reach, 5 the suction cup (a physical body only
-while it presses on the pile after a failed poke; no ray sees it).
+The model itself is built by `scene.py` (geom groups: see there); ray directions of a camera come
+from `raycast.py`.
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
-from functools import lru_cache
 
 import mujoco
 import numpy as np
 
 from cell.config import Config
 from sim_drivers.items import ItemInstance, ItemType, load_library, sample_items
+from sim_drivers.raycast import camera_rays
+from sim_drivers.scene import (CUP_HALF_HEIGHT, CUP_PARKED, OPTICAL_CODE, SCENE, Bin, add_item, axis_up,
+                               mat_to_quat, mesh_extents, rot_x, rot_y, rot_z, static_spec)
 
 log = logging.getLogger(__name__)
-
-GROUP_STATIC, GROUP_OPAQUE, GROUP_TRANSPARENT, GROUP_CEILING, GROUP_TOOL = 0, 1, 2, 3, 5
-SCENE = np.array([1, 1, 1, 0, 0, 0], np.uint8)  # what the camera and the cup touch
-OPAQUE = np.array([1, 1, 0, 0, 0, 0], np.uint8)  # what blocks light (transparent items let it through)
-REFLECTED = np.array([1, 1, 1, 1, 0, 0], np.uint8)  # what a ray bounced off a mirror can reach
-OPTICAL_CODE = {"diffuse": 0, "shiny": 1, "transparent": 2, "mirror": 3}
-WALL, FLOOR = 0.015, 0.015  # bin wall and floor thickness (m)
-CEILING_Z = 2.4  # room ceiling above the base (m): what mirrors facing up show the sensor
 _WAVE = 4  # items dropped together when filling a bin
-_CUP_HALF_H = 0.01  # the suction cup as a short cylinder, for pressing on the pile
-_CUP_PARKED = np.array([0.0, 0.0, 50.0])
-_GEOM_TYPES = {"box": mujoco.mjtGeom.mjGEOM_BOX, "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
-               "sphere": mujoco.mjtGeom.mjGEOM_SPHERE, "ellipsoid": mujoco.mjtGeom.mjGEOM_ELLIPSOID,
-               "mesh": mujoco.mjtGeom.mjGEOM_MESH}
-
-
-@dataclass(frozen=True)
-class Bin:
-    """An open box: `T` maps the bin frame (origin at the centre of the inner floor) to base."""
-
-    name: str
-    T: np.ndarray
-    size: tuple[float, float, float]  # inner x, y, z (m)
-
-    def contains(self, p: np.ndarray, above_rim: float = 0.15) -> np.ndarray:
-        """Which base-frame points (N, 3) lie over the inner floor, up to `above_rim` over the rim."""
-        q = (np.atleast_2d(p) - self.T[:3, 3]) @ self.T[:3, :3]
-        sx, sy, sz = self.size
-        return (np.abs(q[:, 0]) <= sx / 2) & (np.abs(q[:, 1]) <= sy / 2) & (q[:, 2] >= -0.02) & (
-            q[:, 2] <= sz + above_rim)
-
-
-def _quat(R: np.ndarray) -> np.ndarray:
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=float).ravel())
-    return q
-
-
-def _rot_x(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-
-
-def _rot_y(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-
-
-def _rot_z(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-
-
-def _axis_up(k: int) -> np.ndarray:
-    """A rotation taking body axis k to base z."""
-    return (_rot_y(-np.pi / 2), _rot_x(np.pi / 2), np.eye(3))[k]
-
-
-def _random_quat(rng: np.random.Generator) -> np.ndarray:
-    q = rng.normal(size=4)
-    return q / np.linalg.norm(q)
 
 
 class BinWorld:
@@ -123,52 +63,6 @@ class BinWorld:
                    cup_radius=cfg.gripper.cup_diameter / 2)
 
     # ------------------------------------------------------------------------------------ building
-    def _add_bin(self, wb, b: Bin) -> None:
-        sx, sy, sz = b.size
-        parts = [((0, 0, -FLOOR / 2), (sx / 2 + WALL, sy / 2 + WALL, FLOOR / 2))]
-        for sgn in (-1, 1):
-            parts.append(((sgn * (sx / 2 + WALL / 2), 0, sz / 2), (WALL / 2, sy / 2 + WALL, sz / 2)))
-            parts.append(((0, sgn * (sy / 2 + WALL / 2), sz / 2), (sx / 2, WALL / 2, sz / 2)))
-        quat = _quat(b.T[:3, :3])
-        for k, (pos, half) in enumerate(parts):
-            p = b.T[:3, :3] @ np.array(pos) + b.T[:3, 3]
-            wb.add_geom(name=f"bin{b.name}_{k}", type=mujoco.mjtGeom.mjGEOM_BOX, size=half, pos=p, quat=quat,
-                        rgba=[0.25, 0.35, 0.55, 1] if b.name == "A" else [0.3, 0.5, 0.35, 1], group=GROUP_STATIC,
-                        condim=3, friction=[0.4, 0.005, 0.0001])  # smooth plastic tote
-
-    def _static_spec(self) -> mujoco.MjSpec:
-        spec = mujoco.MjSpec()
-        spec.option.timestep = self.timestep
-        # Elliptic friction cones with a high impedance ratio: piles come to rest instead of creeping.
-        spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
-        spec.option.impratio = 10.0
-        wb = spec.worldbody
-        table_z = min(b.T[2, 3] for b in self.bins.values()) - FLOOR
-        wb.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.1], pos=[0, 0, table_z],
-                    rgba=[0.55, 0.52, 0.48, 1], group=GROUP_STATIC, condim=3)
-        wb.add_geom(name="ceiling", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[10, 10, 0.1], pos=[0, 0, CEILING_Z],
-                    quat=[0, 1, 0, 0], rgba=[0.9, 0.9, 0.88, 1], group=GROUP_CEILING, contype=0, conaffinity=0)
-        for name in self.bin_names:
-            self._add_bin(wb, self.bins[name])
-        cup = wb.add_body(name="cup", mocap=True, pos=_CUP_PARKED)
-        cup.add_geom(name="cup", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[self.cup_radius, _CUP_HALF_H, 0],
-                     group=GROUP_TOOL, rgba=[0.2, 0.2, 0.2, 1], condim=3)
-        return spec
-
-    def _add_item(self, it: ItemInstance, pos: np.ndarray, quat: np.ndarray) -> None:
-        body = self.spec.worldbody.add_body(name=it.name, pos=pos, quat=quat)
-        body.add_freejoint()
-        group = GROUP_TRANSPARENT if it.optical == "transparent" else GROUP_OPAQUE
-        total = sum(g.volume for g in it.geoms)
-        for k, g in enumerate(it.geoms):
-            kw = {"size": g.size}
-            if g.type == "mesh":
-                kw = {"meshname": f"mesh_{it.name}"}
-                self.spec.add_mesh(name=kw["meshname"], file=str(it.type.mesh), scale=[it.mesh_scale] * 3)
-            body.add_geom(name=f"{it.name}_{k}", type=_GEOM_TYPES[g.type], pos=g.pos, mass=it.mass * g.volume / total,
-                          rgba=[*it.colour, it.type.render_alpha], group=group, condim=6,
-                          friction=[it.type.friction, 0.01, 0.005], **kw)
-
     def _compile(self, items: list[ItemInstance]) -> None:
         """(Re)compile the spec, keeping the state of what was already there, and index the items."""
         if self.m is None or self.d is None:
@@ -202,7 +96,7 @@ class BinWorld:
         e = np.asarray(it.extents)
         up = int(np.argmin(e)) if rng.random() < 0.7 else int(rng.integers(3))
         tilt = rng.uniform(-0.15, 0.15, size=2)
-        R = _rot_z(rng.uniform(-np.pi, np.pi)) @ _rot_x(tilt[0]) @ _rot_y(tilt[1]) @ _axis_up(up)
+        R = rot_z(rng.uniform(-np.pi, np.pi)) @ rot_x(tilt[0]) @ rot_y(tilt[1]) @ axis_up(up)
         h = np.abs(R) @ e  # half extents of the rotated item's bounding box
         mx, my = max(sx / 2 - h[0] - 0.002, 0.0), max(sy / 2 - h[1] - 0.002, 0.0)
         grid = np.array([(i, j) for i in (-1, 0, 1) for j in (-1, 0, 1)], float) * h[:2]
@@ -219,7 +113,7 @@ class BinWorld:
                 best = (xy, z)
         c = np.array([best[0][0], best[0][1], best[1]])
         pending.append((c, h))
-        return b.T[:3, :3] @ c + b.T[:3, 3], _quat(b.T[:3, :3] @ R)
+        return b.T[:3, :3] @ c + b.T[:3, 3], mat_to_quat(b.T[:3, :3] @ R)
 
     def reset(self, pick_bin: str = "A", seed: int | None = None, n: int | None = None) -> None:
         """Empty both bins and drop a fresh random set of items into `pick_bin`, a few at a time, each
@@ -237,16 +131,16 @@ class BinWorld:
         items = sample_items(self.library, count, rng)
         for it in items:
             if it.type.shape == "mesh":
-                it.extents = _mesh_extents(str(it.type.mesh), it.mesh_scale)
+                it.extents = mesh_extents(str(it.type.mesh), it.mesh_scale)
                 it.radius = float(np.linalg.norm(it.extents))
         b = self.bins[pick_bin]
         self.held = None
-        self.spec, self.m, self.d = self._static_spec(), None, None
+        self.spec, self.m, self.d = static_spec(self.bins, self.timestep, self.cup_radius), None, None
         self._compile([])
         for start in range(0, count, _WAVE):
             wave, pending = items[start:start + _WAVE], []
             for it in wave:
-                self._add_item(it, *self._drop_pose(it, b, rng, pending))
+                add_item(self.spec, it, *self._drop_pose(it, b, rng, pending))
             self._compile(items[:start + len(wave)])
             self.settle(max_time=min(0.5, self.settle_max_s), tol=0.03)  # roughly at rest is enough here
         self.settle()
@@ -326,7 +220,7 @@ class BinWorld:
         moves. Returns the contact force reached (N)."""
         b = self.m.body("cup").mocapid[0]
         cup = self.m.geom("cup").id
-        pos = np.asarray(tip, float) + [0.0, 0.0, _CUP_HALF_H]
+        pos = np.asarray(tip, float) + [0.0, 0.0, CUP_HALF_HEIGHT]
         self.d.mocap_quat[b] = [1.0, 0.0, 0.0, 0.0]
         f6, reached = np.zeros(6), 0.0
         try:
@@ -349,12 +243,12 @@ class BinWorld:
 
     def park_cup(self) -> None:
         """Out of the way of everything."""
-        self.d.mocap_pos[self.m.body("cup").mocapid[0]] = _CUP_PARKED
+        self.d.mocap_pos[self.m.body("cup").mocapid[0]] = CUP_PARKED
 
     def set_item_pose(self, i: int, T_base_item: np.ndarray, settle: bool = True) -> None:
         """Put item `i` at a pose (a scripted scene, a test); then let it settle unless told not to."""
         T = np.asarray(T_base_item, float)
-        self._set_free_pose(i, T[:3, 3], _quat(T[:3, :3]))
+        self._set_free_pose(i, T[:3, 3], mat_to_quat(T[:3, :3]))
         if settle:
             self.settle()
 
@@ -378,7 +272,7 @@ class BinWorld:
             return
         i, T_tool_item = self.held
         T = T_base_tool @ T_tool_item
-        self._set_free_pose(i, T[:3, 3], _quat(T[:3, :3]))
+        self._set_free_pose(i, T[:3, 3], mat_to_quat(T[:3, :3]))
 
     def release(self) -> ItemInstance | None:
         """Let go of the held item where it is; it falls and settles. Returns it (None if none held)."""
@@ -404,6 +298,7 @@ class BinWorld:
         return self.bins[name].T.copy()
 
     def item_pose(self, i: int) -> np.ndarray:
+        """T_base_item of item `i` (its body frame: the centre of its bounding shape)."""
         b = self.items[i].body_id
         T = np.eye(4)
         T[:3, :3] = self.d.xmat[b].reshape(3, 3)
@@ -436,9 +331,6 @@ class BinWorld:
         """Items in neither bin and not held (they fell onto the table)."""
         held = None if self.held is None else self.held[0]
         return [it for it in self.items if it.index != held and self.bin_of(it.index) is None]
-
-    def body_of_geom(self, geom: np.ndarray) -> np.ndarray:
-        return self.m.geom_bodyid[geom]
 
     # ------------------------------------------------------------------------------- ray casting
     def cast_from(self, origin, dirs: np.ndarray, groups: np.ndarray = SCENE, exclude_body: int = -1,
@@ -493,52 +385,13 @@ class BinWorld:
         seg = np.where(geom >= 0, self.geom_item[np.maximum(geom, 0)], -1).astype(np.int16)
         return depth, seg.reshape(camera.height, camera.width)
 
+    def segmentation(self, camera, T_base_cam: np.ndarray) -> np.ndarray:
+        """H x W int16: the index of the item each pixel sees, -1 for bins and table."""
+        return self.true_depth_image(camera, T_base_cam)[1]
+
     @property
     def segmentation_ids(self) -> dict[int, str]:
         """Segmentation index -> item name."""
         return {it.index: it.name for it in self.items}
 
 
-@lru_cache(maxsize=64)
-def _mesh_extents(path: str, scale: float) -> tuple[float, float, float]:
-    """Half extents of a mesh item in its body frame (MuJoCo recentres meshes, so compile to see)."""
-    spec = mujoco.MjSpec()
-    spec.add_mesh(name="m", file=path, scale=[scale] * 3)
-    spec.worldbody.add_body().add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname="m")
-    m = spec.compile()
-    d = mujoco.MjData(m)
-    mujoco.mj_forward(m, d)
-    R = d.geom_xmat[0].reshape(3, 3)
-    c, e = m.geom_aabb[0][:3], m.geom_aabb[0][3:]
-    return tuple(float(v) for v in np.abs(d.geom_xpos[0] + R @ c) + np.abs(R) @ e)
-
-
-def camera_rays(camera, T_base_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit ray directions in base (H*W, 3), row-major over pixels (u, v), and each ray's cosine to
-    the optical axis (depth = distance * cosine)."""
-    key = (camera.width, camera.height, camera.fx, camera.fy, camera.ppx, camera.ppy, camera.model,
-           tuple(camera.coeffs))
-    R = np.ascontiguousarray(np.asarray(T_base_cam, float)[:3, :3])
-    return _rays_base(key, R.tobytes())
-
-
-@lru_cache(maxsize=8)
-def _rays_base(key, R_bytes: bytes) -> tuple[np.ndarray, np.ndarray]:
-    r_cam, zfac = _rays_cam(key)
-    dirs = r_cam @ np.frombuffer(R_bytes).reshape(3, 3).T
-    dirs.flags.writeable = False  # shared between frames
-    return dirs, zfac
-
-
-@lru_cache(maxsize=8)
-def _rays_cam(key) -> tuple[np.ndarray, np.ndarray]:
-    from kinematics.camera import CameraModel
-
-    w, h, fx, fy, ppx, ppy, model, coeffs = key
-    cam = CameraModel(w, h, fx, fy, ppx, ppy, model, coeffs)
-    v, u = np.mgrid[0:h, 0:w].astype(float)
-    r = cam.rays(np.column_stack([u.ravel(), v.ravel()]))
-    norm = np.linalg.norm(r, axis=1)
-    r, zfac = r / norm[:, None], 1.0 / norm
-    r.flags.writeable = zfac.flags.writeable = False  # cached: shared by every caller
-    return r, zfac

@@ -114,6 +114,22 @@ def test_a_scripted_loop_clears_the_bin_and_bins_swap_roles():
     assert len(cell.world.items_in_bin("A")) >= 1
 
 
+def test_items_too_heavy_for_the_cup_drop_off(tmp_path):
+    lib = tmp_path / "heavy.yaml"
+    lib.write_text("items:\n  - {name: anvil, shape: box, size: [0.12, 0.10, 0.05], mass: 3.0, "
+                   "colours: [[0.3, 0.3, 0.3]], suction: {seal_prob: 1.0}}\n")
+    cell = build_sim_cell(config(**{"sim.items": [str(lib)], "sim.n_items": [1, 1]}))
+    xy = cell.world.item_position(0)[:2]
+    res = scripted.poke(cell, xy)
+    assert res.reason == StopReason.VACUUM_SEAL  # it seals: the label is a success...
+    hold = cell.gripper.hold_force()
+    assert 3.0 * 9.81 * cell.config.sim.lift_safety_factor > hold > 3.0 * 9.81
+    s = cell.config.safety
+    cell.arm.move_to(scripted.tool_pose([xy[0], xy[1], 0.3]), s.max_speed, s.max_acceleration)
+    assert not cell.gripper.has_seal() and cell.gripper.dropped == ["anvil_0"]  # ...but it falls off
+    assert cell.world.held is None and cell.world.bin_of(0) == "A"
+
+
 def test_porous_items_seal_less_often():
     from sim_drivers.sim_robot import Touch
 

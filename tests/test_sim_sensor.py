@@ -12,7 +12,8 @@ from cell.config import ConfigError, load_config
 from kinematics.camera import CameraModel
 from sim_drivers.items import ItemType, load_library
 from sim_drivers.sensor import SensorParams, simulate_depth, trace_scene
-from sim_drivers.world import CEILING_Z, BinWorld
+from sim_drivers.scene import CEILING_Z
+from sim_drivers.world import BinWorld
 
 ROOT = Path(__file__).resolve().parents[1]
 QUIET = dict(edge_dropout=0.0, random_dropout=0.0)

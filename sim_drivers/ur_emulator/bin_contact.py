@@ -16,10 +16,8 @@ G = 9.81
 
 class BinContact:
     def __init__(self, sim_cell, cfg, seed: int = 0):
-        from sim_drivers.sim_robot import disc_samples
-
         self.cell, self.world = sim_cell, sim_cell.world
-        self.disc = disc_samples(cfg.gripper.cup_diameter / 2, rings=2)
+        self.disc = sim_cell.arm.disc  # the sim arm's footprint samples: its seal odds expect them
         self.radius = cfg.gripper.cup_diameter / 2
         self.compression = cfg.gripper.compression
         self.vacuum_kpa, self.safety_factor = cfg.sim.vacuum_kpa, cfg.sim.lift_safety_factor

@@ -117,6 +117,11 @@ class Controller:
         self.stop_program(f"protective stop ({reason})")
         self.message(f"PROTECTIVE STOP: {reason}")
 
+    def fault(self, reason: str) -> None:
+        """An internal error: halt and stop the program behind a protective stop (clients see it)."""
+        self.arm.halt()
+        self.protective_stop(reason)
+
     def unlock(self) -> str:
         if self.safety_mode != SAFETY_PROTECTIVE_STOP:
             return "Protective stop releasing"

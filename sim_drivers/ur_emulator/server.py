@@ -266,7 +266,11 @@ class Emulator:
             last = now
             if dt > 0:
                 with self.controller.lock:
-                    self.controller.step(dt)
+                    try:
+                        self.controller.step(dt)
+                    except Exception as exc:  # a bug must not freeze the controller: stop, as a real one faults
+                        log.exception("controller tick failed")
+                        self.controller.fault(f"emulator error: {type(exc).__name__}: {exc}")
             time.sleep(max(0.0, last + TICK - time.monotonic()))
 
     def drop_connections(self, kinds=("rtde", "dashboard", "script"), outage: float = 0.0) -> int:
