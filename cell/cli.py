@@ -18,6 +18,7 @@ COMMAND_MODULES = [
     "cell.commands.arm_cmds",
     "cell.commands.camera_cmds",
     "cell.commands.model_cmds",
+    "cell.commands.eval_cmds",
 ]
 
 

@@ -189,6 +189,26 @@ class TrainingSection(Section):
     use_depth: bool = True
     device: str = "auto"
     pretrained: Path | None = None  # a local backbone weights file; nothing is downloaded
+    # The rest mirrors model.config.TrainConfig (documented there; a test keeps the two in step).
+    weight_decay: float = Field(default=1e-4, ge=0)
+    lambda_pos: float = Field(default=1.0, ge=0)  # J_Z weight of successful picks
+    lambda_neg: float = Field(default=1.0, ge=0)  # J_Z weight of failed picks
+    lambda_v: float = Field(default=1.0, ge=0)  # M-DbP weight of J_V
+    nll_beta: float = Field(default=0.5, ge=0, le=1)  # LL-DbP beta-NLL exponent (0: plain NLL)
+    warmup_epochs: int = Field(default=0, ge=0)  # LL-DbP: epochs of J_Z alone first
+    depth_scale: float = Field(default=0.1, gt=0)  # m: the network's output unit
+    input_skip: bool = True  # the inputs also enter the full-resolution convs (sharp edges)
+    augment: bool = True  # flips (moving g) and colour jitter
+    jitter: float = Field(default=0.2, ge=0, lt=1)
+    grad_clip: float = Field(default=1.0, ge=0)
+    num_workers: int = Field(default=2, ge=0)
+    cache: Literal["auto", "always", "never"] = "auto"  # decoded frames in memory
+    cache_max_mb: int = Field(default=2048, ge=0)
+    eval_every: int = Field(default=1, ge=1)
+    seed: int = 0
+    min_train: int = Field(default=16, ge=1)
+    exclude_reasons: tuple[str, ...] = ("travel_limit", "timeout")  # stops that touched nothing
+    amp: bool = True  # bf16 autocast on CUDA
 
 
 class SimSection(Section):

@@ -52,18 +52,20 @@ bins:
     size: [0.30, 0.34, 0.12]
 
 safety:
-  workspace: {min: [0.20, -0.45, -0.005], max: [0.75, 0.45, 0.60]}
+  # 20 mm under the bin floors: a real arm stops a few millimetres past its force threshold (RTDE latency
+  # plus braking), and the cell must still be allowed to lift it out again.
+  workspace: {min: [0.20, -0.45, -0.02], max: [0.75, 0.45, 0.60]}
   max_speed: 1.0
   max_acceleration: 3.0
   max_joint_speed: 2.0
   max_descent_speed: 0.1
-  clearance: 0.08
+  clearance: 0.2  # travel 0.32 m up: the emulated arm really sweeps through what stands in its way
   max_force: 60.0
 
 policy:
   kind: random
   wall_margin: 0.03
-  descent_speed: 0.05
+  descent_speed: 0.1
   force_threshold: 15.0
   empty_after_failures: 8
   empty_detection: any

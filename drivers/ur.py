@@ -223,9 +223,9 @@ class URGripper(Gripper):
         c = self._conn
         c.require("vacuum_on" if on else "vacuum_off", control=True)
         c.ensure()
-        setter = c.io.setToolDigitalOut if self.tool_output else c.io.setStandardDigitalOut
+        name = "setToolDigitalOut" if self.tool_output else "setStandardDigitalOut"
         for attempt in (0, 1):
-            c.call("setToolDigitalOut" if self.tool_output else "setStandardDigitalOut", setter, self.valve_output, on)
+            c.call(name, getattr(c.io, name), self.valve_output, on)
             deadline = time.monotonic() + 0.25
             while time.monotonic() < deadline:
                 if c.receive.getDigitalOutState(self._out_bit) == on:

@@ -12,6 +12,8 @@ and the gripper's read-back cover all four.
 
 from __future__ import annotations
 
+import ctypes
+import socket
 import time
 from typing import Any, Callable
 
@@ -40,18 +42,20 @@ def _rotvec_to_matrix(r: np.ndarray) -> np.ndarray:
 
 
 def _matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
-    cos_t = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    theta = float(np.arccos(cos_t))
+    # Tool-down poses sit near a half turn, where UR reports them: the angle comes from atan2 (exact at
+    # both ends) and the axis from the skew part while sin(theta) still carries it (to ~1e-10).
     w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if theta < 1e-6:
+    s, c = np.linalg.norm(w) / 2.0, (np.trace(R) - 1.0) / 2.0
+    theta = float(np.arctan2(s, c))
+    if s > 1e-6:
+        return theta / (2.0 * s) * w
+    if c > 0:
         return 0.5 * w
-    if np.pi - theta < 1e-4:  # sin(theta) ~ 0: the axis from R + I = 2 n n^T
-        B = (R + np.eye(3)) / 2.0
-        i = int(np.argmax(np.diag(B)))
-        n = B[:, i] / np.sqrt(max(B[i, i], 1e-300))
-        n = -n if w @ n < 0 else n
-        return theta * n / np.linalg.norm(n)
-    return theta / (2.0 * np.sin(theta)) * w
+    B = (R + np.eye(3)) / 2.0  # theta ~ pi: R + I = 2 n n^T
+    i = int(np.argmax(np.diag(B)))
+    n = B[:, i] / np.sqrt(max(B[i, i], 1e-300))
+    n = -n if w @ n < 0 else n
+    return theta * n / np.linalg.norm(n)
 
 
 def pose_to_matrix(pose) -> np.ndarray:
@@ -100,6 +104,7 @@ class URConnection:
         self.users = 0
         self._stamp = (None, 0.0)
         self.stop_seen: float | None = None  # when this client first saw the current stop (monotonic)
+        self._io_dirty = False  # the IO interface's socket died and it has not been reconnected since
 
     # ---------------------------------------------------------------------------- open / close
     def open(self) -> None:
@@ -135,8 +140,9 @@ class URConnection:
                 raise DriverError(f"UR controller at {self.host}: robot mode is {ROBOT_MODES.get(mode, mode)}, not "
                                   "RUNNING: power it on and release the brakes (pendant or dashboard) first")
             self.control = rtde_control.RTDEControlInterface(self.host, self.frequency)
-            self.io = rtde_io.RTDEIOInterface(self.host)
-            if self.tcp_offset is not None:
+            if self.io is None:
+                self.io = rtde_io.RTDEIOInterface(self.host)
+            if self.tcp_offset is not None:  # also after a reconnect: a rebooted controller forgot it
                 self.call("setTcp", self.control.setTcp, [float(v) for v in self.tcp_offset])
         self._stale()  # the first timestamp: staleness is measured from here
 
@@ -145,15 +151,19 @@ class URConnection:
         if self.users == 0:
             self._close_all()
 
-    def _close_all(self) -> None:
-        if self.control is not None:
+    def _close_all(self, stop_script: bool = True) -> None:
+        if self.control is not None and stop_script:
             self._quietly(self.control.stopScript)
-        for iface in (self.io, self.control, self.receive):
+        if self.io is not None:
+            if self._io_dirty:  # its socket died unnoticed: its destructor must never run (see resync)
+                ctypes.pythonapi.Py_IncRef(ctypes.py_object(self.io))
+            else:
+                self._quietly(self.io.disconnect)
+        for iface in (self.control, self.receive, self.dashboard):
             if iface is not None:
                 self._quietly(iface.disconnect)
-        if self.dashboard is not None:
-            self._quietly(self.dashboard.disconnect)
         self.dashboard = self.receive = self.control = self.io = None
+        self._io_dirty = False
 
     @staticmethod
     def _quietly(fn: Callable) -> None:
@@ -167,6 +177,8 @@ class URConnection:
         return self.receive is not None
 
     def require(self, what: str, control: bool = False):
+        if self.receive is None and self.users > 0:
+            self.resync()
         if self.receive is None:
             raise Disconnected(f"{what}: not connected to the UR controller at {self.host} (call connect() first)")
         if control and self.control is None:
@@ -187,6 +199,8 @@ class URConnection:
     def ensure(self) -> None:
         """After a network drop, reconnect every interface (from this thread, with retries) and put the
         controller back as we left it (TCP, control script); raises Disconnected if it stays away."""
+        if self.receive is None and self.users > 0:  # an earlier reconnect gave up: try again
+            self.resync()
         self.require("ensure")
         dropped = not self.receive.isConnected() or self._stale()
         if self.control is not None and not self.control.isConnected():
@@ -195,44 +209,42 @@ class URConnection:
             self.resync()
 
     def resync(self) -> None:
-        if self.receive.isConnected():  # alive but silent: stop its thread before reconnecting
-            self._quietly(self.receive.disconnect)
-        self._reopen("receive", self.receive.reconnect, lambda: self.receive.isConnected())
-        self._stamp = (None, 0.0)
-        self._reopen("dashboard", lambda: (self.dashboard.disconnect(), self.dashboard.connect()))
-        if self.control is None:
-            return
-        # The control interface tries to reconnect by itself from its receive thread; when that failed
-        # (the controller was away) it has given up, and reconnecting from here starts it afresh.
-        deadline = time.monotonic() + 1.0
-        while not self.control.isConnected() and time.monotonic() < deadline:
-            time.sleep(0.05)
-        if not self.control.isConnected():
-            self._reopen("control", self.control.reconnect, lambda: self.control.isConnected())
-        # RTDEIOInterface would only notice on a write (which would be lost): give it a fresh socket.
-        self._reopen("IO", self.io.reconnect)
-        if not self.control.isProgramRunning():
-            self.call("reuploadScript", self.control.reuploadScript)
-            deadline = time.monotonic() + 5.0
-            while not self.control.isProgramRunning():
-                if time.monotonic() > deadline:
-                    raise DriverError(f"UR controller at {self.host}: the control script did not restart after reconnecting")
-                time.sleep(0.01)
-        if self.tcp_offset is not None:  # a rebooted controller is back on its installation's TCP
-            self.call("setTcp", self.control.setTcp, [float(v) for v in self.tcp_offset])
-
-    def _reopen(self, what: str, reconnect: Callable, ok: Callable[[], bool] = lambda: True) -> None:
+        """Reopen the interfaces once the controller answers again (a plain TCP probe of its ports comes
+        first). ur_rtde 1.6.5 cannot safely reuse a receive or control interface whose reconnect failed
+        part-way (the heap ends up corrupted), so those are rebuilt; the IO interface is reconnected in
+        place instead, since discarding it while its socket is dead aborts the process (its destructor
+        sends a pause on that socket and throws)."""
+        self._io_dirty = self.io is not None or self._io_dirty
         last = None
         for attempt in range(self.retries + 1):
-            try:
-                reconnect()
-                if ok():
+            if self._reachable():
+                try:
+                    if self.io is not None:
+                        self.io.reconnect()
+                        self._io_dirty = False
+                    for iface in (self.control, self.receive, self.dashboard):
+                        if iface is not None:
+                            self._quietly(iface.disconnect)
+                    self.dashboard = self.receive = self.control = None
+                    self._open_all()
                     return
-                last = "it reported no connection"
-            except Exception as exc:
-                last = exc
+                except DriverError:
+                    raise
+                except Exception as exc:  # ur_rtde raises RuntimeError for refused connections
+                    last = exc
+            else:
+                last = "its ports refuse connections"
             time.sleep(min(self.backoff * 2 ** attempt, 5.0))
-        raise Disconnected(f"UR controller at {self.host}: the {what} interface did not reconnect ({last})")
+        raise Disconnected(f"UR controller at {self.host}: lost the connection and could not reconnect "
+                           f"after {self.retries + 1} tries ({last})")
+
+    def _reachable(self) -> bool:
+        for port in (29999, 30003, 30004):
+            try:
+                socket.create_connection((self.host, port), timeout=1.0).close()
+            except OSError:
+                return False
+        return True
 
     def dash(self, name: str, *args) -> Any:
         """A dashboard command, reconnecting the dashboard once if its connection broke."""

@@ -39,7 +39,7 @@ class TrainConfig:
     nll_beta: float = 0.5  # LL-DbP: beta-NLL exponent (0 = plain Gaussian NLL)
     warmup_epochs: int = 0  # LL-DbP: epochs of J_Z alone before the likelihood
     depth_scale: float = 0.1  # m: the network's output unit (see model/network.py)
-    input_skip: bool = True  # RGB-D: feed the sensor depth to the full-resolution convs too
+    input_skip: bool = True  # feed the normalised inputs to the full-resolution convs too (sharp edges)
     augment: bool = True  # flips (g moves along) and colour jitter
     jitter: float = 0.2  # colour jitter strength
     grad_clip: float = 1.0  # max gradient norm (0: off)
@@ -87,7 +87,8 @@ class TrainConfig:
             try:
                 clean[k] = _coerce(v, ()) if k == "command" and v is not None else _coerce(v, default)
             except (TypeError, ValueError):
-                bad.append(f"training.{k}: expected {type(default).__name__}, got {v!r}")
+                want = _WANT.get(k, type(default).__name__)
+                bad.append(f"training.{k}: expected {want}, got {v!r}")
         if bad:
             raise ConfigError("invalid training settings\n  " + "\n  ".join(bad))
         return cls(**clean)
@@ -100,6 +101,10 @@ class TrainConfig:
 
     def replace(self, **changes) -> "TrainConfig":
         return TrainConfig.from_dict({**self.to_dict(), **changes})
+
+
+_WANT = {"command": "a list of strings or null", "pretrained": "a file path or null",
+         "exclude_reasons": "a list of strings"}
 
 
 def _coerce(v, default):

@@ -15,18 +15,16 @@ whatever the camera distance: `r = (z_hat - z) / s`, `v_n = v_hat / s^2`.
 
 from __future__ import annotations
 
-import os
-
 import torch
 import torch.nn.functional as F
 
-GATHER = os.environ.get("DBP_GATHER", "bilinear")
 
-
-def gather_at(maps: torch.Tensor, g: torch.Tensor, mode: str = GATHER) -> torch.Tensor:
-    """Bilinear sample (B,C,H,W) maps at one point per image. `g` is (B,2) in normalised coordinates
+def gather_at(maps: torch.Tensor, g: torch.Tensor, mode: str = "bilinear") -> torch.Tensor:
+    """Sample (B,C,H,W) maps at one point per image. `g` is (B,2) in normalised coordinates
     (`x = 2 (u + 0.5) / W - 1`, `y` likewise with `v` and `H`; see `model.data.normalise_pixels`), which
-    do not depend on the resolution. Returns (B,C)."""
+    do not depend on the resolution. Returns (B,C). Bilinear (the default) spreads the gradient over the
+    four nearest pixels, so a sub-pixel `g` at a reduced training resolution is used as it is; `nearest`
+    reads the one pixel holding `g`."""
     grid = g.to(maps.dtype).view(-1, 1, 1, 2)
     return F.grid_sample(maps, grid, mode=mode, padding_mode="border", align_corners=False)[:, :, 0, 0]
 

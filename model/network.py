@@ -3,12 +3,15 @@ per-pixel depth `Z_hat` (m) and variance `V_hat` (m^2) heads.
 
 Input normalisation (all inside the module, so training, inference and a saved model agree):
 - RGB: uint8 or float in [0, 1], then ImageNet mean/std (what torchvision's pretrained weights expect).
-- Depth: metres; NaN, 0 or negative = hole. The encoder sees two channels: `(D - ref) / scale` with holes
-  set to 0, and the 0/1 validity mask. `ref` is the per-image median of the valid sensor depth (robust to
-  holes and outliers); an RGB-only net, or an image with no valid pixel, uses the dataset reference
+- Depth: metres; NaN, 0 or negative = hole. The encoder sees two channels: `(D - ref) / scale`, clipped to
+  +-5 and 0 at holes, and the 0/1 validity mask. `ref` is the per-image median of the valid sensor depth
+  (robust to holes and outliers); an RGB-only net, or an image with no valid pixel, uses the dataset reference
   `depth_ref` (the train split's mean target) kept as a buffer. `scale` (`depth_scale`, m) is a constant.
 - Outputs: the heads predict `z_n`, `v_n` in units of `scale`; `Z_hat = ref + scale * z_n` and
   `V_hat = scale^2 * (softplus(v_n) + eps)`, computed in float32 so mixed precision cannot round depth.
+- With `input_skip` (default) the normalised inputs are also concatenated to the decoder's features at full
+  resolution, before its 3x3 convolutions: with only stride-4 pyramid features the decoder blurs item edges
+  by a pixel or two, which at a training width of 32-64 px costs most of the error near edges.
 Any input size works: inputs are padded to a multiple of 32 (the deepest stride) and outputs cropped.
 """
 
@@ -26,6 +29,7 @@ from torchvision.models.resnet import BasicBlock, conv1x1
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+DEPTH_CLIP = 5.0  # normalised depth input range: +-5 depth_scale around the reference
 _RETURN_LAYERS = {"layer1": "0", "layer2": "1", "layer3": "2", "layer4": "3"}
 # name: (stage channels of layer1..layer4, FPN width)
 BACKBONES = {
@@ -46,7 +50,7 @@ class NetConfig:
     depth_scale: float = 0.1  # m: one output unit
     depth_ref: float = 1.0  # m: reference when no sensor depth is used or available
     var_eps: float = 1e-6  # in units of depth_scale^2
-    input_skip: bool = True  # RGB-D: the normalised depth and validity also enter the full-resolution convs
+    input_skip: bool = True  # the normalised inputs (RGB, depth, validity) also enter the full-resolution convs
 
     def __post_init__(self):
         if self.backbone not in BACKBONES:
@@ -134,8 +138,8 @@ class DbPNet(nn.Module):
         self.cfg = cfg
         self.rgb_encoder = make_encoder(cfg.backbone, 3)
         self.depth_encoder = make_encoder(cfg.backbone, 2) if cfg.use_depth else None
-        self.skip = cfg.use_depth and cfg.input_skip
-        self.decoder = Decoder(BACKBONES[cfg.backbone][1], 2 if self.skip else 0)
+        self.skip = cfg.input_skip
+        self.decoder = Decoder(BACKBONES[cfg.backbone][1], (5 if cfg.use_depth else 3) if self.skip else 0)
         c = self.decoder.out_channels
         self.head_z = nn.Conv2d(c, 1, 1)
         self.head_v = nn.Conv2d(c, 1, 1)
@@ -175,12 +179,13 @@ class DbPNet(nn.Module):
             d = depth.float()
             valid = (d > 0) & torch.isfinite(d)
             dn = torch.where(valid, (d - ref.view(b, 1, 1, 1)) / self.cfg.depth_scale, 0.0)
+            dn = dn.clamp(-DEPTH_CLIP, DEPTH_CLIP)  # spurious far readings (reflections) stay bounded
             xd = F.pad(torch.cat([dn, valid.to(dn.dtype)], 1), (0, pw, 0, ph))  # padding reads as holes
             fd = self.depth_encoder(xd)
             feats = [f + fd[k] for f, k in zip(feats, ("0", "1", "2", "3"))]
-            skip = xd if self.skip else None
+            skip = torch.cat([x, xd], 1) if self.skip else None
         else:
-            skip = None
+            skip = x if self.skip else None
         y = self.decoder(feats, skip)[:, :, :h, :w]
         s = self.cfg.depth_scale
         z = ref.view(b, 1, 1, 1) + s * self.head_z(y).float()

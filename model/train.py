@@ -250,7 +250,6 @@ def _train(roots, cfg, out, registry, promote, resume, progress, say, stop_after
         start_epoch, step, history = ck["epoch"], ck["step"], json.loads(ck["history"])
         say(f"resuming {out / 'checkpoint.pt'} after epoch {start_epoch}")
     model = DistributedDataParallel(net) if dd.world > 1 else net
-    use_amp = cfg.amp and device.type == "cuda"
     if dd.main:
         out.mkdir(parents=True, exist_ok=True)
         if not ck:
@@ -269,24 +268,9 @@ def _train(roots, cfg, out, registry, promote, resume, progress, say, stop_after
             batches = train_loader
         t0, n_seen, loss_sum = time.monotonic(), 0, torch.zeros((), device=device)
         model.train()
+        warm = cfg.loss == "lldbp" and epoch < cfg.warmup_epochs
         for b in batches:
-            b = {k: v.to(device, non_blocking=True) for k, v in b.items()}
-            if cfg.augment:
-                b = augment(b, gen, flips=True, jitter=cfg.jitter)
-            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_amp):
-                zh, vh = model(b["rgb"], b["depth"])
-            zg, vg = gather_at(zh, b["g"])[:, 0], gather_at(vh, b["g"])[:, 0]
-            warm = cfg.loss == "lldbp" and epoch < cfg.warmup_epochs
-            loss = dbp_loss(cfg.loss, zg, vg, b["z"], b["y"], cfg.depth_scale, cfg.lambda_pos,
-                            cfg.lambda_neg, cfg.lambda_v, cfg.nll_beta, warm)
-            if warm:
-                loss = loss + 0.0 * vg.sum()  # keep the variance head in the graph (DDP expects every param)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.grad_clip:
-                torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
-            opt.step()
-            sched.step()
+            loss = train_step(model, opt, sched, b, cfg, device, gen, warm)
             step += 1
             loss_sum += loss.detach()
             n_seen += len(b["z"])
@@ -333,6 +317,28 @@ def _train(roots, cfg, out, registry, promote, resume, progress, say, stop_after
             say(f"registry: {meta['version']} {'promoted' if meta['promoted'] else 'kept'}: {meta['reason']}")
     atomic_write_json(out / "status.json", result)
     return result
+
+
+def train_step(model, opt, sched, batch: dict, cfg: TrainConfig, device, gen: torch.Generator,
+               warm: bool = False) -> torch.Tensor:
+    """One optimisation step on a batch (dict from `model.data`); returns the loss (not synchronised)."""
+    b = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+    if cfg.augment:
+        b = augment(b, gen, flips=True, jitter=cfg.jitter)
+    with torch.autocast("cuda", dtype=torch.bfloat16, enabled=cfg.amp and torch.device(device).type == "cuda"):
+        zh, vh = model(b["rgb"], b["depth"])
+    zg, vg = gather_at(zh, b["g"])[:, 0], gather_at(vh, b["g"])[:, 0]
+    loss = dbp_loss(cfg.loss, zg, vg, b["z"], b["y"], cfg.depth_scale, cfg.lambda_pos, cfg.lambda_neg,
+                    cfg.lambda_v, cfg.nll_beta, warm)
+    if warm:
+        loss = loss + 0.0 * vg.sum()  # keep the variance head in the graph (DDP expects every param)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    if cfg.grad_clip:
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+    opt.step()
+    sched.step()
+    return loss.detach()
 
 
 def _epoch_text(row: dict, cfg: TrainConfig) -> str:

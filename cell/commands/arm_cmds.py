@@ -38,7 +38,12 @@ def _arm_check(args) -> int:
         print(f"arm: UR at {cfg.arm.host} ({arm.state()})")
         print(f"joint positions (rad): {_fmt(q)}")
         print(f"TCP pose, controller (m): {_fmt(T[:3, 3])}  rotation vector {_fmt(arm.connection.receive.getActualTCPPose()[3:])}")
-        print(f"tooltip by FK ({cfg.robot.model}, tool offset {list(cfg.robot.tool_offset)}): {_fmt(robot.fk(q)[:3, 3])}")
+        fk = robot.fk(q)[:3, 3]
+        print(f"tooltip by FK ({cfg.robot.model}, tool offset {list(cfg.robot.tool_offset)}): {_fmt(fk)}")
+        gap = float(np.linalg.norm(fk - T[:3, 3]))
+        if gap > 1e-3:
+            print(f"  note: the controller's TCP is {gap * 1000:.1f} mm from robot.tool_offset's tooltip; the driver "
+                  "sets the TCP when it connects to move (a large gap otherwise means a wrong tool offset or model)")
         print(f"protective stop: {'yes' if arm.is_protective_stopped() else 'no'} (safety mode {arm.safety_mode()})")
         print(f"TCP force (N, N m): {_fmt(wrench, 2)}  |F| = {np.linalg.norm(wrench[:3]):.2f} N")
         if gripper is not None:

@@ -21,6 +21,9 @@ def make_world(cfg, kind: str):
     """`flat`: the pick bin's floor as a plane (boxes come through the admin port); `bins`: the MuJoCo
     bin world of `sim_drivers.world`, the one the sim camera renders."""
     if kind == "bins":
+        if cfg is None:
+            from sim_drivers.ur_emulator.server import EmulatorError
+            raise EmulatorError("--world bins needs --config: the bins, items and camera come from the cell config")
         from sim_drivers.ur_emulator.bin_contact import BinContact
         return BinContact.from_config(cfg)
     floor = 0.0 if cfg is None else float(cfg.bins.pick.pose.xyz[2])

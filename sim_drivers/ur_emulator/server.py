@@ -62,13 +62,10 @@ class _Handler(socketserver.BaseRequestHandler):
         self.ctl: Controller = self.em.controller
         self.request.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.em._track(self.server.kind, self.request, True)
-        self.refused = self.server.kind != "admin" and time.monotonic() < self.em.refuse_until
-        log.info("%s client %s from %s", self.server.kind, "refused" if self.refused else "connected",
-                 self.client_address)
+        log.info("%s client connected from %s", self.server.kind, self.client_address)
 
     def handle(self) -> None:
-        if not self.refused:  # during an injected outage a connection is closed at once
-            self.serve()
+        self.serve()
 
     def finish(self) -> None:
         self.em._track(self.server.kind, self.request, False)
@@ -228,31 +225,43 @@ class Emulator:
         self.ports = {**PORTS, **(ports or {})}
         self.admin_commands = admin  # callable(emulator, request) -> (reply dict, bytes | None)
         self.stopping = threading.Event()
-        self._servers: list[_Server] = []
-        self._serving: list[_Server] = []  # servers whose serve_forever runs (only those can shut down)
+        self._servers: dict[str, tuple[_Server, threading.Thread]] = {}  # kind -> listening server
         self._threads: list[threading.Thread] = []
         self._clients: dict[str, set[socket.socket]] = {k: set() for k in HANDLERS}
         self._clients_lock = threading.Lock()
-        self.refuse_until = 0.0
+        self._listen_lock = threading.Lock()
 
     def _track(self, kind: str, sock: socket.socket, add: bool) -> None:
         with self._clients_lock:
             (self._clients[kind].add if add else self._clients[kind].discard)(sock)
 
+    def _listen(self, kinds) -> None:
+        with self._listen_lock:
+            for kind in kinds:
+                if kind in self._servers or self.stopping.is_set():
+                    continue
+                srv = _Server(self, kind, (self.host, self.ports[kind]), HANDLERS[kind])
+                t = threading.Thread(target=srv.serve_forever, kwargs={"poll_interval": 0.1},
+                                     name=f"ur-{kind}", daemon=True)
+                t.start()
+                self._servers[kind] = (srv, t)
+
+    def _unlisten(self, kinds) -> None:
+        with self._listen_lock:
+            for kind in kinds:
+                if kind in self._servers:
+                    srv, t = self._servers.pop(kind)
+                    srv.shutdown()
+                    srv.server_close()
+                    t.join(timeout=2.0)
+
     def start(self) -> None:
         try:
-            for kind, handler in HANDLERS.items():
-                self._servers.append(_Server(self, kind, (self.host, self.ports[kind]), handler))
+            self._listen(HANDLERS)
         except OSError as exc:
             self.stop()
             raise EmulatorError(f"cannot listen on {self.host}: {exc.strerror} (is another emulator or a "
                                 f"controller already using ports {sorted(self.ports.values())}?)") from None
-        for srv in self._servers:
-            t = threading.Thread(target=srv.serve_forever, kwargs={"poll_interval": 0.1},
-                                 name=f"ur-{srv.kind}", daemon=True)
-            t.start()
-            self._threads.append(t)
-            self._serving.append(srv)
         t = threading.Thread(target=self._tick, name="ur-tick", daemon=True)
         t.start()
         self._threads.append(t)
@@ -274,9 +283,14 @@ class Emulator:
             time.sleep(max(0.0, last + TICK - time.monotonic()))
 
     def drop_connections(self, kinds=("rtde", "dashboard", "script"), outage: float = 0.0) -> int:
-        """Close every client connection of these kinds: a network failure. For `outage` seconds after it,
-        new connections are closed as soon as they are accepted (the admin port stays up)."""
-        self.refuse_until = time.monotonic() + outage
+        """A network failure: close every client connection of these kinds and, for `outage` seconds,
+        stop listening on their ports (connections are refused, as by an unreachable controller). The
+        admin port stays up. The running program carries on, as it does on a real controller."""
+        if outage > 0:
+            self._unlisten(kinds)
+            t = threading.Timer(outage, self._listen, args=(kinds,))
+            t.daemon = True
+            t.start()
         with self._clients_lock:
             socks = [s for k in kinds for s in self._clients[k]]
         for s in socks:
@@ -293,11 +307,8 @@ class Emulator:
 
     def stop(self) -> None:
         self.stopping.set()
-        for srv in self._servers:
-            if srv in self._serving:
-                srv.shutdown()
-            srv.server_close()
+        self._unlisten(list(self._servers))
         self.drop_connections(tuple(HANDLERS))
         for t in self._threads:
             t.join(timeout=2.0)
-        self._servers, self._serving, self._threads = [], [], []
+        self._threads = []

@@ -14,6 +14,16 @@ from pathlib import Path
 from sim_drivers.ur_emulator.admin import AdminClient, AdminError
 
 
+def other_addresses() -> list[str]:
+    """This machine's non-loopback IPv4 addresses (what `hostname -I` reports): the emulator must not be
+    reachable on any of them."""
+    try:
+        out = subprocess.run(["hostname", "-I"], capture_output=True, text=True, timeout=5).stdout.split()
+    except (OSError, subprocess.TimeoutExpired):
+        return []
+    return [a for a in out if ":" not in a and not a.startswith("127.")]
+
+
 def _die_with_parent() -> None:
     """Linux: SIGTERM the emulator when its parent dies (ur_rtde can abort the test process outright)."""
     try:

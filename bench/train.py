@@ -1,0 +1,143 @@
+"""Benchmark: DbP training throughput from a real store against in-memory tensors, and inference latency.
+
+    python bench/train.py [--data DIR] [--device auto] [--backbones small resnet18 resnet101]
+
+For each backbone: training samples/s (the real training step of model.train: augmentation, forward,
+losses, backward, AdamW) fed (a) the same batch held on the device, (b) the store streamed through
+the DataLoader (frames decoded and resized by worker processes), (c) the store's in-memory cache (the
+fast path model.train takes for small stores); the data path's "busy" share is (b)/(a) and (c)/(a),
+which should stay >= 90 %. Then the latency of one 512x512 RGB-D frame through `Predictor.predict`
+(resize, network, resize back) at 512x512. Each figure is the median of `--repeats` timed windows.
+Without --data a synthetic store (model/synthetic.py, 128x128 like config/sim.yaml) is written to a
+temporary directory. On a CUDA machine (`--device auto`) the same table is measured on the GPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from model.config import TrainConfig  # noqa: E402
+from model.data import PokeDataset, TensorSet, loader  # noqa: E402
+from model.inference import Predictor, pick_device  # noqa: E402
+from model.network import build_network, count_parameters  # noqa: E402
+from model.train import train_step  # noqa: E402
+
+
+def _sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def throughput(net, cfg, device, batches, steps: int, repeats: int) -> float:
+    """Median samples/s over `repeats` windows of `steps` training steps, after 2 warm-up steps."""
+    opt = torch.optim.AdamW(net.parameters(), lr=1e-4)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1.0)
+    gen = torch.Generator().manual_seed(0)
+    it = iter(batches())
+    def nxt():
+        nonlocal it
+        try:
+            return next(it)
+        except StopIteration:
+            it = iter(batches())
+            return next(it)
+    for _ in range(2):
+        train_step(net, opt, sched, nxt(), cfg, device, gen)
+    rates = []
+    for _ in range(repeats):
+        _sync(device)
+        t0, n = time.perf_counter(), 0
+        for _ in range(steps):
+            b = nxt()
+            train_step(net, opt, sched, b, cfg, device, gen)
+            n += len(b["z"])
+        _sync(device)
+        rates.append(n / (time.perf_counter() - t0))
+    return statistics.median(rates)
+
+
+def latency_ms(backbone: str, device, repeats: int, size: int = 512) -> float:
+    net = build_network(backbone).to(device).eval()
+    pred = Predictor(net, (size, size), {}, None, device)
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 255, (size, size, 3), dtype=np.uint8)
+    depth = rng.uniform(0.7, 0.9, (size, size)).astype(np.float32)
+    times = []
+    for i in range(repeats + 2):
+        _sync(device)
+        t0 = time.perf_counter()
+        pred.predict(rgb, depth)  # returns numpy: includes the copy back
+        if i >= 2:
+            times.append((time.perf_counter() - t0) * 1000)
+    return statistics.median(times)
+
+
+def make_store(n: int, size: int) -> Path:
+    from cell.store import Store
+    from model.synthetic import write_synthetic_store
+
+    d = Path(tempfile.mkdtemp(prefix="dbp-bench-"))
+    with Store.open(d, cell_id="bench") as s:
+        write_synthetic_store(s, n, width=size, height=size)
+    return d
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", help="a store to read (default: a synthetic one)")
+    ap.add_argument("--records", type=int, default=384, help="synthetic store size")
+    ap.add_argument("--device", default="auto")
+    ap.add_argument("--backbones", nargs="+", default=["small", "resnet18", "resnet101"])
+    ap.add_argument("--image-size", type=int, default=64, help="training width (px)")
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--steps", type=int, default=6, help="steps per timed window")
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    device = pick_device(args.device)
+    torch.manual_seed(0)
+    data = Path(args.data) if args.data else make_store(args.records, 128)
+    cfg = TrainConfig(image_size=args.image_size, batch_size=args.batch_size, num_workers=args.workers,
+                      device=str(device))
+    ds = PokeDataset(data, "train", args.image_size)
+    cache = TensorSet.from_dataset(ds, args.workers).to(device)
+    fixed = next(cache.batches(torch.arange(args.batch_size), args.batch_size))
+    stream = loader(ds, args.batch_size, shuffle=True, num_workers=args.workers, drop_last=True)
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu ({torch.get_num_threads()} threads)"
+    print(f"device {name}; store {data} ({len(ds)} train pokes, {ds.size[1]}x{ds.size[0]} px training size); "
+          f"batch {args.batch_size}; {args.workers} loader workers; medians of {args.repeats} windows")
+    rows = []
+    for bb in args.backbones:
+        net = build_network(bb, depth_ref=0.85).to(device)
+        steps = args.steps if bb == "small" or device.type == "cuda" else max(2, args.steps // 3)
+        mem = throughput(net, cfg, device, lambda: [fixed], steps, args.repeats)
+        streamed = throughput(net, cfg, device, lambda: stream, steps, args.repeats)
+        cached = throughput(net, cfg, device,
+                            lambda: cache.batches(torch.randperm(len(cache)), args.batch_size, True), steps, args.repeats)
+        lat = latency_ms(bb, device, args.repeats if device.type == "cpu" else 20)
+        print(f"  {bb}: {mem:.0f} / {streamed:.0f} / {cached:.0f} samples/s, {lat:.1f} ms", file=sys.stderr, flush=True)
+        rows.append((bb, count_parameters(net) / 1e6, mem, streamed, cached, lat))
+        del net
+    head = ("backbone", "params", "in-memory s/s", "store stream s/s", "busy", "store cache s/s", "busy", "512x512 ms")
+    print("| " + " | ".join(head) + " |")
+    print("|" + "---|" * len(head))
+    for bb, p, mem, st, ca, lat in rows:
+        print(f"| {bb} | {p:.1f}M | {mem:.0f} | {st:.0f} | {100 * st / mem:.0f} % | {ca:.0f} | {100 * ca / mem:.0f} % "
+              f"| {lat:.1f} |")
+    worst = min(min(st, ca) / mem for _, _, mem, st, ca, _ in rows)
+    print(f"data path keeps the model busy >= 90 %: {'yes' if worst >= 0.9 else 'NO'} (worst {100 * worst:.0f} %)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,148 @@
+"""Training: settings, outputs, resuming, the headless entry point, `cell train`/`cell predict`, DDP."""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cell.cli import main as cell_main
+from cell.config import TrainingSection, load_config
+from cell.store import Store
+from model.config import FIELDS, ConfigError, TrainConfig, load_train_config
+from model.inference import Predictor
+from model.io import load_model
+from model.synthetic import write_synthetic_store
+from model.train import train
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM = str(ROOT / "config" / "sim.yaml")
+QUICK = dict(image_size=32, epochs=2, batch_size=16, num_workers=0, min_train=8, lr=3e-3)
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    d = tmp_path_factory.mktemp("pokes")
+    with Store.open(d, cell_id="synthetic") as s:
+        write_synthetic_store(s, 100, width=32, height=32, pokes_per_episode=5)  # test: episodes 9, 19
+    return d
+
+
+def _states_equal(a, b):
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_training_settings_match_the_cell_config_and_reject_bad_values(tmp_path):
+    assert set(TrainingSection.model_fields) == set(FIELDS)
+    assert TrainingSection().model_dump(mode="json") == TrainConfig().to_dict()
+    cfg = load_train_config(SIM)  # a whole cell config: its training: section
+    assert cfg == TrainConfig.from_dict(load_config(SIM).training.model_dump(mode="json"))
+    bad = tmp_path / "t.yaml"
+    bad.write_text("training: {lr: -1, loss: l1, bogus: 3}\n")
+    with pytest.raises(ConfigError, match="training.bogus: unknown key"):
+        load_train_config(bad)
+    bad.write_text("lr: -1\nloss: l1\n")
+    with pytest.raises(ConfigError) as err:
+        load_train_config(bad)
+    assert "training.lr: must be > 0" in str(err.value) and "training.loss: must be mdbp or lldbp" in str(err.value)
+
+
+def test_a_run_writes_model_metrics_checkpoint_and_registry_entry(store, tmp_path):
+    out = tmp_path / "run"
+    res = train(store, TrainConfig(**QUICK), out, registry=True, progress=False)
+    assert res["status"] == "trained" and res["promoted"] and res["version"] == "v0001"
+    m = res["metrics"]
+    assert m["test_n"] == 10 and m["train_n"] == 90 and m["sensor_n"] == 10
+    assert m["test_rmse_mm"] > 0 and m["sensor_rmse_mm"] > 0
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == [1, 2] and all(r["samples_per_s"] > 0 for r in rows)
+    assert json.loads((out / "status.json").read_text())["status"] == "trained"
+    cur = json.loads((store / "registry" / "current.json").read_text())
+    assert cur["version"] == "v0001" and {"test_rmse_mm", "sensor_rmse_mm", "test_n", "train_n"} <= set(cur["metrics"])
+    meta = json.loads((store / "registry" / "v0001" / "meta.json").read_text())
+    assert meta["data"][0]["max_id"] == 100 and meta["data"][0]["records"] == 100
+    p = Predictor.load(store)  # the promoted model, at full resolution
+    with np.load(next((store / "frames").rglob("*.npz"))) as f:
+        z, v = p.predict(f["rgb"], f["depth"])
+    assert z.shape == v.shape == (32, 32) and np.isfinite(z).all() and (v > 0).all()
+
+
+def test_an_interrupted_run_resumes_to_the_same_weights(store, tmp_path):
+    cfg = TrainConfig(**{**QUICK, "epochs": 2, "cache": "never"})  # also the streaming data path
+    train(store, cfg, tmp_path / "a", progress=False)
+    first = train(store, cfg, tmp_path / "b", progress=False, stop_after_epochs=1)
+    assert first["status"] == "interrupted" and not (tmp_path / "b" / "model.pt").exists()
+    again = train(store, cfg, tmp_path / "b", progress=False)
+    assert again["status"] == "trained"
+    rows = [json.loads(line) for line in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == [1, 2]
+    a, _ = load_model(tmp_path / "a" / "model.pt")
+    b, _ = load_model(tmp_path / "b" / "model.pt")
+    assert _states_equal(a.state_dict(), b.state_dict())
+
+
+def _run_cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "model.train", *args], capture_output=True, text=True,
+                          timeout=300, cwd=cwd, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+def test_headless_entry_point_exit_statuses(store, tmp_path):
+    sets = [x for k, v in QUICK.items() for x in ("--set", f"{k}={json.dumps(v)}")]
+    ok = _run_cli("--data", str(store), "--out", str(tmp_path / "o"), *sets, "--set", "epochs=1")
+    assert ok.returncode == 0, ok.stderr
+    last = json.loads(ok.stdout.strip().splitlines()[-1])
+    assert last["status"] == "trained" and last["metrics"]["test_n"] == 10
+    bad = _run_cli("--data", str(store), "--set", "lr=-1")
+    assert bad.returncode == 2 and "training.lr" in json.loads(bad.stdout.strip().splitlines()[-1])["message"]
+    empty = tmp_path / "empty"
+    Store.open(empty, cell_id="x").close()
+    none = _run_cli("--data", str(empty))
+    assert none.returncode == 3 and "0 usable train-split pokes" in none.stderr
+    assert json.loads((empty / "training" / "current" / "status.json").read_text())["exit_code"] == 3
+
+
+def test_cell_train_and_cell_predict(store, tmp_path, capsys):
+    sets = [x for k, v in QUICK.items() for x in ("--set", f"{k}={json.dumps(v)}")]
+    assert cell_main(["train", "--data", str(store), "--config", SIM, "--out", str(tmp_path / "t"),
+                      "--no-registry", *sets, "--set", "epochs=1"]) == 0
+    assert "raw sensor RMSE" in capsys.readouterr().out
+    with Store.open(store, readonly=True) as s:
+        uid = next(s.records(split="test")).uid
+    out = tmp_path / "pred"
+    assert cell_main(["predict", "--model", str(tmp_path / "t"), "--data", str(store), "--record", uid,
+                      "--out", str(out)]) == 0
+    assert "label" in capsys.readouterr().out
+    for name in ("depth.npy", "variance.npy", "depth.png", "uncertainty.png", "overlay.png", "panel.png"):
+        assert (out / name).stat().st_size > 0
+    assert np.load(out / "depth.npy").shape == (32, 32)
+    assert cell_main(["predict", "--model", str(tmp_path / "t"), "--rgb", "nope.png", "--out", str(out)]) == 1
+    assert "cannot read" in capsys.readouterr().err
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ddp_worker(rank, world, port, store, out, dump):
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world),
+                      LOCAL_RANK=str(rank), LOCAL_WORLD_SIZE=str(world))
+    cfg = TrainConfig(**{**QUICK, "epochs": 3, "batch_size": 8, "device": "cpu"})
+    train(store, cfg, out, progress=False,
+          on_finish=lambda net: torch.save(net.state_dict(), f"{dump}/rank{rank}.pt"))
+
+
+def test_two_gloo_processes_end_with_identical_weights_and_learn(store, tmp_path):
+    torch.multiprocessing.spawn(_ddp_worker, args=(2, _free_port(), str(store), str(tmp_path / "ddp"), str(tmp_path)),
+                                nprocs=2, join=True)
+    a = torch.load(tmp_path / "rank0.pt", weights_only=True)
+    b = torch.load(tmp_path / "rank1.pt", weights_only=True)
+    assert _states_equal(a, b)
+    rows = [json.loads(line) for line in (tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()]
+    assert len(rows) == 3 and rows[-1]["train_loss"] < rows[0]["train_loss"]

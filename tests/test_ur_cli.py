@@ -1,0 +1,79 @@
+"""`cell arm check` and `cell ur-emulator` as a person runs them: state printed and nothing moved, a clean
+stop on SIGTERM with the ports free again, and no listening on anything but loopback."""
+
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+pytest.importorskip("rtde_control")
+
+from sim_drivers.ur_emulator.testing import EmulatorProcess, other_addresses  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+CELL = [sys.executable, "-m", "cell.cli"]
+
+
+def write_cfg(tmp_path, **arm):
+    d = yaml.safe_load((ROOT / "config" / "sim_ur.yaml").read_text())
+    d["cell"]["data_dir"] = str(tmp_path / "data")
+    d["arm"].update(arm)
+    path = tmp_path / "ur.yaml"
+    path.write_text(yaml.safe_dump(d))
+    return path
+
+
+def test_arm_check_prints_the_state_and_moves_nothing(tmp_path):
+    cfg = write_cfg(tmp_path)
+    with EmulatorProcess(cfg) as em:
+        before = em.admin("status")
+        out = subprocess.run(CELL + ["arm", "check", "--config", str(cfg)], capture_output=True, text=True,
+                             timeout=60, cwd=ROOT)
+        after = em.admin("status")
+    assert out.returncode == 0, out.stderr
+    text = out.stdout
+    for words in ("joint positions (rad): [+2.8409, -1.6955, +1.9129", "TCP pose, controller",
+                  "tooltip by FK", "protective stop: no (safety mode NORMAL)", "TCP force", "|F| = 0.00 N",
+                  "vacuum: 0.00 of full, seal no (tool digital input 0); valve closed", "robot mode RUNNING"):
+        assert words in text, text
+    assert after["q"] == before["q"] and after["motion"] is None
+    assert not after["program"] and "started" not in " ".join(after["messages"])  # no script was uploaded
+
+
+def test_arm_check_without_a_controller_names_the_host(tmp_path):
+    cfg = write_cfg(tmp_path, host="127.0.0.3", connect_retries=0)
+    out = subprocess.run(CELL + ["arm", "check", "--config", str(cfg)], capture_output=True, text=True,
+                         timeout=60, cwd=ROOT)
+    assert out.returncode == 1 and "UR controller at 127.0.0.3" in out.stderr and "Traceback" not in out.stderr
+
+
+@pytest.mark.parametrize("host", ["0.0.0.0", *other_addresses()])
+def test_emulator_refuses_a_non_loopback_host(host):
+    out = subprocess.run(CELL + ["ur-emulator", "--host", host], capture_output=True, text=True, timeout=60,
+                         cwd=ROOT)
+    assert out.returncode == 2 and "loopback" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_emulator_listens_on_loopback_only_and_stops_cleanly_on_sigterm():
+    em = EmulatorProcess().start()
+    try:
+        for port in (29999, 30003, 30004, 30200):
+            socket.create_connection(("127.0.0.1", port), timeout=2).close()
+            for addr in other_addresses():
+                with pytest.raises(OSError):
+                    socket.create_connection((addr, port), timeout=2).close()
+    finally:
+        em.admin.close()
+        em.proc.send_signal(signal.SIGTERM)
+        rc = em.proc.wait(10)
+    assert rc == 0
+    for port in (29999, 30003, 30004, 30200):  # free at once for the next emulator (SO_REUSEADDR)
+        s = socket.socket()
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind(("127.0.0.1", port))
+        s.close()

@@ -1,0 +1,240 @@
+"""URArm and URGripper through the real ur_rtde client against the UR controller emulator (a separate
+process on loopback; ur_rtde fixes the ports, so these tests must not run in parallel with other
+emulator tests). The emulator's world is a floor plus boxes set over its admin port."""
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+pytest.importorskip("rtde_control")
+
+from cell.config import load_config  # noqa: E402
+from drivers.base import Disconnected, ProtectiveStop, SafetyViolation, StopReason  # noqa: E402
+from drivers.ur import URArm, URGripper, build_ur  # noqa: E402
+from kinematics import load_robot, pose_from_xyz_rpy  # noqa: E402
+from sim_drivers.ur_emulator.testing import EmulatorProcess  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+HOLDOFF = 0.5
+BOX = {"name": "box1", "center": [0.45, -0.2], "size": [0.10, 0.10, 0.05]}
+TOP = 0.05  # the box's top face (the pick bin's floor is at z = 0)
+
+
+@pytest.fixture(scope="module")
+def cfg_path(tmp_path_factory):
+    d = yaml.safe_load((ROOT / "config" / "sim_ur.yaml").read_text())
+    d["cell"]["data_dir"] = str(tmp_path_factory.mktemp("data"))
+    d["arm"].update(frequency_hz=250.0, protective_stop_holdoff_s=HOLDOFF, connect_retries=3)
+    d["gripper"]["vacuum_analog_input"] = 0  # the emulator drives both the vacuum switch and the sensor
+    path = tmp_path_factory.mktemp("cfg") / "ur.yaml"
+    path.write_text(yaml.safe_dump(d))
+    return path
+
+
+@pytest.fixture(scope="module")
+def cfg(cfg_path):
+    return load_config(cfg_path)
+
+
+@pytest.fixture(scope="module")
+def emu(cfg_path, tmp_path_factory):
+    # Twice real time: motions take half as long; the driver samples at 250 Hz, so a descent at 0.05 m/s
+    # still moves only 0.4 mm between samples. The hold-off is wall-clock time.
+    em = EmulatorProcess(cfg_path, time_scale=2.0, log=tmp_path_factory.mktemp("log") / "emulator.log").start()
+    yield em
+    em.stop()
+
+
+@pytest.fixture(scope="module")
+def ur(emu, cfg):
+    arm, gripper = build_ur(cfg)
+    arm.connect()
+    gripper.connect()
+    yield arm, gripper
+    gripper.close()
+    arm.close()
+
+
+@pytest.fixture(autouse=True)
+def fresh(emu, ur):
+    """Each test starts at home, nothing stopped, valve closed, the box back in the pick bin."""
+    emu.admin("set", holdoff=HOLDOFF, force_limit=150.0)
+    arm, gripper = ur
+    if arm.is_protective_stopped():
+        arm.recover()
+    gripper.vacuum_off()
+    emu.admin("reset", world={"floor_z": 0.0, "boxes": [BOX]})
+    time.sleep(0.02)  # a few RTDE packages: the driver sees the reset
+
+
+@pytest.fixture(scope="module")
+def robot(cfg):
+    return load_robot(cfg.robot.model, tool_offset=list(cfg.robot.tool_offset))
+
+
+def above(x, y, z):
+    return pose_from_xyz_rpy([x, y, z], [np.pi, 0.0, 0.0])
+
+
+def test_connect_reads_the_state(ur, cfg, robot, emu):
+    arm, gripper = ur
+    q = arm.joint_positions()
+    np.testing.assert_allclose(q, cfg.arm.home_q, atol=1e-9)
+    np.testing.assert_allclose(arm.tcp_pose(), robot.fk(q), atol=1e-6)  # the driver set the controller's TCP
+    assert emu.admin("status")["tcp_offset"] == list(cfg.robot.tool_offset)
+    assert not arm.is_protective_stopped() and arm.safety_mode() == "NORMAL"
+    assert np.linalg.norm(arm.tcp_force()) == 0.0
+    assert gripper.vacuum_level() == 0.0 and not gripper.has_seal()
+
+
+def test_move_to_and_move_joints_reach_their_targets(ur, robot):
+    arm, _ = ur
+    target = pose_from_xyz_rpy([0.40, 0.10, 0.28], [np.pi, 0.0, 0.4])
+    arm.move_to(target, 0.5, 2.0)
+    T = arm.tcp_pose()
+    assert np.linalg.norm(T[:3, 3] - target[:3, 3]) < 1e-4
+    assert np.max(np.abs(T[:3, :3] - target[:3, :3])) < 1e-4
+    q = arm.joint_positions() + [0.15, -0.1, 0.1, 0.05, 0.0, -0.3]
+    arm.move_joints(q, 1.0, 2.0)
+    np.testing.assert_allclose(arm.joint_positions(), q, atol=1e-4)
+    np.testing.assert_allclose(arm.tcp_pose(), robot.fk(arm.joint_positions()), atol=1e-6)
+
+
+def test_non_finite_or_non_rigid_targets_are_refused_before_anything_moves(ur, emu):
+    arm, _ = ur
+    q0 = arm.joint_positions()
+    bad = above(0.45, 0.0, 0.3)
+    bad[1, 3] = np.nan
+    with pytest.raises(SafetyViolation, match="finite"):
+        arm.move_to(bad, 0.5, 1.0)
+    with pytest.raises(SafetyViolation, match="rigid"):
+        arm.move_to(np.diag([1.0, 2.0, 1.0, 1.0]), 0.5, 1.0)
+    with pytest.raises(SafetyViolation, match="finite"):
+        arm.move_joints(np.full(6, np.inf), 1.0, 1.0)
+    with pytest.raises(SafetyViolation, match="speed"):
+        arm.descend_until_contact(float("nan"), 0.1, 10.0)
+    np.testing.assert_array_equal(arm.joint_positions(), q0)
+    assert emu.admin("status")["motion"] is None
+
+
+def test_descent_seals_on_the_box_and_its_joint_angles_give_the_contact(ur, robot, emu, cfg):
+    arm, gripper = ur
+    arm.move_to(above(0.45, -0.2, 0.15), 0.5, 2.0)
+    gripper.vacuum_on()
+    res = arm.descend_until_contact(0.05, 0.2, 15.0, gripper)
+    assert res.reason == StopReason.VACUUM_SEAL and gripper.has_seal()
+    z = robot.fk(res.q)[2, 3]  # the label: FK of the joint angles read when the seal was seen
+    assert TOP - 2 * cfg.gripper.compression - 0.002 < z < TOP - 0.75 * cfg.gripper.compression
+    np.testing.assert_allclose(res.tcp_pose, robot.fk(res.q), atol=2e-4)
+    assert res.travel == pytest.approx(0.15 - z, abs=2e-4)
+    assert res.vacuum >= cfg.gripper.seal_threshold and 0 < res.force < 15.0
+    assert abs(arm.tcp_pose()[2, 3] - z) < 0.001  # stopped within a millimetre of that reading
+    arm.move_to(above(0.45, -0.2, 0.25), 0.5, 2.0)
+    assert emu.admin("world")["carried"] == "box1" and gripper.has_seal()
+    arm.move_to(above(0.45, 0.2, 0.25), 0.5, 2.0)
+    gripper.vacuum_off()
+    time.sleep(0.1)
+    world = emu.admin("world")
+    assert world["carried"] is None and not gripper.has_seal()
+    np.testing.assert_allclose(world["boxes"][0]["center"], [0.45, 0.2], atol=1e-3)
+
+
+def test_descent_on_the_floor_stops_on_force(ur, robot, cfg):
+    arm, gripper = ur
+    arm.move_to(above(0.30, -0.2, 0.10), 0.5, 2.0)
+    gripper.vacuum_on()
+    res = arm.descend_until_contact(0.05, 0.2, 15.0, gripper)
+    assert res.reason == StopReason.FORCE and res.force >= 15.0 and not gripper.has_seal()
+    z = robot.fk(res.q)[2, 3]
+    assert -cfg.gripper.compression - 0.003 < z < -cfg.gripper.compression  # cup squashed, floor pushing
+    assert res.vacuum == 0.0
+
+
+def test_descent_stops_at_its_travel_limit(ur, robot):
+    arm, gripper = ur
+    arm.move_to(above(0.45, -0.2, 0.20), 0.5, 2.0)
+    res = arm.descend_until_contact(0.05, 0.05, 15.0, gripper)
+    assert res.reason == StopReason.TRAVEL_LIMIT and res.force == 0.0
+    assert res.travel == pytest.approx(0.05, abs=0.001)
+    assert robot.fk(res.q)[2, 3] == pytest.approx(0.15, abs=0.001)
+
+
+def test_valve_and_both_seal_sensors(ur, emu, cfg):
+    arm, gripper = ur
+    switch = URGripper(arm.connection, tool_output=True, vacuum_input=0, tool_input=True)  # digital input only
+    assert gripper.analog_input == 0 and switch.analog_input is None
+    gripper.vacuum_on()
+    assert emu.admin("status")["valve"] is True
+    arm.move_to(above(0.45, -0.2, 0.07), 0.5, 2.0)
+    res = arm.descend_until_contact(0.05, 0.05, 15.0, switch)
+    assert res.reason == StopReason.VACUUM_SEAL
+    time.sleep(0.1)  # the sensor settles at full vacuum
+    assert switch.has_seal() and gripper.has_seal()
+    assert switch.vacuum_level() == 1.0 and gripper.vacuum_level() == pytest.approx(1.0, abs=0.02)
+    gripper.vacuum_off()
+    assert emu.admin("status")["valve"] is False
+    time.sleep(0.2)
+    assert not switch.has_seal() and gripper.vacuum_level() < 0.05
+
+
+def test_injected_protective_stop_fails_moves_until_recover(ur, emu):
+    arm, gripper = ur
+    t0 = time.monotonic()
+    emu.admin("protective_stop")
+    time.sleep(0.05)
+    assert arm.is_protective_stopped() and arm.safety_mode() == "PROTECTIVE_STOP"
+    with pytest.raises(ProtectiveStop, match="stopped"):
+        arm.move_to(above(0.45, 0.0, 0.3), 0.5, 1.0)
+    with pytest.raises(ProtectiveStop):
+        arm.descend_until_contact(0.05, 0.05, 15.0, gripper)
+    with pytest.raises(RuntimeError, match="Cannot unlock"):  # the controller's hold-off, seen raw
+        arm.connection.dashboard.unlockProtectiveStop()
+    arm.recover()
+    assert time.monotonic() - t0 >= HOLDOFF
+    assert not arm.is_protective_stopped() and emu.admin("status")["program"]
+    arm.move_to(above(0.45, 0.0, 0.3), 0.5, 1.0)
+    assert arm.tcp_pose()[2, 3] == pytest.approx(0.3, abs=1e-4)
+
+
+def test_a_collision_over_the_force_limit_is_a_protective_stop(ur, emu):
+    arm, gripper = ur
+    emu.admin("set", force_limit=30.0)
+    arm.move_to(above(0.30, -0.2, 0.03), 0.5, 2.0)
+    with pytest.raises(ProtectiveStop, match="mid-descent"):
+        arm.descend_until_contact(0.05, 0.1, 60.0, gripper)  # the driver would wait for 60 N
+    assert "exceeded the limit" in " ".join(emu.admin("status")["messages"])
+    arm.recover()
+    arm.move_to(above(0.30, -0.2, 0.1), 0.5, 2.0)
+
+
+def test_a_dropped_connection_reconnects(ur, emu, cfg, robot):
+    arm, gripper = ur
+    assert emu.admin("drop_connections", outage=1.0)["dropped"] >= 4
+    time.sleep(0.1)
+    target = above(0.40, -0.1, 0.26)
+    arm.move_to(target, 0.5, 2.0)  # reconnects every interface, re-sets the TCP, restarts the script
+    np.testing.assert_allclose(arm.tcp_pose()[:3, 3], target[:3, 3], atol=1e-4)
+    gripper.vacuum_on()
+    assert emu.admin("status")["valve"] is True
+    gripper.vacuum_off()
+    assert emu.admin("status")["tcp_offset"] == list(cfg.robot.tool_offset)
+
+
+def test_move_until_contact_through_the_raw_client(ur, robot):
+    arm, _ = ur
+    arm.move_to(above(0.45, -0.2, 0.10), 0.5, 2.0)
+    ctl = arm.connection.control
+    assert ctl.moveUntilContact([0.0, 0.0, -0.05, 0.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0, 0.0, 0.0], 0.5)
+    # ur_rtde's script moves back to where the contact began: the surface itself
+    assert robot.fk(arm.joint_positions())[2, 3] == pytest.approx(TOP, abs=1e-3)
+
+
+def test_no_controller_is_a_clear_disconnected_error():
+    arm = URArm("127.0.0.3", connect_retries=1)  # loopback, but nothing listens there
+    t = time.monotonic()
+    with pytest.raises(Disconnected, match=r"127\.0\.0\.3.*2 tries"):
+        arm.connect()
+    assert time.monotonic() - t < 10

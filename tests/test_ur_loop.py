@@ -1,0 +1,94 @@
+"""The whole cell through the real UR driver: `cell run --config config/sim_ur.yaml` against the UR
+controller emulator, whose arm pokes the MuJoCo bin world its camera renders. At least 20 picks are
+stored, each labelled from the joint angles ur_rtde reported; a protective stop injected mid-run pauses
+the loop, and `cell resume` clears it through the driver's recovery path."""
+
+import json
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+pytest.importorskip("rtde_control")
+pytest.importorskip("mujoco")
+
+from kinematics import load_robot  # noqa: E402
+from sim_drivers.ur_emulator.testing import EmulatorProcess  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+CELL = [sys.executable, "-m", "cell.cli"]
+PICKS = 20
+
+
+def status(data: Path) -> dict | None:
+    out = subprocess.run(CELL + ["status", "--data", str(data), "--json"], capture_output=True, text=True,
+                         timeout=30, cwd=ROOT)
+    return json.loads(out.stdout) if out.returncode == 0 else None
+
+
+def wait_for(cond, timeout: float, what: str):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = cond()
+        if value:
+            return value
+        time.sleep(0.2)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+@pytest.mark.slow  # ~35 s on 2 cores: run with `python -m pytest -m slow tests/test_ur_loop.py`
+def test_cell_runs_20_picks_through_ur_rtde_and_recovers_a_protective_stop(tmp_path):
+    d = yaml.safe_load((ROOT / "config" / "sim_ur.yaml").read_text())
+    d["arm"].update(protective_stop_holdoff_s=1.0, frequency_hz=250.0)
+    d["training"]["enabled"] = False
+    cfg = tmp_path / "sim_ur.yaml"
+    cfg.write_text(yaml.safe_dump(d))
+    data = tmp_path / "data"
+    # Three times real time: the loop's moves and descents take a third of the wall clock.
+    with EmulatorProcess(cfg, world="bins", time_scale=3.0, log=tmp_path / "emulator.log") as em:
+        run = subprocess.Popen(CELL + ["run", "--config", str(cfg), "--data", str(data), "--max-picks", str(PICKS)],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+        try:
+            wait_for(lambda: (status(data) or {}).get("picks", 0) >= 3, 120, "three picks")
+            em.admin("protective_stop", reason="test: a person walked into the cell")
+            paused = wait_for(lambda: (s := status(data)) and s["state"] == "paused" and s, 60, "the pause")
+            assert "protective stop" in paused["reason"]
+            picks_at_stop = paused["picks"]
+            assert em.admin("status")["safety_mode"] == 3
+            subprocess.run(CELL + ["resume", "--data", str(data)], check=True, capture_output=True, timeout=30, cwd=ROOT)
+            wait_for(lambda: (s := status(data)) and s["state"] == "running" and s["picks"] > picks_at_stop, 60,
+                     "picks after the resume")
+            assert em.admin("status")["safety_mode"] == 1
+
+            def finished():
+                s = status(data)
+                assert s is None or s["state"] != "paused", f"the cell paused: {s['reason']}"
+                return run.poll() is not None
+            wait_for(finished, 240, f"{PICKS} picks")
+            out, _ = run.communicate(timeout=60)
+        finally:
+            if run.poll() is None:
+                run.kill()
+                run.communicate()
+        assert run.returncode == 0, out[-3000:]
+        world = em.admin("world")
+    events = [json.loads(line) for line in (data / "logs" / "cell.jsonl").read_text().splitlines()]
+    assert any(e["event"] == "recover" for e in events)
+    db = sqlite3.connect(data / "store.sqlite")
+    rows = db.execute("SELECT q, z, contact, reason, y, g_u, g_v, width, height FROM records").fetchall()
+    assert len(rows) >= PICKS
+    robot = load_robot(d["robot"]["model"], tool_offset=d["robot"]["tool_offset"])
+    for q, z, contact, reason, y, gu, gv, w, h in rows:
+        p = robot.tooltip_position(np.array(json.loads(q)))
+        assert z == pytest.approx(p[2], abs=1e-9)  # the label is FK of the joint angles ur_rtde reported
+        np.testing.assert_allclose(json.loads(contact), p, atol=1e-9)
+        assert reason in ("vacuum_seal", "force", "travel_limit", "timeout") and y == (reason == "vacuum_seal")
+        assert 0 <= gu < w and 0 <= gv < h
+        assert d["bins"]["pick"]["pose"]["xyz"][2] - 0.01 < z < 0.32
+    carried = sum(len(v) for v in world["bins"].values())
+    assert carried > 0 and not world["escaped"]  # the emulated world still holds its items
