@@ -53,7 +53,7 @@ def main() -> int:
     cfg_path.write_text(yaml.safe_dump(d))
     cfg = load_config(cfg_path)
     robot = load_robot(cfg.robot.model, tool_offset=list(cfg.robot.tool_offset))
-    top, speed = 0.05, cfg.policy.descent_speed
+    top = 0.05
     with EmulatorProcess(cfg_path) as em:
         em.admin("set_world", world={"floor_z": 0.0, "boxes": [{"name": "b", "center": [0.45, -0.2],
                                                                "size": [0.1, 0.1, top]}]})
@@ -62,30 +62,45 @@ def main() -> int:
         arm.connect()
         grip.connect()
         connect_s = time.perf_counter() - t
-        r = arm.connection.receive
-        read_s = timed(r.getActualQ, 200)
-        tcp_s = timed(arm.tcp_pose, 200)
-        blocking_s = timed(lambda: arm.connection.control.setTcp(list(cfg.robot.tool_offset)), 20)
-        valve_s = timed(lambda: (grip.vacuum_on(), grip.vacuum_off()), 10) / 2
-        start = pose_from_xyz_rpy([0.45, -0.2, 0.15], [np.pi, 0, 0])
-        errors = {"seal (box top)": [], "force (floor)": []}
-        for label, x, surface in (("seal (box top)", 0.45, top), ("force (floor)", 0.33, 0.0)):
-            for _ in range(args.n):
-                start[0, 3] = x
-                arm.move_to(start, 1.0, 3.0)
-                grip.vacuum_on()
-                res = arm.descend_until_contact(speed, 0.2, cfg.policy.force_threshold, grip)
-                want = StopReason.VACUUM_SEAL if surface > 0 else StopReason.FORCE
-                assert res.reason == want, res.reason
-                errors[label].append(surface - robot.fk(res.q)[2, 3])
-                grip.vacuum_off()
-                em.admin("reset", world={"floor_z": 0.0, "boxes": [{"name": "b", "center": [0.45, -0.2],
-                                                                   "size": [0.1, 0.1, top]}]})
-                time.sleep(0.02)
-        grip.close()
-        arm.close()
+        try:
+            results = measure(arm, grip, em, cfg, robot, top, args.n)
+        finally:  # close before the emulator goes: ur_rtde must not outlive its controller
+            grip.close()
+            arm.close()
+    report(cfg, connect_s, *results)
+    return 0
+
+
+def measure(arm, grip, em, cfg, robot, top, n):
+    speed = cfg.policy.descent_speed
+    r = arm.connection.receive
+    read_s = timed(r.getActualQ, 200)
+    tcp_s = timed(arm.tcp_pose, 200)
+    blocking_s = timed(lambda: arm.connection.control.setTcp(list(cfg.robot.tool_offset)), 20)
+    valve_s = timed(lambda: (grip.vacuum_on(), grip.vacuum_off()), 10) / 2
+    start = pose_from_xyz_rpy([0.45, -0.2, 0.15], [np.pi, 0, 0])
+    errors = {"seal (box top)": [], "force (floor)": []}
+    for label, x, surface in (("seal (box top)", 0.45, top), ("force (floor)", 0.33, 0.0)):
+        for _ in range(n):
+            start[0, 3] = x
+            arm.move_to(start, 1.0, 3.0)
+            grip.vacuum_on()
+            res = arm.descend_until_contact(speed, 0.2, cfg.policy.force_threshold, grip)
+            want = StopReason.VACUUM_SEAL if surface > 0 else StopReason.FORCE
+            assert res.reason == want, res.reason
+            errors[label].append(surface - robot.fk(res.q)[2, 3])
+            grip.vacuum_off()
+            em.admin("reset", world={"floor_z": 0.0, "boxes": [{"name": "b", "center": [0.45, -0.2],
+                                                               "size": [0.1, 0.1, top]}]})
+            time.sleep(0.02)
+    return read_s, tcp_s, blocking_s, valve_s, errors
+
+
+def report(cfg, connect_s, read_s, tcp_s, blocking_s, valve_s, errors):
+    speed = cfg.policy.descent_speed
     f = cfg.arm.frequency_hz
-    print(f"UR driver vs emulator, RTDE at {f:g} Hz, descent {speed} m/s, force threshold {cfg.policy.force_threshold} N")
+    print(f"UR driver vs emulator, RTDE at {f:g} Hz, descent {speed} m/s, "
+          f"force threshold {cfg.policy.force_threshold} N")
     print(f"  connect (dashboard, receive, control + script upload, IO, setTcp): {connect_s * 1000:.0f} ms")
     print(f"  getActualQ: {read_s * 1e6:.0f} us   tcp_pose(): {tcp_s * 1e6:.0f} us (median)")
     print(f"  a blocking control command (setTcp, ready/done handshake): {blocking_s * 1000:.1f} ms (median)")
@@ -94,7 +109,6 @@ def main() -> int:
         e = np.asarray(e) * 1000
         print(f"  label depth below the true surface, {label}: median {np.median(e):.2f} mm, max {e.max():.2f} mm "
               f"(cup compression {cfg.gripper.compression * 1000:.0f} mm; n={len(e)})")
-    return 0
 
 
 if __name__ == "__main__":

@@ -3,11 +3,11 @@
     python bench/train.py [--data DIR] [--device auto] [--backbones small resnet18 resnet101]
 
 For each backbone: training samples/s (the real training step of model.train: augmentation, forward,
-losses, backward, AdamW) fed (a) the same batch held on the device, (b) the store streamed through
+losses, backward, AdamW) fed (a) one batch held on the device, (b) the store streamed through
 the DataLoader (frames decoded and resized by worker processes), (c) the store's in-memory cache (the
 fast path model.train takes for small stores); the data path's "busy" share is (b)/(a) and (c)/(a),
 which should stay >= 90 %. Then the latency of one 512x512 RGB-D frame through `Predictor.predict`
-(resize, network, resize back) at 512x512. Each figure is the median of `--repeats` timed windows.
+(resize, network, resize back) at 512x512. Rates are medians over steps taken in rotating rounds (see `throughput`); latencies are medians too.
 Without --data a synthetic store (model/synthetic.py, 128x128 like config/sim.yaml) is written to a
 temporary directory. On a CUDA machine (`--device auto`) the same table is measured on the GPU.
 """
@@ -15,6 +15,7 @@ temporary directory. On a CUDA machine (`--device auto`) the same table is measu
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import tempfile
@@ -38,32 +39,37 @@ def _sync(device):
         torch.cuda.synchronize()
 
 
-def throughput(net, cfg, device, batches, steps: int, repeats: int) -> float:
-    """Median samples/s over `repeats` windows of `steps` training steps, after 2 warm-up steps."""
+def throughput(net, cfg, device, sources: dict, steps: int, repeats: int) -> dict[str, float]:
+    """Samples/s per source (name -> function returning an iterable of batches): the inverse of the median
+    time per sample over `repeats` rounds of `steps` steps from every source in turn (so that a change in
+    the machine's load hits all sources alike; the median drops steps where something else ran).
+    Two warm-up steps per source first."""
     opt = torch.optim.AdamW(net.parameters(), lr=1e-4)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1.0)
     gen = torch.Generator().manual_seed(0)
-    it = iter(batches())
-    def nxt():
-        nonlocal it
+    iters = {k: iter(f()) for k, f in sources.items()}
+
+    def nxt(k):
         try:
-            return next(it)
+            return next(iters[k])
         except StopIteration:
-            it = iter(batches())
-            return next(it)
-    for _ in range(2):
-        train_step(net, opt, sched, nxt(), cfg, device, gen)
-    rates = []
-    for _ in range(repeats):
-        _sync(device)
-        t0, n = time.perf_counter(), 0
-        for _ in range(steps):
-            b = nxt()
-            train_step(net, opt, sched, b, cfg, device, gen)
-            n += len(b["z"])
-        _sync(device)
-        rates.append(n / (time.perf_counter() - t0))
-    return statistics.median(rates)
+            iters[k] = iter(sources[k]())
+            return next(iters[k])
+    for k in sources:
+        for _ in range(2):
+            train_step(net, opt, sched, nxt(k), cfg, device, gen)
+    step_s = {k: [] for k in sources}
+    names = list(sources)
+    for r in range(repeats):
+        for k in names[r % len(names):] + names[:r % len(names)]:  # rotate the order round by round
+            for _ in range(steps):
+                _sync(device)
+                t0 = time.perf_counter()
+                b = nxt(k)  # waiting for data counts
+                train_step(net, opt, sched, b, cfg, device, gen)
+                _sync(device)
+                step_s[k].append((time.perf_counter() - t0) / len(b["z"]))
+    return {k: 1.0 / statistics.median(v) for k, v in step_s.items()}
 
 
 def latency_ms(backbone: str, device, repeats: int, size: int = 512) -> float:
@@ -101,8 +107,8 @@ def main() -> int:
     ap.add_argument("--image-size", type=int, default=64, help="training width (px)")
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--steps", type=int, default=6, help="steps per timed window")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--steps", type=int, default=8, help="steps per timed window")
+    ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
     device = pick_device(args.device)
     torch.manual_seed(0)
@@ -115,15 +121,16 @@ def main() -> int:
     stream = loader(ds, args.batch_size, shuffle=True, num_workers=args.workers, drop_last=True)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu ({torch.get_num_threads()} threads)"
     print(f"device {name}; store {data} ({len(ds)} train pokes, {ds.size[1]}x{ds.size[0]} px training size); "
-          f"batch {args.batch_size}; {args.workers} loader workers; medians of {args.repeats} windows")
+          f"batch {args.batch_size}; {args.workers} loader workers; load average {os.getloadavg()[0]:.1f}")
     rows = []
     for bb in args.backbones:
         net = build_network(bb, depth_ref=0.85).to(device)
-        steps = args.steps if bb == "small" or device.type == "cuda" else max(2, args.steps // 3)
-        mem = throughput(net, cfg, device, lambda: [fixed], steps, args.repeats)
-        streamed = throughput(net, cfg, device, lambda: stream, steps, args.repeats)
-        cached = throughput(net, cfg, device,
-                            lambda: cache.batches(torch.randperm(len(cache)), args.batch_size, True), steps, args.repeats)
+        steps = args.steps if bb == "small" or device.type == "cuda" else 2
+        r = throughput(net, cfg, device, {
+            "memory": lambda: [fixed],
+            "stream": lambda: stream,
+            "cache": lambda: cache.batches(torch.randperm(len(cache)), args.batch_size, True)}, steps, args.repeats)
+        mem, streamed, cached = r["memory"], r["stream"], r["cache"]
         lat = latency_ms(bb, device, args.repeats if device.type == "cpu" else 20)
         print(f"  {bb}: {mem:.0f} / {streamed:.0f} / {cached:.0f} samples/s, {lat:.1f} ms", file=sys.stderr, flush=True)
         rows.append((bb, count_parameters(net) / 1e6, mem, streamed, cached, lat))
@@ -135,6 +142,7 @@ def main() -> int:
         print(f"| {bb} | {p:.1f}M | {mem:.0f} | {st:.0f} | {100 * st / mem:.0f} % | {ca:.0f} | {100 * ca / mem:.0f} % "
               f"| {lat:.1f} |")
     worst = min(min(st, ca) / mem for _, _, mem, st, ca, _ in rows)
+    print(f"load average at the end {os.getloadavg()[0]:.1f} (other processes skew CPU figures)")
     print(f"data path keeps the model busy >= 90 %: {'yes' if worst >= 0.9 else 'NO'} (worst {100 * worst:.0f} %)")
     return 0
 

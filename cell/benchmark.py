@@ -38,9 +38,9 @@ class Preset:
 
 PRESETS = {
     "smoke": Preset(
-        picks={"consumer": 500, "adversarial": 500}, camera_px=128, n_items=(8, 12),
-        train=dict(backbone="small", image_size=64, epochs=8, batch_size=32, lr=3e-3, num_workers=0,
-                   cache="always", warmup_epochs=2, eval_every=8),
+        picks={"consumer": 800, "adversarial": 800}, camera_px=128, n_items=(8, 12),
+        train=dict(backbone="small", image_size=32, epochs=10, batch_size=32, lr=3e-3, num_workers=0,
+                   cache="always", warmup_epochs=2, eval_every=10),
         note="2 CPU cores in <= 10 minutes: small data, a small network, short training"),
     "paper-sim": Preset(
         picks={"consumer": 12000, "adversarial": 6000}, camera_px=512, n_items=(15, 25),

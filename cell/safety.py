@@ -123,8 +123,21 @@ class SafeArm(Arm):
         if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
             raise SafetyViolation(f"move_to: pose must be a finite 4x4 matrix, got shape {pose.shape}")
         self.limits.check_speed(speed, acceleration, "move_to")
-        self.limits.check_segment(self.arm.tcp_pose()[:3, 3], pose[:3, 3], "move_to")
+        start, end = self.arm.tcp_pose()[:3, 3], pose[:3, 3]
+        if self._is_retreat(start, end):
+            # A real arm brakes a few mm past a force stop, possibly just outside the box: rising
+            # straight back out of that overshoot must stay allowed, or the cell could never leave it.
+            self.limits.check_point(end, "move_to")
+        else:
+            self.limits.check_segment(start, end, "move_to")
         self.arm.move_to(pose, speed, acceleration)
+
+    def _is_retreat(self, start: np.ndarray, end: np.ndarray, overshoot: float = 0.02) -> bool:
+        ws = self.limits.workspace
+        vertical = np.linalg.norm(end[:2] - start[:2]) < 1e-3 and end[2] > start[2]
+        just_below = ws.lo[2] - overshoot <= start[2] < ws.lo[2] and np.all(start[:2] >= ws.lo[:2]) \
+            and np.all(start[:2] <= ws.hi[:2])
+        return bool(vertical and just_below)
 
     def move_joints(self, q: np.ndarray, speed: float, acceleration: float) -> None:
         q = np.asarray(q, float)

@@ -70,5 +70,5 @@ sim:
   seed: 0
   items: [config/items/consumer.yaml]
   n_items: [10, 16]
-  auto_reset_after_swaps: 4
+  auto_reset_after_swaps: 1
   early_retract_fraction: 0.05

@@ -25,7 +25,8 @@ REACHED_TOL = 1e-3  # m: a finished move must leave the tool this close to its t
 
 class URArm(Arm):
     def __init__(self, host: str = "127.0.0.1", frequency: float = 500.0, connect_retries: int = 5,
-                 tcp_offset=None, holdoff: float = 5.0, read_only: bool = False, connection: URConnection | None = None):
+                 tcp_offset=None, holdoff: float = 5.0, read_only: bool = False,
+                 connection: URConnection | None = None):
         self._conn = connection or URConnection(host, frequency, connect_retries, control=not read_only,
                                                 tcp_offset=tcp_offset, holdoff=holdoff)
 
@@ -93,17 +94,19 @@ class URArm(Arm):
             time.sleep(0.005)
 
     def _check_reached(self, what: str, target: np.ndarray, get) -> None:
-        deadline = time.monotonic() + 0.1
-        while True:
-            err = float(np.max(np.abs(get() - target)))
-            if err < REACHED_TOL:
-                return
-            if time.monotonic() > deadline:
-                if self._conn.stopped():
-                    raise ProtectiveStop(f"{what}: the arm stopped before reaching its target "
-                                         f"({self._conn.describe_state()})")
-                raise DriverError(f"{what} returned but the arm is {err:.4f} off its target")
-            time.sleep(0.004)
+        """After a move returned: two fresh receive packages later, the arm must be at its target (the
+        receive stream is a separate connection and may lag the control interface by a package)."""
+        r = self._conn.receive
+        seen, deadline = {r.getTimestamp()}, time.monotonic() + 0.2
+        while len(seen) < 3 and time.monotonic() < deadline:
+            time.sleep(0.001)
+            seen.add(r.getTimestamp())
+        err = float(np.max(np.abs(get() - target)))
+        if err >= REACHED_TOL:
+            if self._conn.stopped():
+                raise ProtectiveStop(f"{what}: the arm stopped before reaching its target "
+                                     f"({self._conn.describe_state()})")
+            raise DriverError(f"{what} returned but the arm is {err:.4f} off its target")
 
     def move_to(self, pose: np.ndarray, speed: float, acceleration: float) -> None:
         target = matrix_to_pose(pose)  # refuses NaN and non-rigid poses before anything is sent
@@ -178,7 +181,8 @@ class URArm(Arm):
                     break
                 except RuntimeError as exc:
                     if time.monotonic() > deadline:
-                        raise ProtectiveStop(f"recover: the controller would not unlock the protective stop: {exc}") from None
+                        raise ProtectiveStop(f"recover: the controller would not unlock the protective stop: "
+                                             f"{exc}") from None
                     time.sleep(0.25)
             try:
                 self._wait(lambda: not c.stopped(), 2.0, "")
@@ -233,7 +237,8 @@ class URGripper(Gripper):
                 time.sleep(0.004)
             # RTDEIOInterface only notices a dropped connection on the write after the one that was lost.
             c.resync()
-        raise DriverError(f"the valve output did not switch {'on' if on else 'off'} (digital output bit {self._out_bit})")
+        raise DriverError(f"the valve output did not switch {'on' if on else 'off'} "
+                          f"(digital output bit {self._out_bit})")
 
     def vacuum_on(self) -> None:
         self._set_valve(True)

@@ -12,9 +12,11 @@ and the gripper's read-back cover all four.
 
 from __future__ import annotations
 
+import atexit
 import ctypes
 import socket
 import time
+import weakref
 from typing import Any, Callable
 
 import numpy as np
@@ -92,6 +94,16 @@ def _sdk():
     return rtde_receive, rtde_control, rtde_io, dashboard_client
 
 
+_OPEN: "weakref.WeakSet[URConnection]" = weakref.WeakSet()
+
+
+@atexit.register
+def _close_at_exit() -> None:
+    """Close what is still open before the interpreter tears the interfaces down in arbitrary order."""
+    for conn in list(_OPEN):
+        conn._close_all()
+
+
 class URConnection:
     """Dashboard, RTDE receive, control and IO interfaces of one controller. `control=False` opens only
     what reads state (dashboard and receive): nothing is uploaded and nothing can move."""
@@ -131,6 +143,7 @@ class URConnection:
 
     def _open_all(self) -> None:
         rtde_receive, rtde_control, rtde_io, dashboard_client = _sdk()
+        _OPEN.add(self)
         self.dashboard = dashboard_client.DashboardClient(self.host)
         self.dashboard.connect()
         self.receive = rtde_receive.RTDEReceiveInterface(self.host, self.frequency)
@@ -155,7 +168,9 @@ class URConnection:
         if self.control is not None and stop_script:
             self._quietly(self.control.stopScript)
         if self.io is not None:
-            if self._io_dirty:  # its socket died unnoticed: its destructor must never run (see resync)
+            if self._io_dirty or not self._reachable():
+                # Its socket is dead: disconnect() would fail half-way and the destructor then throw and
+                # abort the process (ur_rtde 1.6.5). Keep it alive forever instead; it holds one socket.
                 ctypes.pythonapi.Py_IncRef(ctypes.py_object(self.io))
             else:
                 self._quietly(self.io.disconnect)
@@ -295,9 +310,15 @@ class URConnection:
     def fail(self, name: str, detail: str = "") -> None:
         detail = f" ({detail})" if detail else ""
         try:
+            # The control interface saw the failure on its own RTDE stream; the receive stream that
+            # carries the safety bits may be a package or two behind: give it those packages.
+            deadline = time.monotonic() + 0.1
+            while not self.stopped() and time.monotonic() < deadline:
+                time.sleep(0.002)
             stopped, state = self.stopped(), self.describe_state()
         except RuntimeError as exc:
-            raise Disconnected(f"{name} failed{detail} and the controller at {self.host} is unreachable: {exc}") from None
+            raise Disconnected(f"{name} failed{detail} and the controller at {self.host} is unreachable: "
+                               f"{exc}") from None
         if stopped:
             raise ProtectiveStop(f"{name} refused: the arm is stopped ({state}); recover() clears a protective stop")
         if not self.receive.isConnected() or (self.control is not None and not self.control.isConnected()):

@@ -183,10 +183,6 @@ class PokeDataset(Dataset):
                                      sum(x["split"] == "test" for x in mine)))
         return out
 
-    def nbytes_at_size(self) -> int:
-        h, w = self.size or (0, 0)
-        return len(self) * h * w * 7  # uint8 rgb + float32 depth
-
 
 def loader(ds: Dataset, batch_size: int, shuffle: bool = False, num_workers: int = 0, sampler=None,
            drop_last: bool = False) -> DataLoader:

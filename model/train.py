@@ -120,7 +120,7 @@ class Progress:
         text = text() if callable(text) else text
         line = f"train [{bar}] {100 * frac:3.0f}% {text} {self.rate():.0f} samples/s ETA {_hms(eta)}"
         if self.tty:
-            self.stream.write("\r" + line + ("\n" if force and self.done >= self.total else ""))
+            self.stream.write("\r\033[K" + line + ("\n" if force else ""))  # epoch lines stay
         else:
             self.stream.write(line + "\n")
         self.stream.flush()

@@ -104,3 +104,16 @@ def test_unsafe_configs_are_refused(tmp_path):
         cfg = load_config(write_config(tmp_path, d))
         problems = check_config(cfg, build_robot(cfg))
         assert any(expected in p for p in problems), (expected, problems)
+
+
+def test_rising_out_of_a_small_overshoot_below_the_floor_is_allowed(guarded):
+    arm, rec, cfg = guarded
+    rec.arm.pose = pose(0.45, -0.2, -0.012)  # braked 12 mm past the workspace floor in the pick bin
+    arm.move_to(pose(0.45, -0.2, 0.25), 0.5, 1.0)
+    assert rec.calls == ["move_to"]
+    rec.arm.pose = pose(0.45, -0.2, -0.012)
+    with pytest.raises(SafetyViolation):
+        arm.move_to(pose(0.45, 0.0, 0.25), 0.5, 1.0)  # but not sideways out of it
+    rec.arm.pose = pose(0.45, -0.2, -0.2)
+    with pytest.raises(SafetyViolation):
+        arm.move_to(pose(0.45, -0.2, 0.25), 0.5, 1.0)  # nor from far outside

@@ -127,7 +127,7 @@ def test_descent_seals_on_the_box_and_its_joint_angles_give_the_contact(ur, robo
     res = arm.descend_until_contact(0.05, 0.2, 15.0, gripper)
     assert res.reason == StopReason.VACUUM_SEAL and gripper.has_seal()
     z = robot.fk(res.q)[2, 3]  # the label: FK of the joint angles read when the seal was seen
-    assert TOP - 2 * cfg.gripper.compression - 0.002 < z < TOP - 0.75 * cfg.gripper.compression
+    assert TOP - 2 * cfg.gripper.compression < z < TOP - 0.5 * cfg.gripper.compression
     np.testing.assert_allclose(res.tcp_pose, robot.fk(res.q), atol=2e-4)
     assert res.travel == pytest.approx(0.15 - z, abs=2e-4)
     assert res.vacuum >= cfg.gripper.seal_threshold and 0 < res.force < 15.0
@@ -203,7 +203,7 @@ def test_a_collision_over_the_force_limit_is_a_protective_stop(ur, emu):
     arm, gripper = ur
     emu.admin("set", force_limit=30.0)
     arm.move_to(above(0.30, -0.2, 0.03), 0.5, 2.0)
-    with pytest.raises(ProtectiveStop, match="mid-descent"):
+    with pytest.raises(ProtectiveStop, match="stopped"):
         arm.descend_until_contact(0.05, 0.1, 60.0, gripper)  # the driver would wait for 60 N
     assert "exceeded the limit" in " ".join(emu.admin("status")["messages"])
     arm.recover()

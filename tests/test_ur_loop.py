@@ -60,7 +60,8 @@ def test_cell_runs_20_picks_through_ur_rtde_and_recovers_a_protective_stop(tmp_p
             assert "protective stop" in paused["reason"]
             picks_at_stop = paused["picks"]
             assert em.admin("status")["safety_mode"] == 3
-            subprocess.run(CELL + ["resume", "--data", str(data)], check=True, capture_output=True, timeout=30, cwd=ROOT)
+            subprocess.run(CELL + ["resume", "--data", str(data)], check=True, capture_output=True, timeout=30,
+                           cwd=ROOT)
             wait_for(lambda: (s := status(data)) and s["state"] == "running" and s["picks"] > picks_at_stop, 60,
                      "picks after the resume")
             assert em.admin("status")["safety_mode"] == 1

@@ -14,12 +14,13 @@ from sim_drivers.ur_emulator import protocol as rtde
 from sim_drivers.ur_emulator.arm import EmulatedArm
 from sim_drivers.ur_emulator.contact import FlatWorld
 from sim_drivers.ur_emulator.controller import Controller, VacuumWiring
-from sim_drivers.ur_emulator.script import DONE, READY, ControlScript
+from sim_drivers.ur_emulator.script import DONE, READY
 from sim_drivers.ur_emulator.server import EmulatorError, check_loopback
 from sim_drivers.ur_emulator.testing import other_addresses
 
 TOOL = [0.0, 0.0, 0.15, 0.0, 0.0, 0.0]
-SCRIPT = "def rtde_control():\n    global reg_offset_int = # int register offset\n0\n    rtde_cmd()\n    signal_ready()\nend\n"
+SCRIPT = ("def rtde_control():\n    global reg_offset_int = # int register offset\n0\n    rtde_cmd()\n"
+          "    signal_ready()\nend\n")
 
 
 def test_recipe_packs_what_it_unpacks_and_flags_unknown_names():

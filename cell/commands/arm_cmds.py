@@ -24,20 +24,24 @@ def _arm_check(args) -> int:
     from kinematics import load_robot, read_ur_calibration
 
     arm = URArm.from_config(cfg, read_only=True)  # dashboard + receive only: nothing uploaded, nothing moves
-    gripper = URGripper.from_config(cfg, arm=arm) if cfg.gripper.kind == "ur" else None
+    try:
+        gripper = URGripper.from_config(cfg, arm=arm) if cfg.gripper.kind == "ur" else None
+    except ValueError as exc:  # wiring the controller cannot have (e.g. tool output 3)
+        raise UserError(f"{args.config}: {exc}", status=2) from None
     try:
         arm.connect()
     except DriverError as exc:
         raise UserError(str(exc)) from None
     try:
-        calib = read_ur_calibration(cfg.robot.calibration) if cfg.robot.calibration else None
+        calib = read_ur_calibration(cfg.resolve(cfg.robot.calibration)) if cfg.robot.calibration else None
         robot = load_robot(cfg.robot.model, tool_offset=list(cfg.robot.tool_offset), calibration=calib)
         q = arm.joint_positions()
         T = arm.tcp_pose()
         wrench = arm.tcp_force()
         print(f"arm: UR at {cfg.arm.host} ({arm.state()})")
         print(f"joint positions (rad): {_fmt(q)}")
-        print(f"TCP pose, controller (m): {_fmt(T[:3, 3])}  rotation vector {_fmt(arm.connection.receive.getActualTCPPose()[3:])}")
+        rotvec = arm.connection.receive.getActualTCPPose()[3:]
+        print(f"TCP pose, controller (m): {_fmt(T[:3, 3])}  rotation vector {_fmt(rotvec)}")
         fk = robot.fk(q)[:3, 3]
         print(f"tooltip by FK ({cfg.robot.model}, tool offset {list(cfg.robot.tool_offset)}): {_fmt(fk)}")
         gap = float(np.linalg.norm(fk - T[:3, 3]))
@@ -49,9 +53,10 @@ def _arm_check(args) -> int:
         if gripper is not None:
             src = (f"analog input {cfg.gripper.vacuum_analog_input}" if cfg.gripper.vacuum_analog_input is not None
                    else f"{'tool' if cfg.gripper.tool_input else 'standard'} digital input {cfg.gripper.vacuum_input}")
-            valve = arm.connection.receive.getDigitalOutState(cfg.gripper.valve_output + (16 if cfg.gripper.tool_output else 0))
-            print(f"vacuum: {gripper.vacuum_level():.2f} of full, seal {'yes' if gripper.has_seal() else 'no'} ({src}); "
-                  f"valve {'open' if valve else 'closed'}")
+            bit = cfg.gripper.valve_output + (16 if cfg.gripper.tool_output else 0)
+            valve = arm.connection.receive.getDigitalOutState(bit)
+            seal, valve = ("yes" if gripper.has_seal() else "no"), ("open" if valve else "closed")
+            print(f"vacuum: {gripper.vacuum_level():.2f} of full, seal {seal} ({src}); valve {valve}")
     finally:
         arm.close()
     return 0
@@ -78,7 +83,8 @@ def register(sub) -> None:
     c.add_argument("--config", required=True, help="cell config naming the arm (arm.kind ur)")
     c.set_defaults(func=_arm_check)
 
-    e = sub.add_parser("ur-emulator", help="run a UR controller emulator (RTDE, dashboard, script ports) in the foreground")
+    e = sub.add_parser("ur-emulator",
+                       help="run a UR controller emulator (RTDE, dashboard, script ports) in the foreground")
     e.add_argument("--host", default="127.0.0.1", help="loopback address to listen on (default 127.0.0.1)")
     e.add_argument("--config", help="cell config: robot model, tool, vacuum wiring, bins and home pose")
     e.add_argument("--holdoff", type=float, default=None,

@@ -3,8 +3,9 @@ with the world (compression, force, seal) and the vacuum it pulls.
 
 Contact model (the tool points down): the cup's rim is the TCP; pressing it `c` metres into a surface
 compresses the cup with a soft spring up to `compression`, then the item (or floor) pushes back stiffly.
-A seal forms when the valve is open and the rim sits on a sealable patch, pressed at least 3/4 of the
+A seal forms when the valve is open and the rim sits on a sealable patch, pressed at least half the
 cup's compression; vacuum then rises with a first-order lag to 1 - leak, and decays when it is lost.
+At 0.1 m/s the vacuum switch trips ~1.5 mm later, before the cup bottoms out and the force climbs.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from sim_drivers.ur_emulator.motion import Motion, ik_or_fail
 
 K_SOFT = 1250.0  # N/m: the cup's bellows (5 N at 4 mm)
 K_HARD = 20000.0  # N/m: what the cup pushes on once it is fully compressed
-VACUUM_TAU = 0.03  # s: time constant of the vacuum building up or leaking away
+VACUUM_TAU = 0.015  # s: time constant of the vacuum building up or leaking away
 HISTORY = 2000  # joint positions kept (ticks) for get_actual_joint_positions_history
 
 
@@ -109,7 +110,7 @@ class EmulatedArm:
 
     def sealing(self) -> bool:
         held = self.world.carried() is not None
-        on_patch = self.surface.sealable and self.press >= 0.75 * self.compression
+        on_patch = self.surface.sealable and self.press >= 0.5 * self.compression
         return self.valve and (held or on_patch)
 
     def update_vacuum(self, dt: float, seal_threshold: float) -> None:

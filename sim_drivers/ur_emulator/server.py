@@ -64,9 +64,6 @@ class _Handler(socketserver.BaseRequestHandler):
         self.em._track(self.server.kind, self.request, True)
         log.info("%s client connected from %s", self.server.kind, self.client_address)
 
-    def handle(self) -> None:
-        self.serve()
-
     def finish(self) -> None:
         self.em._track(self.server.kind, self.request, False)
         log.info("%s client %s disconnected", self.server.kind, self.client_address)
@@ -87,7 +84,7 @@ class _Handler(socketserver.BaseRequestHandler):
 
 
 class DashboardHandler(_Handler):
-    def serve(self) -> None:
+    def handle(self) -> None:
         self.request.sendall((dashboard.WELCOME + "\n").encode())
         for line in self.lines():
             with self.ctl.lock:
@@ -101,7 +98,7 @@ class DashboardHandler(_Handler):
 class ScriptHandler(_Handler):
     """Collects programs (`def name():` ... `end` at column 0) and plain script lines."""
 
-    def serve(self) -> None:
+    def handle(self) -> None:
         program: list[str] | None = None
         for line in self.lines():
             if program is None:
@@ -121,7 +118,7 @@ class ScriptHandler(_Handler):
 
 
 class RTDEHandler(_Handler):
-    def serve(self) -> None:
+    def handle(self) -> None:
         sock, buf = self.request, bytearray()
         sock.settimeout(2.0)  # a client that stops reading is dropped, as a real controller does
         self.outputs: rtde.Recipe | None = None
@@ -199,7 +196,7 @@ class RTDEHandler(_Handler):
 class AdminHandler(_Handler):
     """One JSON object per line in, one per line out: the emulator's own test and camera interface."""
 
-    def serve(self) -> None:
+    def handle(self) -> None:
         for line in self.lines():
             if not line.strip():
                 continue
