@@ -39,8 +39,8 @@ class Preset:
 PRESETS = {
     "smoke": Preset(
         picks={"consumer": 800, "adversarial": 800}, camera_px=128, n_items=(8, 12),
-        train=dict(backbone="small", image_size=32, epochs=10, batch_size=32, lr=3e-3, num_workers=0,
-                   cache="always", warmup_epochs=2, eval_every=10),
+        train=dict(backbone="small", image_size=32, epochs=8, batch_size=32, lr=3e-3, num_workers=0,
+                   cache="always", warmup_epochs=2, eval_every=8), ae_epochs=6,
         note="2 CPU cores in <= 10 minutes: small data, a small network, short training"),
     "paper-sim": Preset(
         picks={"consumer": 12000, "adversarial": 6000}, camera_px=512, n_items=(15, 25),
@@ -211,12 +211,16 @@ def figures(ev: Evaluation, out: Path, test_ds, net, size) -> list[Path]:
     return paths
 
 
-def run_benchmark(preset_name: str, out: Path, seed: int = 0, items: Path | None = None,
+def run_benchmark(preset_name: str | Preset, out: Path, seed: int = 0, items: Path | None = None,
                   say: Callable[[str], None] = print) -> dict:
+    """`preset_name`: a name from PRESETS, or a Preset of one's own (tests use tiny ones)."""
     from model.report import write_report
-    if preset_name not in PRESETS:
+    if isinstance(preset_name, Preset):
+        preset, preset_name = preset_name, "custom"
+    elif preset_name in PRESETS:
+        preset = PRESETS[preset_name]
+    else:
         raise ValueError(f"unknown preset {preset_name!r}: choose one of {', '.join(PRESETS)}")
-    preset = PRESETS[preset_name]
     out = Path(out)
     sets = {items.stem: items} if items else {n: item_file(n) for n in preset.picks}
     for path in sets.values():
