@@ -120,10 +120,13 @@ def evaluate_dataset(preset: Preset, name: str, data_dir: Path, out: Path, seed:
 
     ev = Evaluation(name)
     base = TrainConfig.from_dict({**preset.train, "device": "auto", "seed": seed})
+    from model.data import PokeDataset
+    n_test = len(PokeDataset(data_dir, "test", base.image_size, exclude_reasons=base.exclude_reasons))
+    if n_test < 5:
+        raise ValueError(f"{data_dir}: only {n_test} test pokes (the split takes every 10th episode): "
+                         "collect more pokes or use shorter episodes (fewer items)")
     train_ds, train_set = dataset_tensors(data_dir, "train", base)
     test_ds, test_set = dataset_tensors(data_dir, "test", base, size=train_ds.size)
-    if len(test_ds) < 5 or len(train_ds) < base.min_train:
-        raise RuntimeError(f"{data_dir}: {len(train_ds)} train and {len(test_ds)} test pokes are too few to evaluate")
     z_te = test_set.t["z"].double().numpy()
     say(f"[{name}] {len(train_ds)} train / {len(test_ds)} test pokes")
 

@@ -12,7 +12,7 @@ from model.report import METHODS, validate_results
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench")
-    preset = Preset(picks={"consumer": 300, "adversarial": 300}, camera_px=64, n_items=(4, 6), seeds=3, ae_epochs=1,
+    preset = Preset(picks={"consumer": 600, "adversarial": 600}, camera_px=64, n_items=(3, 4), seeds=3, ae_epochs=1,
                     train=dict(backbone="small", image_size=16, epochs=1, batch_size=32, lr=3e-3, num_workers=0,
                                cache="always", min_train=8))
     messages = []
@@ -52,6 +52,6 @@ def test_a_rerun_reuses_collected_data(tiny, tmp_path):
     out, _, _ = tiny
     from cell.benchmark import collect
     msgs = []
-    preset = Preset(picks={"consumer": 300}, camera_px=64, n_items=(4, 6), train={})
+    preset = Preset(picks={"consumer": 600}, camera_px=64, n_items=(3, 4), train={})
     collect(preset, "consumer", None, out / "data" / "consumer", 0, msgs.append)
-    assert msgs == ["[consumer] 300 pokes already collected"]
+    assert msgs == ["[consumer] 600 pokes already collected"]

@@ -1,0 +1,30 @@
+"""Issue 5's acceptance check in the default run: a few hundred pokes of adversarial items collected by the
+collection daemon on the simulated cell at small resolution; a small model trained here must beat the raw
+sensor at the test grasp points, and its variance must rank its errors."""
+
+import subprocess
+import sys
+
+from cell.store import Store
+from conftest import ROOT, sim_dict, write_config
+from model.config import TrainConfig
+from model.train import train
+
+
+def test_small_model_beats_the_raw_sensor_on_simulated_adversarial_pokes(tmp_path):
+    d = sim_dict()
+    d["camera"].update(width=64, height=64, intrinsics={"fx": 67.5, "fy": 67.5, "ppx": 31.5, "ppy": 31.5})
+    d["cell"]["data_dir"] = str(tmp_path / "data")
+    d["training"]["enabled"] = False
+    d["sim"].update(items=[str(ROOT / "config/items/adversarial.yaml")], n_items=[6, 8], auto_reset_after_swaps=1)
+    cfg = write_config(tmp_path, d)
+    subprocess.run([sys.executable, "-m", "cell.cli", "run", "--config", str(cfg), "--max-picks", "800"],
+                   check=True, timeout=600, capture_output=True, cwd=ROOT)
+    with Store.open(tmp_path / "data", readonly=True) as s:
+        assert s.info()["splits"]["test"]["records"] >= 20
+    tc = TrainConfig(image_size=32, epochs=12, lr=3e-3, batch_size=32, loss="lldbp", warmup_epochs=2,
+                     num_workers=0, seed=0)
+    m = train(tmp_path / "data", tc, tmp_path / "run", progress=False, log=lambda msg: None)["metrics"]
+    print(f"model {m['test_rmse_mm']:.1f} mm, sensor {m['sensor_rmse_mm']:.1f} mm, discard20 {m['test_rmse_mm_discard20']:.1f} mm")
+    assert m["test_rmse_mm"] < 0.7 * m["sensor_rmse_mm"], m
+    assert m["test_rmse_mm_discard20"] < m["test_rmse_mm"], m
