@@ -259,3 +259,60 @@ def compare(name: str, rows: dict) -> list[str]:
     return [f"{name}: best DbP RGB-D {best_dbp:.1f} mm is {verdict} the best sensor baseline "
             f"({best_k} {sensor[best_k]:.1f} mm; raw {sensor['sls_raw']:.1f} mm)"
             + (f"; the paper: {paper}" if paper else "")]
+
+
+# ------------------------------------------------------------------------------------- a real store
+def evaluate_store(data_dir: Path, out: Path, say: Callable[[str], None] = print) -> dict:
+    """`cell eval`: the sensor baselines and every model in the store's registry, at its test grasp points.
+    Models are measured at their own training resolution; the sensor at full resolution."""
+    import torch
+    from model.baselines import Split, sensor_baselines
+    from model.data import PokeDataset, TensorSet, load_frame
+    from model.inference import Predictor
+    from model.metrics import discard_curve, point_metrics, predict_points
+    from model.registry import Registry
+    from model.report import DISCARD_FRACTIONS, discard_figure, error_histograms, qq_figure, single, write_report
+
+    data_dir, out = Path(data_dir), Path(out)
+    name = data_dir.name
+    test = PokeDataset(data_dir, "test")
+    train_ds = PokeDataset(data_dir, "train")
+    if len(test) < 5:
+        raise ValueError(f"{data_dir}: only {len(test)} test-split pokes (every 10th episode is test)")
+
+    def split(ds):
+        return Split([load_frame(r)[1] for r in ds.records], np.array([(r["g_u"], r["g_v"]) for r in ds.records]),
+                     np.array([r["z_cam"] for r in ds.records]))
+
+    rows = {k: single(m) for k, m in sensor_baselines(split(train_ds), split(test)).items()}
+    say(f"[{name}] {len(test)} test pokes; raw sensor {rows['sls_raw']['rmse_mm']:.1f} mm, "
+        f"GF/BC {rows['sls_gf_bc']['rmse_mm']:.1f} mm")
+    z = np.array([r["z_cam"] for r in test.records])
+    errors = {}
+    models, stud, curves = [], {}, {}
+    for meta in Registry(data_dir).versions():
+        pred = Predictor.load(data_dir / "registry" / meta["version"] / "model.pt")
+        ds = PokeDataset(data_dir, "test", size=tuple(pred.input_size))
+        ts = TensorSet.from_dataset(ds)
+        p = predict_points(pred.net, ts.batches(torch.arange(len(ts)), 64), pred.device)
+        m = point_metrics(p["z_hat"], p["z"])
+        key = f"{meta['version']}"
+        models.append({"version": key, **m, "promoted": meta.get("promoted")})
+        errors[key] = (p["z_hat"] - p["z"]) * 1000
+        stud[key] = (p["z_hat"] - p["z"]) / np.sqrt(p["v_hat"])
+        curves[key] = [list(discard_curve(p["z_hat"], p["z"], p["v_hat"], DISCARD_FRACTIONS).values())]
+        say(f"[{name}] model {key}: {m['rmse_mm']:.1f} mm")
+    results = {"datasets": {name: rows}, "meta": {"store": str(data_dir), "test_picks": len(z),
+                                                  "models": models}}
+    figs = []
+    if errors:
+        fig_dir = out / "figures"
+        fig_dir.mkdir(parents=True, exist_ok=True)
+        best = min(models, key=lambda m: m["rmse_mm"])["version"]
+        figs = [error_histograms(errors, stud[best], fig_dir / "errors.png", f"{name}: model errors"),
+                discard_figure(curves, fig_dir / "discard.png", f"{name}: data-discard curves"),
+                qq_figure(stud, fig_dir / "qq.png", f"{name}: studentised residuals")]
+    notes = [f"model {m['version']}: test RMSE {m['rmse_mm']:.1f} mm, MAE {m['mae_mm']:.1f} mm (n={m['n']})"
+             for m in models] or ["the registry holds no model yet: only the sensor baselines are reported"]
+    write_report(out, results, {name: figs}, notes)
+    return results

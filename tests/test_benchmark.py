@@ -55,3 +55,26 @@ def test_a_rerun_reuses_collected_data(tiny, tmp_path):
     preset = Preset(picks={"consumer": 600}, camera_px=64, n_items=(3, 4), train={})
     collect(preset, "consumer", None, out / "data" / "consumer", 0, msgs.append)
     assert msgs == ["[consumer] 600 pokes already collected"]
+
+
+def test_cell_eval_on_a_collected_store(tiny, tmp_path):
+    import subprocess
+    import sys
+    from conftest import ROOT
+    from model.config import TrainConfig
+    from model.train import train
+    out, _, _ = tiny
+    data = out / "data" / "consumer"
+    train(data, TrainConfig(image_size=16, epochs=1, num_workers=0), tmp_path / "run", registry=True, progress=False,
+          log=lambda m: None)
+    res = subprocess.run([sys.executable, "-m", "cell.cli", "eval", "--data", str(data), "--out", str(tmp_path / "ev")],
+                         capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert res.returncode == 0, res.stderr
+    results = json.loads((tmp_path / "ev" / "results.json").read_text())
+    validate_results(results)
+    (model,) = results["meta"]["models"]
+    assert model["version"] == "v0001" and model["n"] == results["datasets"]["consumer"]["sls_raw"]["n"]
+    assert "model v0001: RMSE" in res.stdout and (tmp_path / "ev" / "figures" / "qq.png").is_file()
+    bad = subprocess.run([sys.executable, "-m", "cell.cli", "eval", "--data", str(tmp_path), "--out", str(tmp_path / "x")],
+                         capture_output=True, text=True, cwd=ROOT)
+    assert bad.returncode == 2 and "not a dataset store" in bad.stderr

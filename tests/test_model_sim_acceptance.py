@@ -26,5 +26,5 @@ def test_small_model_beats_the_raw_sensor_on_simulated_adversarial_pokes(tmp_pat
                      num_workers=0, seed=0)
     m = train(tmp_path / "data", tc, tmp_path / "run", progress=False, log=lambda msg: None)["metrics"]
     print(f"model {m['test_rmse_mm']:.1f} mm, sensor {m['sensor_rmse_mm']:.1f} mm, discard20 {m['test_rmse_mm_discard20']:.1f} mm")
-    assert m["test_rmse_mm"] < 0.7 * m["sensor_rmse_mm"], m
+    assert m["test_rmse_mm"] < 0.3 * m["sensor_rmse_mm"], m  # measured: 31 mm against 380 mm
     assert m["test_rmse_mm_discard20"] < m["test_rmse_mm"], m
