@@ -81,6 +81,8 @@ class Daemon:
         self.hw = hardware or build_hardware(cfg)
         self.loop = PickLoop(cfg, self.hw, self.store, self.log, robot=robot)
         self.retrain = RetrainScheduler(cfg, self.data_dir, self.store, self.log)
+        self.retrain.on_model = self._hot_load
+        self.predictor, self.model_loaded = None, None
         self.commands: queue.Queue = queue.Queue()
         self.state, self.fault = "starting", None
         self.started, self.session_picks, self.session_successes = time.time(), 0, 0
@@ -121,6 +123,19 @@ class Daemon:
                 self.loop.new_episode("A")
             self._set_state("running", None)
 
+    def _hot_load(self, entry: dict[str, Any]) -> None:
+        """Load a newly promoted model on a thread, so the loop never waits for torch."""
+        path = self.data_dir / "registry" / entry.get("model", "")
+
+        def load() -> None:
+            try:
+                from model.inference import Predictor
+                self.predictor, self.model_loaded = Predictor.load(path, device="cpu"), entry.get("version")
+                self.log("model_loaded", version=self.model_loaded, path=str(path))
+            except Exception as exc:  # a bad model file must not stop the cell
+                self.log("model_load_failed", version=entry.get("version"), error=str(exc))
+        threading.Thread(target=load, name="model-load", daemon=True).start()
+
     def _resume(self) -> None:
         try:
             if self.hw.arm.is_protective_stopped():
@@ -154,7 +169,7 @@ class Daemon:
             "success_rate": self.session_successes / self.session_picks if self.session_picks else 0.0,
             "picks_per_hour": self.session_picks / hours, "pick_bin": s.pick_bin, "place_bin": s.place_bin,
             "episode": s.episode, "swaps": s.swaps, "last_pick": s.last_pick, "uptime_s": time.time() - self.started,
-            "retrain": self.retrain.status(),
+            "retrain": self.retrain.status(), "model_loaded": self.model_loaded,
         }
         with self._lock:
             self._status = status
@@ -175,6 +190,8 @@ class Daemon:
         try:
             self.hw.connect()
             self.log("start", config=str(self.cfg.source), records=len(self.store), pid=os.getpid())
+            if self.retrain.model is not None:
+                self._hot_load(self.retrain.model)
             if self.hw.reset_bins is not None:
                 self.loop.simulated_reset()  # a fresh simulated world is a fresh bin fill
             self._park()

@@ -41,7 +41,7 @@ def wait_for(cond, timeout: float, what: str):
     raise AssertionError(f"timed out waiting for {what}")
 
 
-@pytest.mark.slow  # ~35 s on 2 cores: run with `python -m pytest -m slow tests/test_ur_loop.py`
+# ~35 s on 2 cores: in the default run, since it is the only test of the whole cell through ur_rtde
 def test_cell_runs_20_picks_through_ur_rtde_and_recovers_a_protective_stop(tmp_path):
     d = yaml.safe_load((ROOT / "config" / "sim_ur.yaml").read_text())
     d["arm"].update(protective_stop_holdoff_s=1.0, frequency_hz=250.0)
