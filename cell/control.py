@@ -4,6 +4,7 @@ one JSON reply."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import socket
@@ -71,19 +72,14 @@ class ControlServer:
                     reply = self.handler(request)
                 except (ValueError, OSError) as exc:
                     reply = {"ok": False, "error": f"bad request: {exc}"}
-                try:
+                with contextlib.suppress(OSError):  # the client hung up before the reply
                     conn.sendall((json.dumps(reply) + "\n").encode())
-                except OSError:
-                    pass
 
     def close(self) -> None:
         self._stop.set()
         self.thread.join(timeout=2) if self.thread.is_alive() else None
         self.sock.close()
-        try:
-            self.path.unlink()
-        except FileNotFoundError:
-            pass
+        self.path.unlink(missing_ok=True)
 
 
 def _read_line(conn: socket.socket) -> bytes:

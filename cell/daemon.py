@@ -27,7 +27,7 @@ from drivers.base import DriverError, EndOfRecording, ProtectiveStop, SafetyViol
 
 
 class UnsafeConfig(ValueError):
-    pass
+    """The config breaks a safety rule; the message lists every problem by its dotted path."""
 
 
 class JsonLog:

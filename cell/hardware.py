@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 from dataclasses import dataclass, field
 from typing import Callable
@@ -50,10 +51,8 @@ class Hardware:
 
     def close(self) -> None:
         for dev in (self.gripper, self.arm, self.camera):
-            try:
+            with contextlib.suppress(Exception):  # closing must not hide the error that brought us here
                 dev.close()
-            except Exception:  # closing must not hide the error that brought us here
-                pass
 
 
 def build_hardware(cfg: Config) -> Hardware:

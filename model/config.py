@@ -15,7 +15,7 @@ from model.network import BACKBONES
 
 
 class ConfigError(ValueError):
-    pass
+    """A bad training setting; the message names it as training.FIELD."""
 
 
 @dataclass(frozen=True)

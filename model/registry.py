@@ -29,7 +29,7 @@ METRIC = "test_rmse_mm"
 
 
 class RegistryError(RuntimeError):
-    pass
+    """A registry that cannot be read or written; the message names the folder or version."""
 
 
 def registry_dir(path: str | Path) -> Path:

@@ -41,7 +41,7 @@ class SimCamera(Camera):
         self._egl = EglRenderer(world, self.model, self.T_base_cam) if self.params.rgb == "egl" else None
 
     def connect(self) -> None:
-        pass
+        """Nothing to open: the simulated world lives in this process."""
 
     def close(self) -> None:
         pass
