@@ -16,6 +16,7 @@ exponential backoff.
 
 from __future__ import annotations
 
+import contextlib
 import time
 from datetime import timedelta
 from typing import Any, Callable
@@ -132,10 +133,8 @@ class DeviceSession:
 
     def close(self) -> None:
         for step in (self.pipeline.stop, self.device.close):
-            try:
+            with contextlib.suppress(RuntimeError):  # already stopped or closed
                 step()
-            except RuntimeError:
-                pass
 
 
 # -------------------------------------------------------------------------------------------- camera

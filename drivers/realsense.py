@@ -14,6 +14,7 @@ Recordings play frame by frame in non-real-time mode (every frame, at the reader
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from collections import deque
@@ -156,10 +157,8 @@ class _Live:
         return False
 
     def close(self) -> None:
-        try:
+        with contextlib.suppress(RuntimeError):  # already stopped
             self.pipeline.stop()  # also closes a recording being written
-        except RuntimeError:
-            pass
 
 
 class _Playback:
@@ -277,10 +276,8 @@ class _Playback:
             self._cv.notify_all()
         for s in self._sensors:
             for step in (s.stop, s.close):
-                try:
+                with contextlib.suppress(RuntimeError):  # already stopped or closed
                     step()
-                except RuntimeError:
-                    pass
 
 
 class RealSenseCamera(Camera):
@@ -438,11 +435,9 @@ class RealSenseCamera(Camera):
                             "in a row; the camera was reset and reconnected")
 
     def hardware_reset(self) -> None:
-        try:
+        with contextlib.suppress(RuntimeError):  # already gone from the bus
             if self._source is not None:
                 self._source.device.hardware_reset()
-        except RuntimeError:  # already gone from the bus
-            pass
 
     def reset_and_reconnect(self) -> None:
         """Hardware-reset the camera, then reconnect with exponential backoff while it re-enumerates."""

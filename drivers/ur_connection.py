@@ -12,6 +12,7 @@ and the gripper's read-back cover all four.
 
 from __future__ import annotations
 
+import contextlib
 import atexit
 import ctypes
 import socket
@@ -182,10 +183,8 @@ class URConnection:
 
     @staticmethod
     def _quietly(fn: Callable) -> None:
-        try:
+        with contextlib.suppress(Exception):  # closing must not hide the error that brought us here
             fn()
-        except Exception:  # closing must not hide the error that brought us here
-            pass
 
     @property
     def is_open(self) -> bool:

@@ -11,6 +11,7 @@ import torch
 from model.config import TrainConfig
 from model.data import PokeDataset, TensorSet, augment
 from model.network import build_network
+from model.train import optimise
 
 
 def reconstruction_loss(z_hat: torch.Tensor, depth: torch.Tensor, scale: float) -> torch.Tensor:
@@ -37,13 +38,7 @@ def train_autoencoder(train: TensorSet, depth_ref: float, cfg: TrainConfig, log=
                 break
             b = augment(b, gen, flips=cfg.augment, jitter=cfg.jitter if cfg.augment else 0.0)
             z_hat, _ = net(b["rgb"], b["depth"])
-            loss = reconstruction_loss(z_hat, b["depth"], cfg.depth_scale)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.grad_clip:
-                torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
-            opt.step()
-            sched.step()
+            loss = optimise(net, opt, sched, reconstruction_loss(z_hat, b["depth"], cfg.depth_scale), cfg.grad_clip)
             step += 1
             total += loss.item()
         log(f"autoencoder epoch {epoch + 1}/{cfg.epochs} loss {total / max(1, len(train) // cfg.batch_size):.4f} "

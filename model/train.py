@@ -332,10 +332,15 @@ def train_step(model, opt, sched, batch: dict, cfg: TrainConfig, device, gen: to
                     cfg.lambda_v, cfg.nll_beta, warm)
     if warm:
         loss = loss + 0.0 * vg.sum()  # keep the variance head in the graph (DDP expects every param)
+    return optimise(model, opt, sched, loss, cfg.grad_clip)
+
+
+def optimise(model, opt, sched, loss: torch.Tensor, grad_clip: float) -> torch.Tensor:
+    """Backward, optional gradient clipping, optimiser and schedule step; returns the detached loss."""
     opt.zero_grad(set_to_none=True)
     loss.backward()
-    if cfg.grad_clip:
-        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+    if grad_clip:
+        torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
     opt.step()
     sched.step()
     return loss.detach()

@@ -44,7 +44,7 @@ class SimCamera(Camera):
         """Nothing to open: the simulated world lives in this process."""
 
     def close(self) -> None:
-        pass
+        """Nothing to release."""
 
     @property
     def intrinsics(self) -> Intrinsics:

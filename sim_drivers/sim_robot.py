@@ -59,7 +59,7 @@ class SimGripper(Gripper):
         self.dropped: list[str] = []  # items too heavy for the cup, lost on the way up
 
     def connect(self) -> None:
-        pass
+        """Nothing to open: the simulated world lives in this process."""
 
     def close(self) -> None:
         self.vacuum_off()
@@ -144,10 +144,10 @@ class SimArm(Arm):
         self._stop_pending = False
 
     def connect(self) -> None:
-        pass
+        """Nothing to open: the simulated world lives in this process."""
 
     def close(self) -> None:
-        pass
+        """Nothing to release."""
 
     # --- fault injection
     def inject_protective_stop(self, now: bool = False) -> None:
