@@ -8,7 +8,6 @@ reuses what a previous run of the same preset left in DIR, so an interrupted ben
 
 from __future__ import annotations
 
-import copy
 import os
 import time
 from dataclasses import dataclass, field
@@ -33,6 +32,7 @@ class Preset:
     train: dict[str, Any]  # TrainConfig fields shared by every model
     seeds: int = 3
     ae_epochs: int | None = None  # autoencoder epochs (default: the DbP models')
+    workers: int = 1  # DbP trainings run side by side on a CPU-only machine (one thread each)
     note: str = ""
 
 
@@ -40,7 +40,7 @@ PRESETS = {
     "smoke": Preset(
         picks={"consumer": 800, "adversarial": 800}, camera_px=128, n_items=(8, 12),
         train=dict(backbone="small", image_size=32, epochs=8, batch_size=32, lr=3e-3, num_workers=0,
-                   cache="always", warmup_epochs=2, eval_every=8), ae_epochs=6,
+                   cache="always", warmup_epochs=2, eval_every=8), ae_epochs=6, workers=2,
         note="2 CPU cores in <= 10 minutes: small data, a small network, short training"),
     "paper-sim": Preset(
         picks={"consumer": 12000, "adversarial": 6000}, camera_px=512, n_items=(15, 25),
@@ -116,7 +116,6 @@ def evaluate_dataset(preset: Preset, name: str, data_dir: Path, out: Path, seed:
     from model.data import load_frame
     from model.metrics import discard_curve, point_metrics, predict_points
     from model.report import DISCARD_FRACTIONS, combine_seeds, single
-    from model.train import train
 
     ev = Evaluation(name)
     base = TrainConfig.from_dict({**preset.train, "device": "auto", "seed": seed})
@@ -164,15 +163,13 @@ def evaluate_dataset(preset: Preset, name: str, data_dir: Path, out: Path, seed:
     say(f"[{name}] autoencoder: {ev.rows['autoencoder']['rmse_mm']:.1f} mm, with BC "
         f"{ev.rows['autoencoder_bc']['rmse_mm']:.1f} mm ({time.monotonic() - t0:.0f} s)")
 
-    for method, (loss, use_depth) in DBP_METHODS.items():
+    jobs = [(method, s) for method in DBP_METHODS for s in range(preset.seeds)]
+    fits = _fit_all(preset, jobs, data_dir, base, out / "models" / name, train_ds.size, device, say, name)
+    panel_net = None
+    for method in DBP_METHODS:
         per_seed, curves = [], []
         for s in range(preset.seeds):
-            t0 = time.monotonic()
-            cfg = TrainConfig.from_dict({**base.to_dict(), "loss": loss, "use_depth": use_depth, "seed": seed + s})
-            nets = []
-            train(data_dir, cfg, out=out / "models" / name / f"{method}_seed{seed + s}", registry=None,
-                  progress=False, log=lambda m: None, on_finish=nets.append)
-            p = points(nets[0], test_set)
+            p, net = fits[method, s]
             m = point_metrics(p["z_hat"], z_te)
             m["gt_rmse_mm"] = point_metrics(p["z_hat"], p["gt"])["rmse_mm"]
             per_seed.append(m)
@@ -181,13 +178,70 @@ def evaluate_dataset(preset: Preset, name: str, data_dir: Path, out: Path, seed:
                 ev.errors[method] = (p["z_hat"] - z_te) * 1000
                 ev.studentised[method] = (p["z_hat"] - z_te) / np.sqrt(p["v_hat"])
                 if method == "mdbp_rgbd":
-                    panel_net = nets[0]
-            say(f"[{name}] {method} seed {seed + s}: {m['rmse_mm']:.1f} mm ({time.monotonic() - t0:.0f} s)")
+                    panel_net = net
         ev.rows[method] = combine_seeds(per_seed)
         ev.rows[method]["gt_rmse_mm"] = float(np.mean([m["gt_rmse_mm"] for m in per_seed]))
         ev.discard[method] = curves
     ev.figures = figures(ev, out, test_ds, panel_net, train_ds.size)
     return ev
+
+
+def _fit_seed(data_dir: Path, cfg_dict: dict, out: Path, size, threads: int | None, keep_net: bool):
+    """Train one DbP model and predict at the test grasp points; top-level so a worker process can run it."""
+    import torch
+    from model.autoencoder import dataset_tensors
+    from model.config import TrainConfig
+    from model.metrics import predict_points
+    from model.train import train
+
+    if threads:
+        torch.set_num_threads(threads)
+    t0 = time.monotonic()
+    cfg = TrainConfig.from_dict(cfg_dict)
+    nets = []
+    train(data_dir, cfg, out=out, registry=None, progress=False, log=lambda m: None, on_finish=nets.append)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    _, test_set = dataset_tensors(data_dir, "test", cfg, size=size)
+    p = predict_points(nets[0].to(device), test_set.batches(torch.arange(len(test_set)), 64), device)
+    return p, (nets[0].cpu() if keep_net else None), time.monotonic() - t0
+
+
+def _fit_all(preset: Preset, jobs, data_dir: Path, base, out: Path, size, device, say, name) -> dict:
+    """Every (method, seed) DbP training. On a CPU the small models use cores poorly one at a time, so
+    `preset.workers` of them train side by side in spawned processes, one thread each; on a GPU (or with
+    one worker) they run here in turn (smoke on 2 cores: 6.6 min instead of 9.3). Each run is seeded; the
+    thread count changes only float rounding, which short trainings amplify to a few per cent per seed."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from model.metrics import point_metrics
+
+    def args(method, s):
+        loss, use_depth = DBP_METHODS[method]
+        cfg = {**base.to_dict(), "loss": loss, "use_depth": use_depth, "seed": base.seed + s}
+        return (data_dir, cfg, out / f"{method}_seed{base.seed + s}", size)
+
+    def report(job, result):
+        method, s = job
+        p, _, secs = result
+        say(f"[{name}] {method} seed {base.seed + s}: {point_metrics(p['z_hat'], p['z'])['rmse_mm']:.1f} mm "
+            f"({secs:.0f} s)")
+
+    workers = min(preset.workers, os.cpu_count() or 1, len(jobs)) if device.type == "cpu" else 1
+    fits = {}
+    if workers <= 1:
+        for job in jobs:
+            fits[job] = _fit_seed(*args(*job), None, job == ("mdbp_rgbd", 0))
+            report(job, fits[job])
+    else:
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        say(f"[{name}] training {len(jobs)} DbP models, {workers} at a time")
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            pending = {pool.submit(_fit_seed, *args(*job), threads, job == ("mdbp_rgbd", 0)): job for job in jobs}
+            for fut in as_completed(pending):
+                fits[pending[fut]] = fut.result()
+                report(pending[fut], fits[pending[fut]])
+    return {job: r[:2] for job, r in fits.items()}
 
 
 def figures(ev: Evaluation, out: Path, test_ds, net, size) -> list[Path]:

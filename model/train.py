@@ -240,7 +240,7 @@ def _train(roots, cfg, out, registry, promote, resume, progress, say, stop_after
                               drop_last=drop_last)
         test_set = None
 
-    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _schedule(total_steps))
     start_epoch, step, history = 0, 0, []
     if ck:
