@@ -180,6 +180,10 @@ class TrainingSection(Section):
     enabled: bool = True
     # The retraining process the daemon starts; {data} and {config} are filled in. Default: model.train.
     command: list[str] | None = None
+    # The trainer shares the cell's CPU: it gets all cores but one (0) or this many threads, and a lower
+    # priority, so retraining never slows the pick loop (OpenMP threads fighting it for a core run ~9x slower).
+    retrain_threads: int = Field(default=0, ge=0)
+    retrain_nice: int = Field(default=10, ge=0, le=19)
     backbone: str = "small"
     image_size: int = Field(default=64, ge=16, le=1024)
     epochs: int = Field(default=20, ge=1)

@@ -3,6 +3,7 @@ trainer in its own process, polls it between attempts, and picks up the model it
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -42,6 +43,9 @@ class RetrainScheduler:
         cmd = [sys.executable, "-m", "model.train", "--data", str(self.data_dir), "--registry"]
         return cmd + (["--config", cfg_path] if cfg_path else [])
 
+    def trainer_threads(self) -> int:
+        return self.cfg.training.retrain_threads or max(1, (os.cpu_count() or 1) - 1)
+
     @property
     def running(self) -> bool:
         return self.proc is not None
@@ -63,12 +67,19 @@ class RetrainScheduler:
         logs.mkdir(parents=True, exist_ok=True)
         out = open(logs / f"train-{int(time.time())}.log", "ab")
         cmd = self.command()
+        threads = self.trainer_threads()
+        env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
         # Its own session: a Ctrl-C meant for the daemon's terminal does not kill a training half-way.
         self.proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                     start_new_session=True, cwd=os.getcwd())
+                                     start_new_session=True, cwd=os.getcwd(), env=env)
         out.close()
+        # Lower the trainer's priority below the daemon's at once, while it has one thread: the threads and
+        # loader processes it starts later inherit it.
+        nice = min(19, os.getpriority(os.PRIO_PROCESS, 0) + self.cfg.training.retrain_nice)
+        with contextlib.suppress(ProcessLookupError):
+            os.setpriority(os.PRIO_PROCESS, self.proc.pid, nice)
         self.started_at, self._target_id = time.time(), newest
-        self.log("retrain_start", pid=self.proc.pid, records=newest, command=cmd)
+        self.log("retrain_start", pid=self.proc.pid, records=newest, command=cmd, threads=threads, nice=nice)
 
     def _finished(self, rc: int) -> None:
         took = time.time() - self.started_at

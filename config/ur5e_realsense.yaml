@@ -76,6 +76,8 @@ policy:
 training:
   retrain_every: 500          # retrain after this many new records (in its own process)
   enabled: true
+  retrain_threads: 0          # the trainer's CPU threads; 0: all cores but one, which the pick loop keeps
+  retrain_nice: 10            # the trainer runs this much nicer than the daemon (0-19)
   backbone: resnet18          # small | resnet18 | resnet50 | resnet101
   image_size: 256             # training resolution (px, square)
   epochs: 20

@@ -23,6 +23,8 @@ class TrainConfig:
     retrain_every: int = 500  # (daemon) new records between retrainings
     enabled: bool = True  # (daemon) retrain at all
     command: tuple[str, ...] | None = None  # (daemon) the retraining command line, if not model.train
+    retrain_threads: int = 0  # (daemon) the trainer's CPU threads; 0: all cores but one, kept for the pick loop
+    retrain_nice: int = 10  # (daemon) the trainer's niceness (0-19), so the pick loop comes first
     backbone: str = "small"  # small | resnet18 | resnet34 | resnet50 | resnet101
     image_size: int = 64  # training width (px); the height keeps the camera's aspect ratio
     epochs: int = 20
@@ -62,6 +64,8 @@ class TrainConfig:
             ("image_size", 16 <= self.image_size <= 1024, "between 16 and 1024"),
             ("epochs", self.epochs >= 1, ">= 1"), ("batch_size", self.batch_size >= 1, ">= 1"),
             ("retrain_every", self.retrain_every >= 1, ">= 1"),
+            ("retrain_threads", self.retrain_threads >= 0, ">= 0"),
+            ("retrain_nice", 0 <= self.retrain_nice <= 19, "between 0 and 19"),
             ("lr", self.lr > 0, "> 0"), ("weight_decay", self.weight_decay >= 0, ">= 0"),
             ("lambda_pos", self.lambda_pos >= 0, ">= 0"), ("lambda_neg", self.lambda_neg >= 0, ">= 0"),
             ("lambda_v", self.lambda_v >= 0, ">= 0"), ("nll_beta", 0 <= self.nll_beta <= 1, "between 0 and 1"),

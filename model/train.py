@@ -43,7 +43,7 @@ from model.registry import Registry
 
 EXIT_OK, EXIT_FAILED, EXIT_CONFIG, EXIT_DATA = 0, 1, 2, 3
 # Settings that change what is learnt: a checkpoint resumes only if these match.
-_IDENTITY_SKIP = {"retrain_every", "enabled", "device", "num_workers", "cache", "cache_max_mb", "eval_every"}
+_IDENTITY_SKIP = {"retrain_every", "enabled", "retrain_threads", "retrain_nice", "device", "num_workers", "cache", "cache_max_mb", "eval_every"}
 
 
 @dataclass

@@ -177,8 +177,10 @@ def test_unsafe_config_refuses_to_start(tmp_path):
 
 
 TRAINER = textwrap.dedent("""
-    import json, sys, pathlib, sqlite3
+    import json, os, sys, pathlib, sqlite3
     data = pathlib.Path(sys.argv[1])
+    (data / "trainer-env.json").write_text(json.dumps(
+        {"nice": os.getpriority(os.PRIO_PROCESS, 0), "omp": os.environ.get("OMP_NUM_THREADS")}))
     n = sqlite3.connect(data / "store.sqlite").execute("select count(*) from records").fetchone()[0]
     (data / "registry").mkdir(exist_ok=True)
     (data / "registry" / "current.json").write_text(json.dumps(
@@ -189,12 +191,16 @@ TRAINER = textwrap.dedent("""
 def test_retrain_hook_runs_in_its_own_process_and_reports(tmp_path):
     (tmp_path / "trainer.py").write_text(TRAINER)
     d = instant_dict(tmp_path / "data")
-    d["training"].update(enabled=True, retrain_every=10, command=["{python}", str(tmp_path / "trainer.py"), "{data}"])
+    d["training"].update(enabled=True, retrain_every=10, command=["{python}", str(tmp_path / "trainer.py"), "{data}"],
+                         retrain_nice=7, retrain_threads=3)
     cfg = write_config(tmp_path, d)
     p = start(cfg, tmp_path / "data")
     try:
         s = wait_for(lambda: (lambda s: s if s["retrain"]["model_version"] else None)(status(tmp_path / "data")),
                      what="a retrained model")
+        # The trainer yields the CPU to the pick loop: lower priority, the configured thread count.
+        env = json.loads((tmp_path / "data" / "trainer-env.json").read_text())
+        assert env == {"nice": os.getpriority(os.PRIO_PROCESS, 0) + 7, "omp": "3"}
         assert s["retrain"]["model_metrics"]["test_rmse_mm"] == 12.5
         assert s["retrain"]["last"]["status"] == "ok" and s["retrain"]["last"]["last_id"] >= 10
         out = subprocess.run([sys.executable, "-m", "cell.cli", "status", "--data", str(tmp_path / "data")],
