@@ -3,9 +3,9 @@ trainer in its own process, polls it between attempts, and picks up the model it
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -69,15 +69,14 @@ class RetrainScheduler:
         cmd = self.command()
         threads = self.trainer_threads()
         env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+        nice = self.cfg.training.retrain_nice
+        # coreutils' nice lowers the priority before the trainer starts, so its threads and loader processes
+        # inherit it (renicing afterwards would race them; preexec_fn is unsafe in a threaded daemon).
+        launch = ["nice", "-n", str(nice), *cmd] if nice and shutil.which("nice") else cmd
         # Its own session: a Ctrl-C meant for the daemon's terminal does not kill a training half-way.
-        self.proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+        self.proc = subprocess.Popen(launch, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                      start_new_session=True, cwd=os.getcwd(), env=env)
         out.close()
-        # Lower the trainer's priority below the daemon's at once, while it has one thread: the threads and
-        # loader processes it starts later inherit it.
-        nice = min(19, os.getpriority(os.PRIO_PROCESS, 0) + self.cfg.training.retrain_nice)
-        with contextlib.suppress(ProcessLookupError):
-            os.setpriority(os.PRIO_PROCESS, self.proc.pid, nice)
         self.started_at, self._target_id = time.time(), newest
         self.log("retrain_start", pid=self.proc.pid, records=newest, command=cmd, threads=threads, nice=nice)
 
