@@ -164,12 +164,22 @@ def evaluate_dataset(preset: Preset, name: str, data_dir: Path, out: Path, seed:
         f"{ev.rows['autoencoder_bc']['rmse_mm']:.1f} mm ({time.monotonic() - t0:.0f} s)")
 
     jobs = [(method, s) for method in DBP_METHODS for s in range(preset.seeds)]
-    fits = _fit_all(preset, jobs, data_dir, base, out / "models" / name, train_ds.size, device, say, name)
-    panel_net = None
+    kept = {}  # of the networks, only the qualitative panel's (M-DbP RGB-D, first seed) is kept
+
+    def fitted(job, net, secs):
+        p = points(net, test_set)
+        say(f"[{name}] {job[0]} seed {seed + job[1]}: {point_metrics(p['z_hat'], z_te)['rmse_mm']:.1f} mm "
+            f"({secs:.0f} s)")
+        if job == ("mdbp_rgbd", 0):
+            kept["panel"] = net
+        return p
+
+    fits = _fit_all(preset, jobs, data_dir, base, out / "models" / name, device, say, name, fitted)
+    panel_net = kept["panel"]
     for method in DBP_METHODS:
         per_seed, curves = [], []
         for s in range(preset.seeds):
-            p, net = fits[method, s]
+            p = fits[method, s]
             m = point_metrics(p["z_hat"], z_te)
             m["gt_rmse_mm"] = point_metrics(p["z_hat"], p["gt"])["rmse_mm"]
             per_seed.append(m)
@@ -177,8 +187,6 @@ def evaluate_dataset(preset: Preset, name: str, data_dir: Path, out: Path, seed:
             if s == 0:
                 ev.errors[method] = (p["z_hat"] - z_te) * 1000
                 ev.studentised[method] = (p["z_hat"] - z_te) / np.sqrt(p["v_hat"])
-                if method == "mdbp_rgbd":
-                    panel_net = net
         ev.rows[method] = combine_seeds(per_seed)
         ev.rows[method]["gt_rmse_mm"] = float(np.mean([m["gt_rmse_mm"] for m in per_seed]))
         ev.discard[method] = curves
@@ -186,62 +194,43 @@ def evaluate_dataset(preset: Preset, name: str, data_dir: Path, out: Path, seed:
     return ev
 
 
-def _fit_seed(data_dir: Path, cfg_dict: dict, out: Path, size, threads: int | None, keep_net: bool):
-    """Train one DbP model and predict at the test grasp points; top-level so a worker process can run it."""
+def _fit_seed(data_dir: Path, cfg_dict: dict, out: Path, threads: int | None):
+    """Train one DbP model; top-level so that a worker process can run it. Returns (network, seconds)."""
     import torch
-    from model.autoencoder import dataset_tensors
     from model.config import TrainConfig
-    from model.metrics import predict_points
     from model.train import train
 
     if threads:
         torch.set_num_threads(threads)
     t0 = time.monotonic()
-    cfg = TrainConfig.from_dict(cfg_dict)
     nets = []
-    train(data_dir, cfg, out=out, registry=None, progress=False, log=lambda m: None, on_finish=nets.append)
-    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    _, test_set = dataset_tensors(data_dir, "test", cfg, size=size)
-    p = predict_points(nets[0].to(device), test_set.batches(torch.arange(len(test_set)), 64), device)
-    return p, (nets[0].cpu() if keep_net else None), time.monotonic() - t0
+    train(data_dir, TrainConfig.from_dict(cfg_dict), out=out, registry=None, progress=False, log=lambda m: None,
+          on_finish=nets.append)
+    return nets[0], time.monotonic() - t0
 
 
-def _fit_all(preset: Preset, jobs, data_dir: Path, base, out: Path, size, device, say, name) -> dict:
-    """Every (method, seed) DbP training. On a CPU the small models use cores poorly one at a time, so
-    `preset.workers` of them train side by side in spawned processes, one thread each; on a GPU (or with
-    one worker) they run here in turn (smoke on 2 cores: 6.6 min instead of 9.3). Each run is seeded; the
-    thread count changes only float rounding, which short trainings amplify to a few per cent per seed."""
+def _fit_all(preset: Preset, jobs, data_dir: Path, base, out: Path, device, say, name, fitted) -> dict:
+    """Train every (method, seed index) DbP model, handing each to `fitted(job, net, seconds)` as it
+    finishes; returns what `fitted` returned, by job. On a CPU the small models use cores poorly one at a
+    time, so `preset.workers` of them train side by side in spawned processes, one thread each; on a GPU
+    (or with one worker) they run here in turn. Each run is seeded; the thread count changes only float
+    rounding, which short trainings amplify to a few per cent per seed."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
-
-    from model.metrics import point_metrics
 
     def args(method, s):
         loss, use_depth = DBP_METHODS[method]
         cfg = {**base.to_dict(), "loss": loss, "use_depth": use_depth, "seed": base.seed + s}
-        return (data_dir, cfg, out / f"{method}_seed{base.seed + s}", size)
-
-    def report(job, result):
-        method, s = job
-        p, _, secs = result
-        say(f"[{name}] {method} seed {base.seed + s}: {point_metrics(p['z_hat'], p['z'])['rmse_mm']:.1f} mm "
-            f"({secs:.0f} s)")
+        return (data_dir, cfg, out / f"{method}_seed{base.seed + s}")
 
     workers = min(preset.workers, os.cpu_count() or 1, len(jobs)) if device.type == "cpu" else 1
-    fits = {}
     if workers <= 1:
-        for job in jobs:
-            fits[job] = _fit_seed(*args(*job), None, job == ("mdbp_rgbd", 0))
-            report(job, fits[job])
-    else:
-        threads = max(1, (os.cpu_count() or 1) // workers)
-        say(f"[{name}] training {len(jobs)} DbP models, {workers} at a time")
-        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-            pending = {pool.submit(_fit_seed, *args(*job), threads, job == ("mdbp_rgbd", 0)): job for job in jobs}
-            for fut in as_completed(pending):
-                fits[pending[fut]] = fut.result()
-                report(pending[fut], fits[pending[fut]])
-    return {job: r[:2] for job, r in fits.items()}
+        return {job: fitted(job, *_fit_seed(*args(*job), None)) for job in jobs}
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    say(f"[{name}] training {len(jobs)} DbP models, {workers} at a time")
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        pending = {pool.submit(_fit_seed, *args(*job), threads): job for job in jobs}
+        return {pending[f]: fitted(pending[f], *f.result()) for f in as_completed(pending)}
 
 
 def figures(ev: Evaluation, out: Path, test_ds, net, size) -> list[Path]:

@@ -43,9 +43,6 @@ class RetrainScheduler:
         cmd = [sys.executable, "-m", "model.train", "--data", str(self.data_dir), "--registry"]
         return cmd + (["--config", cfg_path] if cfg_path else [])
 
-    def trainer_threads(self) -> int:
-        return self.cfg.training.retrain_threads or max(1, (os.cpu_count() or 1) - 1)
-
     @property
     def running(self) -> bool:
         return self.proc is not None
@@ -67,12 +64,13 @@ class RetrainScheduler:
         logs.mkdir(parents=True, exist_ok=True)
         out = open(logs / f"train-{int(time.time())}.log", "ab")
         cmd = self.command()
-        threads = self.trainer_threads()
+        # The trainer leaves the pick loop a core and runs nicer than it.
+        threads = self.cfg.training.retrain_threads or max(1, (os.cpu_count() or 1) - 1)
         env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
-        nice = self.cfg.training.retrain_nice
         # coreutils' nice lowers the priority before the trainer starts, so its threads and loader processes
         # inherit it (renicing afterwards would race them; preexec_fn is unsafe in a threaded daemon).
-        launch = ["nice", "-n", str(nice), *cmd] if nice and shutil.which("nice") else cmd
+        nice = self.cfg.training.retrain_nice if shutil.which("nice") else 0
+        launch = ["nice", "-n", str(nice), *cmd] if nice else cmd
         # Its own session: a Ctrl-C meant for the daemon's terminal does not kill a training half-way.
         self.proc = subprocess.Popen(launch, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                      start_new_session=True, cwd=os.getcwd(), env=env)

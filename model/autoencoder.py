@@ -11,7 +11,7 @@ import torch
 from model.config import TrainConfig
 from model.data import PokeDataset, TensorSet, augment
 from model.network import build_network
-from model.train import optimise
+from model.train import adamw, optimise
 
 
 def reconstruction_loss(z_hat: torch.Tensor, depth: torch.Tensor, scale: float) -> torch.Tensor:
@@ -24,7 +24,7 @@ def reconstruction_loss(z_hat: torch.Tensor, depth: torch.Tensor, scale: float) 
 def train_autoencoder(train: TensorSet, depth_ref: float, cfg: TrainConfig, log=print) -> torch.nn.Module:
     torch.manual_seed(cfg.seed)
     net = build_network(cfg.backbone, True, cfg.depth_scale, depth_ref, cfg.pretrained, cfg.input_skip)
-    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
+    opt = adamw(net, cfg)
     steps = cfg.epochs * max(1, len(train) // cfg.batch_size)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=steps, pct_start=0.1)
     gen = torch.Generator().manual_seed(cfg.seed)

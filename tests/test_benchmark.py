@@ -12,7 +12,8 @@ from model.report import METHODS, validate_results
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench")
-    preset = Preset(picks={"consumer": 600, "adversarial": 600}, camera_px=64, n_items=(3, 4), seeds=3, ae_epochs=1, workers=2,
+    preset = Preset(picks={"consumer": 600, "adversarial": 600}, camera_px=64, n_items=(3, 4), seeds=3, ae_epochs=1,
+                    workers=2,  # the side-by-side path the smoke preset takes on a CPU
                     train=dict(backbone="small", image_size=16, epochs=1, batch_size=32, lr=3e-3, num_workers=0,
                                cache="always", min_train=8))
     messages = []

@@ -107,8 +107,8 @@ def run_foreground(em: Emulator) -> None:
         em.start()
         print(f"UR emulator on {em.host}: RTDE {em.ports['rtde']}, dashboard {em.ports['dashboard']}, "
               f"script {em.ports['script']}, admin {em.ports['admin']}. Ctrl-C stops it.", flush=True)
-        while not done.wait(0.5):
-            pass
+        while not done.is_set():
+            done.wait(0.5)  # a timed wait, so the signal handlers run promptly
     finally:
         em.stop()
         for s, h in previous.items():

@@ -64,7 +64,7 @@ class FlatWorld:
         return s  # the box world seals wherever a whole top face is under the cup
 
     def end_touch(self) -> None:
-        pass
+        """Nothing to forget: begin_touch draws nothing in this world (BinContact's does)."""
 
     def holds(self, vacuum: float) -> bool:
         return True  # boxes weigh nothing here

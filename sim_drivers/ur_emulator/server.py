@@ -8,6 +8,7 @@ realtime state stream a real controller also sends on 30003 is never read by ur_
 
 from __future__ import annotations
 
+import contextlib
 import ipaddress
 import json
 import logging
@@ -291,10 +292,8 @@ class Emulator:
         with self._clients_lock:
             socks = [s for k in kinds for s in self._clients[k]]
         for s in socks:
-            try:
+            with contextlib.suppress(OSError):  # already closed by the client
                 s.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
         return len(socks)
 
     def admin(self, req: dict):

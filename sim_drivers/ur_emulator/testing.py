@@ -4,6 +4,7 @@ one emulator runs at a time: tests that use it must not run in parallel with eac
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -26,11 +27,9 @@ def other_addresses() -> list[str]:
 
 def _die_with_parent() -> None:
     """Linux: SIGTERM the emulator when its parent dies (ur_rtde can abort the test process outright)."""
-    try:
+    with contextlib.suppress(OSError, AttributeError):  # not glibc: the parent's own cleanup must do
         import ctypes
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
 
 
 class EmulatorProcess:
