@@ -3,6 +3,7 @@ trainer in its own process, polls it between attempts, and picks up the model it
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -15,6 +16,10 @@ from typing import Any, Callable
 
 from cell.config import Config
 from cell.store import Store
+from model.parent_watch import ENV as PARENT_ENV
+from model.parent_watch import alive, identity
+
+RETRY_BASE_S, RETRY_MAX_S = 30.0, 3600.0  # pause after a failed retrain: doubles per failure, up to an hour
 
 
 def current_model(data_dir: Path) -> dict[str, Any] | None:
@@ -34,6 +39,25 @@ class RetrainScheduler:
         self.last = store.get_meta_json("retrain", {"last_id": 0})
         self.model = current_model(self.data_dir)
         self.on_model: Callable[[dict[str, Any]], None] | None = None
+        self.retry_at = 0.0  # after a failed retrain, not before this (time.time())
+        self._reap_stale()
+
+    def _reap_stale(self) -> None:
+        """A trainer left by a daemon that was killed (it should have ended with it: model.parent_watch)
+        would hold the training lock and fail every retrain after; stop it before anything starts."""
+        stale = self.store.get_meta_json("retrain_proc")
+        if stale and alive(stale["ident"]):
+            pid = int(stale["ident"].split(":")[0])
+            self.log("retrain_reap", pid=pid)
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(pid, signal.SIGTERM)
+                deadline = time.monotonic() + 10
+                while alive(stale["ident"]) and time.monotonic() < deadline:
+                    time.sleep(0.1)
+                if alive(stale["ident"]):
+                    os.killpg(pid, signal.SIGKILL)
+        if stale:
+            self.store.set_meta("retrain_proc", None)
 
     def command(self) -> list[str]:
         t = self.cfg.training
@@ -56,7 +80,7 @@ class RetrainScheduler:
             self._finished(rc)
         t = self.cfg.training
         newest = self.store.last_id()
-        if t.enabled and newest - int(self.last.get("last_id", 0)) >= t.retrain_every:
+        if t.enabled and newest - int(self.last.get("last_id", 0)) >= t.retrain_every and time.time() >= self.retry_at:
             self._start(newest)
 
     def _start(self, newest: int) -> None:
@@ -66,7 +90,7 @@ class RetrainScheduler:
         cmd = self.command()
         # The trainer leaves the pick loop a core and runs nicer than it.
         threads = self.cfg.training.retrain_threads or max(1, (os.cpu_count() or 1) - 1)
-        env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+        env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), PARENT_ENV: identity()}
         # coreutils' nice lowers the priority before the trainer starts, so its threads and loader processes
         # inherit it (renicing afterwards would race them; preexec_fn is unsafe in a threaded daemon).
         nice = self.cfg.training.retrain_nice if shutil.which("nice") else 0
@@ -76,13 +100,19 @@ class RetrainScheduler:
                                      start_new_session=True, cwd=os.getcwd(), env=env)
         out.close()
         self.started_at, self._target_id = time.time(), newest
+        self.store.set_meta("retrain_proc", {"ident": identity(self.proc.pid)})  # for the next daemon to reap
         self.log("retrain_start", pid=self.proc.pid, records=newest, command=cmd, threads=threads, nice=nice)
 
     def _finished(self, rc: int) -> None:
         took = time.time() - self.started_at
-        self.last = {"last_id": self._target_id, "time": time.time(), "status": "ok" if rc == 0 else f"failed ({rc})",
-                     "seconds": round(took, 1)}
+        failures = 0 if rc == 0 else int(self.last.get("failures", 0)) + 1
+        # A failed retrain leaves last_id where it was (its batch is retried), after a growing pause.
+        self.last = {"last_id": self._target_id if rc == 0 else int(self.last.get("last_id", 0)),
+                     "time": time.time(), "status": "ok" if rc == 0 else f"failed ({rc})",
+                     "seconds": round(took, 1), "failures": failures}
+        self.retry_at = time.time() + min(RETRY_MAX_S, RETRY_BASE_S * 2 ** (failures - 1)) if failures else 0.0
         self.proc = None
+        self.store.set_meta("retrain_proc", None)
         model = current_model(self.data_dir)
         if model is not None and model != self.model:
             self.model = model
@@ -100,6 +130,8 @@ class RetrainScheduler:
             except subprocess.TimeoutExpired:
                 os.killpg(self.proc.pid, signal.SIGKILL)
             self.log("retrain_stopped")
+        if self.proc is not None:
+            self.store.set_meta("retrain_proc", None)
         self.proc = None
 
     def status(self) -> dict[str, Any]:

@@ -49,6 +49,11 @@ class EndOfRecording(RecordingError):
     """A recording (or replayed store) has played to its end and is not set to loop."""
 
 
+class RecordingDamaged(RecordingError):
+    """A recording is truncated or otherwise damaged: it cannot be played to its end (never reported as
+    an `EndOfRecording`, which means the recording is complete)."""
+
+
 # ------------------------------------------------------------------------------------------ dataclasses
 @dataclass(frozen=True)
 class Intrinsics:

@@ -9,12 +9,18 @@ the colour camera's z by well under a millimetre at bin range.
 Live cameras: a read that times out raises `CameraTimeout`; after `reset_after` timeouts in a row the
 camera is hardware-reset and reconnected with exponential backoff (`Disconnected` if it never returns).
 Recordings play frame by frame in non-real-time mode (every frame, at the reader's pace: see
-`_Playback`) and raise `EndOfRecording` at their end unless `loop` is set.
+`_Playback`) and raise `EndOfRecording` at their end unless `loop` is set. A recording that is cut short
+raises `RecordingDamaged` instead: librealsense 2.59 plays a .db3 with its last bytes missing as if it
+were whole (every frame, or fewer, then a normal stop) or fails to open it, so the file's own structure
+is checked before it is played (`check_recording_file`), and at its end the frames that arrived are
+counted against those the .db3 holds.
 """
 
 from __future__ import annotations
 
 import contextlib
+import re
+import sqlite3
 import threading
 import time
 from collections import deque
@@ -24,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from drivers.base import (Camera, CameraTimeout, Disconnected, DriverError, EndOfRecording, Frame,
-                          Intrinsics, RecordingError)
+                          Intrinsics, RecordingDamaged, RecordingError)
 
 INSTALL_HINT = "pip install 'dbp-cell[realsense]'"
 RECORDING_SUFFIXES = (".db3", ".bag")
@@ -113,6 +119,110 @@ def color_to_rgb(frame, rs) -> np.ndarray:
     raise DriverError(f"unsupported colour format {fmt} (use rgb8, bgr8, rgba8, bgra8 or yuyv)")
 
 
+# ------------------------------------------------------------------------------ recording integrity
+SQLITE_MAGIC = b"SQLite format 3\x00"
+ROSBAG_MAGIC = b"#ROSBAG V2.0\n"
+BAG_HEADER, BAG_CHUNK_INFO, BAG_CONNECTION = b"\x03", b"\x06", b"\x07"  # ROS 1 bag record "op" codes
+
+
+def _truncated(path: Path, detail: str) -> RecordingDamaged:
+    return RecordingDamaged(f"{path}: damaged recording: truncated ({detail})")
+
+
+def check_recording_file(path: str | Path) -> None:
+    """Raises `RecordingDamaged` when a recording's own structure says that its end is missing.
+
+    .db3 (rosbag2, an SQLite database): the header's page count times its page size is the file's
+    length (SQLite keeps that count valid whenever its "version-valid-for" field equals the change
+    counter; otherwise the length must be a whole number of pages). .bag (ROS 1 bag 2.0): the header
+    points at the index that rosbag writes at the tail on close (connection and chunk-info records); it
+    must be there, whole, with as many records as the header counts. Other content is left to
+    librealsense to judge. Reads at most the header and the .bag's index, so it is cheap on any size."""
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+        with path.open("rb") as f:
+            head = f.read(100)
+            if head.startswith(SQLITE_MAGIC) and len(head) < 100:
+                raise _truncated(path, f"{size} bytes, shorter than an SQLite header")
+            if head.startswith(SQLITE_MAGIC):
+                _check_sqlite(path, head, size)
+            elif head.startswith(ROSBAG_MAGIC):
+                _check_rosbag(path, f, size)
+    except OSError as exc:
+        raise RecordingError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+
+
+def _check_sqlite(path: Path, head: bytes, size: int) -> None:
+    page = int.from_bytes(head[16:18], "big")
+    page = 65536 if page == 1 else page
+    if page < 512 or page & (page - 1):
+        return  # not a sane header: librealsense reports the file as unplayable
+    change, pages, valid_for = (int.from_bytes(head[a:a + 4], "big") for a in (24, 28, 92))
+    if pages and change == valid_for:
+        expected = pages * page
+        if size < expected:
+            raise _truncated(path, f"{size} of its {expected} bytes: the last {expected - size} are missing")
+    elif size % page:
+        raise _truncated(path, f"{size} bytes is not a whole number of its {page}-byte pages")
+
+
+def _bag_record(f, size: int) -> tuple[dict[str, bytes], int] | None:
+    """The header fields of the ROS 1 bag record at `f`'s position, skipping its data; None at a clean
+    end of file; raises EOFError when the record runs past the end."""
+    start = f.tell()
+    raw = f.read(4)
+    if not raw:
+        return None
+    if len(raw) < 4:
+        raise EOFError(start)
+    n = int.from_bytes(raw, "little")
+    if start + 4 + n + 4 > size:
+        raise EOFError(start)
+    header, fields, i = f.read(n), {}, 0
+    while i + 4 <= n:
+        k = int.from_bytes(header[i:i + 4], "little")
+        name, _, value = header[i + 4:i + 4 + k].partition(b"=")
+        fields[name.decode("latin-1")] = value
+        i += 4 + k
+    data_len = int.from_bytes(f.read(4), "little")
+    if f.tell() + data_len > size:
+        raise EOFError(start)
+    f.seek(data_len, 1)
+    return fields, start
+
+
+def _check_rosbag(path: Path, f, size: int) -> None:
+    f.seek(len(ROSBAG_MAGIC))
+    try:
+        rec = _bag_record(f, size)
+    except EOFError:
+        raise _truncated(path, f"{size} bytes, its bag header record is cut off") from None
+    if rec is None or rec[0].get("op") != BAG_HEADER:
+        return  # not a bag header: librealsense reports the file as unplayable
+    fields = rec[0]
+    index_pos = int.from_bytes(fields.get("index_pos", b""), "little")
+    conns = int.from_bytes(fields.get("conn_count", b""), "little")
+    chunks = int.from_bytes(fields.get("chunk_count", b""), "little")
+    if index_pos == 0:
+        raise RecordingDamaged(f"{path}: damaged recording: the bag has no index (it was never closed, or "
+                               "it is truncated)")
+    if index_pos >= size:
+        raise _truncated(path, f"{size} bytes; its index starts at byte {index_pos}")
+    f.seek(index_pos)
+    seen_conns = seen_chunks = 0
+    try:
+        while (rec := _bag_record(f, size)) is not None:
+            op = rec[0].get("op")
+            seen_conns += op == BAG_CONNECTION
+            seen_chunks += op == BAG_CHUNK_INFO
+    except EOFError as exc:
+        raise _truncated(path, f"{size} bytes; its index record at byte {exc.args[0]} is cut off") from None
+    if seen_conns < conns or seen_chunks < chunks:
+        raise _truncated(path, f"its index lists {seen_conns} of {conns} connections and {seen_chunks} of "
+                               f"{chunks} chunks")
+
+
 class _Live:
     """A live camera through an rs.pipeline, whose syncer pairs depth and colour; `next` returns the
     newest pair it has not returned before."""
@@ -171,10 +281,13 @@ class _Playback:
 
     def __init__(self, rs, path: Path, fps: int = 30):
         self.rs, self.path = rs, path
+        check_recording_file(path)
         self.context = rs.context()
         try:
             self.device = self.context.load_device(str(path))
         except RuntimeError as exc:
+            if "malformed" in str(exc):  # a database that SQLite itself finds damaged
+                raise RecordingDamaged(f"{path}: damaged recording: it cannot be opened ({exc})") from None
             raise RecordingError(f"{path}: cannot be played: it is damaged or not a RealSense recording "
                                  f"({exc})") from None
         self.playback = self.device.as_playback()
@@ -187,6 +300,7 @@ class _Playback:
         self._bounded = False  # until every sensor runs, never block librealsense (resume() waits for it)
         self._pending = {True: deque(), False: deque()}  # is_depth -> frames waiting for a partner
         self._closed = False
+        self.arrived = {True: 0, False: 0}  # is_depth -> frames librealsense has played
         self._sensors = [dsensor] if dsensor is csensor else [dsensor, csensor]
         self.playback.pause()  # start every sensor before the first frame is read, or its frames are lost
         if dsensor is csensor:
@@ -212,12 +326,17 @@ class _Playback:
         missing = [k for k in ("depth", "color") if k not in found]
         if missing:
             raise RecordingError(f"{self.path}: has no {' or '.join(missing)} stream")
+        # rosbag topics of the played streams: /device_<d>/sensor_<i>/<Name>_<index>/image/data[/...]
+        self._topics = {k == "depth": re.compile(rf"/device_\d+/sensor_{i}/{re.escape(p.stream_name())}_"
+                                                  rf"{p.stream_index()}/image/data(/|$)")
+                        for k, (p, i) in found.items()}
         # One Python object per sensor, so that "the same sensor" is an identity test.
         return {k: (prof, sensors[i]) for k, (prof, i) in found.items()}
 
     def _on_frame(self, frame) -> None:  # on librealsense's playback thread
         frame.keep()
         with self._cv:
+            self.arrived[frame.is_depth_frame()] += 1
             while self._bounded and len(self._arrived) >= self.HANDOFF and not self._closed:
                 self._cv.wait(0.05)
             self._arrived.append(frame)
@@ -269,6 +388,46 @@ class _Playback:
         stopped = self.playback.current_status() == self.rs.playback_status.stopped
         with self._cv:  # next() has already paired whatever could be paired
             return stopped and not self._arrived
+
+    def stored_frames(self) -> dict[bool, int] | None:
+        """Frames the .db3 holds for the played depth and colour streams (is_depth -> count), read with
+        sqlite3 (read-only, immutable); None where that cannot be told (a .bag, unknown topic names).
+        Raises `RecordingDamaged` when SQLite finds the database damaged."""
+        try:
+            with self.path.open("rb") as f:
+                if f.read(len(SQLITE_MAGIC)) != SQLITE_MAGIC:
+                    return None
+            conn = sqlite3.connect(f"{self.path.resolve().as_uri()}?mode=ro&immutable=1", uri=True)
+            try:
+                rows = conn.execute("SELECT t.name, COUNT(m.id) FROM topics t JOIN messages m ON m.topic_id = t.id"
+                                    " WHERE t.name LIKE '%/image/data%' GROUP BY t.id").fetchall()
+            finally:
+                conn.close()
+        except OSError as exc:
+            raise RecordingError(f"{self.path}: cannot be read ({exc.strerror or exc})") from None
+        except sqlite3.DatabaseError as exc:
+            raise RecordingDamaged(f"{self.path}: damaged recording: its database cannot be read ({exc})") from None
+        counts = {}
+        for is_depth, pattern in self._topics.items():
+            matches = [n for name, n in rows if pattern.match(name)]
+            if len(matches) != 1:
+                return None
+            counts[is_depth] = matches[0]
+        return counts
+
+    def check_played_whole(self) -> None:
+        """At the end of playback: `RecordingDamaged` when fewer frames were played than the file holds
+        (librealsense stops quietly where it cannot read on)."""
+        stored = self.stored_frames()
+        if stored is None:
+            return
+        with self._cv:
+            arrived = dict(self.arrived)
+        short = [f"{arrived[d]} of {stored[d]} {'depth' if d else 'colour'} frames" for d in (True, False)
+                 if arrived[d] < stored[d]]
+        if short:
+            raise RecordingDamaged(f"{self.path}: damaged recording: playback stopped after {' and '.join(short)} "
+                                   "(the file is truncated or damaged)")
 
     def close(self) -> None:
         with self._cv:
@@ -403,6 +562,7 @@ class RealSenseCamera(Camera):
                 self.frames_read += 1
                 return self._convert(frames)
             if self.is_playback and self._source.ended():
+                self._source.check_played_whole()  # a recording cut short is damaged, not at its end
                 if not self.loop:
                     raise EndOfRecording(f"{self.recording}: end of recording after {self.frames_read} frames")
                 self._source.close()

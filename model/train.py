@@ -39,6 +39,7 @@ from model.io import atomic_torch_save, atomic_write_json, save_model
 from model.losses import dbp_loss, gather_at
 from model.metrics import predict_points, summarise
 from model.network import build_network, count_parameters
+from model.parent_watch import watch_parent
 from model.registry import Registry
 
 EXIT_OK, EXIT_FAILED, EXIT_CONFIG, EXIT_DATA = 0, 1, 2, 3
@@ -407,6 +408,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    watch_parent()  # started by the cell daemon: end with it
     main_rank = int(os.environ.get("RANK", 0)) == 0
     summary: dict = {}
     try:

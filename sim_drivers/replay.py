@@ -1,9 +1,15 @@
 """Replay drivers: a dataset store (docs/store.md) played back so the whole loop runs on a recording.
 
 `ReplayCamera` returns the stored frames in record order; `ReplayArm` and `ReplayGripper` return the
-stored contact results (joint angles, stop reason, force, vacuum) in the same order, one per
-`descend_until_contact`. With the original config (same policy seed) the loop commands the same pokes
-and rebuilds the same labels from the replayed joint angles. Motions are instantaneous no-ops.
+stored contact results (joint angles, stop reason, force, vacuum) of the same records. With the original
+config (same policy seed) the loop commands the same pokes and rebuilds the same labels from the replayed
+joint angles. Motions are instantaneous no-ops.
+
+Camera and arm built from one config play one shared tape, so they cannot drift apart: the camera moves
+it on (one record per `read()`), and each `descend_until_contact` replays the contact of the record whose
+frame the camera read last, once. A frame that fails to load, or that the loop never pokes (a bin swap),
+is passed over with its contact; a descent with no fresh frame is refused as out of step. An arm with a
+tape of its own (no replay camera on it) moves it on itself, one record per descent.
 
 The store is read directly with sqlite3 (read-only) and numpy, per docs/store.md format 1: sim_drivers
 do not depend on `cell`. Every frame file is checked against its SHA-256 before it is used. At the end
@@ -17,6 +23,8 @@ import hashlib
 import io
 import json
 import sqlite3
+import threading
+import weakref
 from pathlib import Path
 from typing import Any
 
@@ -37,8 +45,12 @@ class StoreTape:
         self._db: sqlite3.Connection | None = None
         self._last_id = 0
         self.played = 0
+        self._users: set[int] = set()  # the drivers that have it open (one tape may serve camera and arm)
+        self.camera_drives = False  # a replay camera reads this tape: it moves it on, the arm follows
+        self.frame_record: dict[str, Any] | None = None  # the record of the frame read last, until poked
 
-    def open(self) -> None:
+    def open(self, user: object | None = None) -> None:
+        self._users.add(id(user))
         if self._db is not None:
             return
         db = self.root / "store.sqlite"
@@ -62,10 +74,15 @@ class StoreTape:
             raise RecordingError(f"{self.root}: the store has no records to replay")
         self._db, self._last_id = conn, 0
 
-    def close(self) -> None:
+    def close(self, user: object | None = None) -> None:
+        """Closes the tape once its last user has closed it (the position is kept until then)."""
+        self._users.discard(id(user))
+        if self._users:
+            return
         if self._db is not None:
             self._db.close()
             self._db = None
+        self.frame_record = None
 
     def first(self) -> dict[str, Any]:
         """The first record's cell and intrinsics, without moving the tape."""
@@ -108,25 +125,45 @@ def _store_dir(cfg) -> Path:
     return Path(cfg.camera.recording)
 
 
+# id(config) -> (a weak reference to that config, its tape): the replay camera and arm that one config
+# builds (cell.hardware builds each driver from the whole config) find the same tape here.
+_SHARED: dict[int, tuple[weakref.ref, StoreTape]] = {}
+_SHARED_LOCK = threading.Lock()
+
+
+def shared_tape(cfg) -> StoreTape:
+    """The one tape of `cfg`'s store that every replay driver built from this config object plays."""
+    root = _store_dir(cfg)
+    with _SHARED_LOCK:
+        for key in [k for k, (ref, _) in _SHARED.items() if ref() is None]:
+            del _SHARED[key]
+        entry = _SHARED.get(id(cfg))
+        if entry is None or entry[0]() is not cfg:
+            entry = (weakref.ref(cfg), StoreTape(root, cfg.camera.loop))
+            _SHARED[id(cfg)] = entry
+        return entry[1]
+
+
 class ReplayCamera(Camera):
-    def __init__(self, store: str | Path, loop: bool = False):
-        self.tape = StoreTape(store, loop)
+    def __init__(self, store: str | Path, loop: bool = False, tape: StoreTape | None = None):
+        self.tape = tape if tape is not None else StoreTape(store, loop)
+        self.tape.camera_drives = True
         self.serial = ""
         self._intrinsics: Intrinsics | None = None
         self.T_base_cam: np.ndarray | None = None  # as recorded with the current frame
 
     @classmethod
     def from_config(cls, cfg) -> "ReplayCamera":
-        return cls(_store_dir(cfg), loop=cfg.camera.loop)
+        return cls(_store_dir(cfg), loop=cfg.camera.loop, tape=shared_tape(cfg))
 
     def connect(self) -> None:
-        self.tape.open()
+        self.tape.open(self)
         first = self.tape.first()
         self.serial = f"replay:{first['cell_id']}"
         self._intrinsics = Intrinsics.from_dict(first["intrinsics"])
 
     def close(self) -> None:
-        self.tape.close()
+        self.tape.close(self)
 
     @property
     def intrinsics(self) -> Intrinsics:
@@ -135,8 +172,9 @@ class ReplayCamera(Camera):
         return self._intrinsics
 
     def read(self, timeout: float | None = None) -> Frame:
+        self.tape.frame_record = None  # the previous frame's contact is gone with it, poked or not
         rec = self.tape.next()
-        arrays = self.tape.arrays(rec)
+        arrays = self.tape.arrays(rec)  # a frame that fails to load takes its contact with it
         self._intrinsics = Intrinsics.from_dict(rec["intrinsics"])
         self.T_base_cam = np.asarray(rec["T_base_cam"], float).reshape(4, 4)
         gt = {"uid": rec["uid"]}
@@ -145,10 +183,12 @@ class ReplayCamera(Camera):
         if "gt_seg" in arrays:
             gt["segmentation"] = arrays["gt_seg"]
         try:
-            return Frame(arrays["rgb"], arrays["depth"].astype(np.float32, copy=False), self._intrinsics,
-                         self.serial, float(rec["time"]), int(rec["id"]), gt)
+            frame = Frame(arrays["rgb"], arrays["depth"].astype(np.float32, copy=False), self._intrinsics,
+                          self.serial, float(rec["time"]), int(rec["id"]), gt)
         except (KeyError, ValueError) as exc:
             raise RecordingError(f"{self.tape.root}: record {rec['id']} ({rec['uid']}): bad frame ({exc})") from None
+        self.tape.frame_record = rec  # the arm's next descent replays this record's contact
+        return frame
 
 
 class ReplayGripper(Gripper):
@@ -187,10 +227,11 @@ class ReplayGripper(Gripper):
 
 
 class ReplayArm(Arm):
-    """Moves are instantaneous; each descent returns the next stored contact, its pose from FK of q."""
+    """Moves are instantaneous; each descent returns a stored contact (that of the replay camera's last
+    frame, or the next one on a tape of its own), its pose from FK of q."""
 
-    def __init__(self, store: str | Path, robot, home_q, loop: bool = False):
-        self.tape = StoreTape(store, loop)
+    def __init__(self, store: str | Path, robot, home_q, loop: bool = False, tape: StoreTape | None = None):
+        self.tape = tape if tape is not None else StoreTape(store, loop)
         self.robot = robot
         self.q = np.asarray(home_q, float)
         self.pose = robot.fk(self.q)
@@ -201,13 +242,31 @@ class ReplayArm(Arm):
         r = cfg.robot
         calib = read_ur_calibration(r.calibration) if r.calibration else None
         robot = load_robot(r.model, tool_offset=list(r.tool_offset), calibration=calib)
-        return cls(_store_dir(cfg), robot, cfg.arm.home_q, loop=cfg.camera.loop)
+        return cls(_store_dir(cfg), robot, cfg.arm.home_q, loop=cfg.camera.loop, tape=shared_tape(cfg))
 
     def connect(self) -> None:
-        self.tape.open()
+        self.tape.open(self)
 
     def close(self) -> None:
-        self.tape.close()
+        self.tape.close(self)
+
+    def _next_contact(self) -> dict[str, Any]:
+        """The record whose contact this descent replays: that of the camera's last frame (once), or the
+        next on the tape when no replay camera shares it."""
+        tape = self.tape
+        if not tape.camera_drives:
+            return tape.next()
+        if tape._db is None:
+            raise DriverError(f"replay of {tape.root}: connect() first")
+        rec, tape.frame_record = tape.frame_record, None
+        if rec is None:
+            if tape._last_id == 0:
+                why = "no frame has been read yet"
+            else:
+                why = f"no frame was read after record {tape._last_id}, whose contact is used or lost"
+            raise RecordingError(f"{tape.root}: replay arm out of step with the camera: {why}; a descent "
+                                 "replays the contact of the frame read just before it, once")
+        return rec
 
     def joint_positions(self) -> np.ndarray:
         return self.q.copy()  # the last commanded or replayed joint angles (moves are not solved by IK)
@@ -224,7 +283,7 @@ class ReplayArm(Arm):
 
     def descend_until_contact(self, speed: float, max_travel: float, force_threshold: float,
                               gripper: Gripper | None = None) -> ContactResult:
-        rec = self.tape.next()
+        rec = self._next_contact()
         where = f"{self.tape.root}: record {rec['id']} ({rec['uid']})"
         try:
             q = np.asarray(rec["q"], float)

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import json
+import sqlite3
 
-from cell.store import Store, StoreError
+from cell.store import QUARANTINE, Store, StoreError, recover
 
 
 def _open(path):
@@ -33,13 +34,40 @@ def _info(args) -> int:
 def _verify(args) -> int:
     with _open(args.dir) as store:
         problems = store.verify()
-        n = len(store)
+        try:
+            n = len(store)
+        except sqlite3.DatabaseError:
+            n = 0
+        stray = store.unreferenced_files()
+    if stray:
+        print(f"note: {len(stray)} frame file(s) that no record references (an attempt cut off before its "
+              f"commit, moved to {QUARANTINE}/ by the next `cell run`, or files that are not the store's):")
+        for rel in stray[:20]:
+            print(f"  {rel}")
+        if len(stray) > 20:
+            print(f"  ... and {len(stray) - 20} more")
     if problems:
         for p in problems:
             print(p)
         print(f"{args.dir}: {len(problems)} problem(s) in {n} records")
         return 1
     print(f"{args.dir}: all {n} records complete")
+    return 0
+
+
+def _recover(args) -> int:
+    from cell.errors import UserError
+    try:
+        counts = recover(args.dir)
+    except StoreError as exc:
+        raise UserError(str(exc), 1) from None
+    if counts["damaged_database"]:
+        print(f"the damaged database was set aside as {counts['damaged_database']} (not deleted)")
+    print(f"{args.dir}: {counts['recovered']} records rebuilt from their frame files, {counts['present']} "
+          f"already present, {counts['records']} records now")
+    if counts["no_metadata"] or counts["unreadable"]:
+        print(f"  not recoverable: {counts['no_metadata']} frame files without metadata (written before it "
+              f"was stored in them), {counts['unreadable']} unreadable or in the way")
     return 0
 
 
@@ -53,3 +81,7 @@ def register(sub) -> None:
     q = dsub.add_parser("verify", help="exit 0 only when every record is complete")
     q.add_argument("dir", help="the store directory")
     q.set_defaults(func=_verify)
+    q = dsub.add_parser("recover", help="rebuild missing records from the frame files' own metadata "
+                                        "(a damaged or lost database); the cell must be stopped")
+    q.add_argument("dir", help="the store directory")
+    q.set_defaults(func=_recover)

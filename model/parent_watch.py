@@ -1,0 +1,66 @@
+"""A trainer started by the cell daemon ends when the daemon dies, whatever killed it.
+
+The daemon names itself in `DBP_PARENT` as "PID:START" (START: the process's start time in clock ticks
+since boot, from /proc, so a recycled pid is not mistaken for the daemon). When the daemon is our direct
+parent, Linux's PR_SET_PDEATHSIG has the kernel signal us the moment it goes; a watcher thread that checks
+the daemon is still alive covers wrappers in between, the moment before prctl, and other systems. Either
+way the trainer gets SIGTERM, as from `cell stop`, and its checkpoint lets the next retrain resume.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import os
+import signal
+import threading
+
+ENV = "DBP_PARENT"
+PR_SET_PDEATHSIG = 1
+
+
+def process_start_time(pid: int) -> int | None:
+    """The process's start time (clock ticks since boot), or None when no such process runs."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            stat = f.read().decode(errors="replace")
+    except OSError:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return None
+        except PermissionError:
+            pass
+        return 0  # alive; no /proc to tell a recycled pid apart
+    fields = stat[stat.rindex(")") + 2:].split()  # the command name may hold spaces and brackets
+    return None if fields[0] == "Z" else int(fields[19])
+
+
+def identity(pid: int | None = None) -> str:
+    pid = os.getpid() if pid is None else pid
+    return f"{pid}:{process_start_time(pid)}"
+
+
+def alive(ident: str) -> bool:
+    pid, _, start = ident.partition(":")
+    now = process_start_time(int(pid))
+    return now is not None and (now == 0 or str(now) == start)
+
+
+def watch_parent(poll_s: float = 1.0) -> bool:
+    """Arm both guards when started by a daemon (`DBP_PARENT` set); returns whether it did."""
+    ident = os.environ.get(ENV, "")
+    pid = ident.partition(":")[0]
+    if not pid.isdigit():
+        return False
+    if os.getppid() == int(pid):
+        with contextlib.suppress(OSError, AttributeError):  # not Linux: the watcher alone
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+
+    def watch() -> None:
+        while alive(ident):
+            threading.Event().wait(poll_s)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+    return True
