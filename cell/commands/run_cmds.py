@@ -27,14 +27,17 @@ def data_dir_of(args) -> Path:
 def _run(args) -> int:
     from cell.daemon import Daemon, UnsafeConfig
     from cell.control import ControlError as CErr
+    from cell.store import StoreError
     cfg = load_config(args.config)
     try:
         daemon = Daemon(cfg, data_dir=args.data, max_picks=args.max_picks)
     except UnsafeConfig as exc:
         raise _user_error(str(exc), 2)
+    except StoreError as exc:  # a running daemon's store, a damaged or foreign directory: nothing touched
+        raise _user_error(str(exc))
     try:
         return daemon.run()
-    except CErr as exc:
+    except (CErr, StoreError) as exc:
         raise _user_error(str(exc))
 
 
@@ -44,7 +47,10 @@ def _send(cmd: str):
             reply = request(data_dir_of(args), cmd)
         except ControlError as exc:
             raise _user_error(str(exc))
-        print(f"{cmd}: accepted (cell was {reply['state']})")
+        if reply.get("message"):  # nothing to do: the cell is already where the command would take it
+            print(f"{cmd}: {reply['message']}")
+        else:
+            print(f"{cmd}: accepted (cell was {reply['state']})")
         return 0
     return run
 
@@ -62,7 +68,8 @@ def _status(args) -> int:
     m = r.get("model_metrics") or {}
     lines = [
         f"cell {s['cell_id']}  state: {s['state']}" + (f"  ({s['reason']})" if s.get("reason") else ""),
-        f"picks this run: {s['picks']}   records in store: {s['records']}",
+        f"picks this run: {s['picks']}   records in store: {s['records']}"
+        + (f" (+{s['queued']} queued for the writer)" if s.get("queued") else ""),
         f"success rate: {s['success_rate']:.1%}   picks/hour: {s['picks_per_hour']:.0f}",
         f"pick bin: {s['pick_bin']}   place bin: {s['place_bin']}   episode: {s['episode']}   swaps: {s['swaps']}",
         f"training: {'running' if r['running'] else 'idle'}   last retrain: {r['last'].get('status', 'never')}",
@@ -78,8 +85,11 @@ def _reset_bins(args) -> int:
     ddir = data_dir_of(args)
     try:
         if not args.confirm:
-            request(ddir, "reset-bins")
-            print("The cell finishes its attempt, parks and waits: refill the pick bin (A) and empty bin B.")
+            reply = request(ddir, "reset-bins")
+            if reply.get("message"):  # a reset requested earlier is still pending
+                print(reply["message"][0].upper() + reply["message"][1:])
+            else:
+                print("The cell finishes its attempt, parks and waits: refill the pick bin (A) and empty bin B.")
             if not args.yes:
                 if not sys.stdin.isatty():
                     print("Then confirm with: cell reset-bins --confirm")

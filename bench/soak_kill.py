@@ -1,0 +1,152 @@
+"""Kill -9 soak: the collection daemon killed at random instants, some of them during a retrain.
+
+Each round starts `cell run` on one store (instant drivers, retraining every few records with the real
+trainer), waits a random time (or until a retrain is running, then a random time), notes which records a
+reader sees committed, and kills the daemon with SIGKILL. Then it checks what a kill must never cost:
+- records lost: committed records (seen by the reader just before the kill) missing afterwards, or later;
+- stale trainers: a trainer still alive 5 s after its daemon died;
+- verify failures: `cell data verify` not exiting 0.
+Prints those counts; all but kills must be 0 (the exit code says so).
+Run: python3 bench/soak_kill.py [--kills 100] [--seed 0] [--data DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import random
+import signal
+import sqlite3
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from cell.control import ControlError, request  # noqa: E402
+from model.parent_watch import alive  # noqa: E402
+
+
+def soak_config(data: Path, retrain_every: int) -> dict:
+    d = copy.deepcopy(yaml.safe_load((ROOT / "config" / "sim.yaml").read_text()))
+    for section in ("camera", "arm", "gripper"):
+        d[section]["kind"] = "instant"
+    d["cell"]["data_dir"] = str(data)
+    d["sim"]["auto_reset_after_swaps"] = 0
+    # The real trainer, small enough to finish now and then on two cores, long enough to be killed mid-run.
+    d["training"].update(retrain_every=retrain_every, image_size=32, epochs=2, batch_size=16, backbone="small",
+                         retrain_threads=1)
+    return d
+
+
+def committed_uids(data: Path) -> set[str]:
+    """What a reader sees committed now (read-only, as training would read it)."""
+    db = data / "store.sqlite"
+    if not db.exists():
+        return set()
+    conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=10)
+    try:
+        return {r[0] for r in conn.execute("SELECT uid FROM records")}
+    except sqlite3.OperationalError:
+        return set()
+    finally:
+        conn.close()
+
+
+def trainer_ident(data: Path) -> str | None:
+    try:
+        conn = sqlite3.connect(f"file:{data / 'store.sqlite'}?mode=ro", uri=True, timeout=10)
+        row = conn.execute("SELECT value FROM meta WHERE key = 'retrain_proc'").fetchone()
+        conn.close()
+    except sqlite3.Error:
+        return None
+    value = json.loads(row[0]) if row else None
+    return value["ident"] if value else None
+
+
+def status(data: Path) -> dict | None:
+    try:
+        return request(data, "status", timeout=2)
+    except (ControlError, OSError, ValueError):
+        return None
+
+
+def wait(pred, timeout: float) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--kills", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--retrain-every", type=int, default=15)
+    ap.add_argument("--during-retrain", type=float, default=0.3, help="share of kills aimed at a running retrain")
+    ap.add_argument("--data", help="store directory (default: a new temporary one)")
+    args = ap.parse_args(argv)
+    rng = random.Random(args.seed)
+    tmp = tempfile.TemporaryDirectory(prefix="soak-")
+    data = Path(args.data) if args.data else Path(tmp.name) / "data"
+    cfg = Path(tmp.name) / "soak.yaml"
+    cfg.write_text(yaml.safe_dump(soak_config(data, args.retrain_every), sort_keys=False))
+    seen: set[str] = set()  # every uid a reader saw committed
+    lost: set[str] = set()
+    counts = {"kills": 0, "kills_during_retrain": 0, "records_lost": 0, "stale_trainers": 0,
+              "verify_failures": 0, "start_failures": 0}
+    t0 = time.monotonic()
+    for i in range(args.kills):
+        p = subprocess.Popen([sys.executable, "-m", "cell.cli", "run", "--config", str(cfg), "--data", str(data)],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=ROOT)
+        if not wait(lambda: (s := status(data)) is not None and s["state"] == "running", 60):
+            counts["start_failures"] += 1
+            p.kill()
+            err = p.communicate()[1].decode(errors="replace").strip().splitlines()
+            print(f"round {i}: the daemon did not start: {err[-1] if err else p.returncode}", file=sys.stderr)
+            continue
+        aim_retrain = rng.random() < args.during_retrain
+        if aim_retrain:
+            wait(lambda: ((s := status(data)) or {}).get("retrain", {}).get("running"), 30)
+        time.sleep(rng.uniform(0.0, 2.0 if aim_retrain else 1.5))
+        during = bool(((status(data) or {}).get("retrain") or {}).get("running"))
+        before = committed_uids(data)
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+        counts["kills"] += 1
+        counts["kills_during_retrain"] += during
+        seen |= before
+        after = committed_uids(data)
+        lost |= seen - after
+        ident = trainer_ident(data)
+        if ident and not wait(lambda: not alive(ident), 5):
+            counts["stale_trainers"] += 1
+            os.killpg(int(ident.split(":")[0]), signal.SIGKILL)
+        v = subprocess.run([sys.executable, "-m", "cell.cli", "data", "verify", str(data)], capture_output=True,
+                           text=True, cwd=ROOT)
+        if v.returncode != 0:
+            counts["verify_failures"] += 1
+            print(f"round {i}: verify failed:\n{v.stdout}{v.stderr}", file=sys.stderr)
+        print(f"\rkill {i + 1}/{args.kills}: {len(after)} records, {counts['kills_during_retrain']} during retrains, "
+              f"{time.monotonic() - t0:.0f} s", end="", file=sys.stderr, flush=True)
+    print(file=sys.stderr)
+    final = committed_uids(data)
+    counts["records_lost"] = len(lost | (seen - final))
+    counts["records"] = len(final)
+    for k, v in counts.items():
+        print(f"{k}: {v}")
+    ok = all(counts[k] == 0 for k in ("records_lost", "stale_trainers", "verify_failures", "start_failures"))
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,19 @@
+"""The kill -9 soak (bench/soak_kill.py), shortened: slow, run with `python3 -m pytest -m slow`."""
+
+import subprocess
+import sys
+
+import pytest
+
+from conftest import ROOT
+
+
+@pytest.mark.slow
+def test_kill_soak_loses_nothing():
+    out = subprocess.run([sys.executable, str(ROOT / "bench" / "soak_kill.py"), "--kills", "12", "--seed", "3"],
+                         capture_output=True, text=True, cwd=ROOT, timeout=900)
+    counts = dict(line.split(": ") for line in out.stdout.splitlines() if ": " in line)
+    assert int(counts["kills"]) == 12 and int(counts["kills_during_retrain"]) >= 1
+    for key in ("records_lost", "stale_trainers", "verify_failures", "start_failures"):
+        assert counts[key] == "0", out.stdout + out.stderr
+    assert out.returncode == 0
