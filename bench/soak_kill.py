@@ -91,21 +91,29 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--kills", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--retrain-every", type=int, default=15)
-    ap.add_argument("--during-retrain", type=float, default=0.3, help="share of kills aimed at a running retrain")
+    ap.add_argument("--retrain-every", type=int, default=200)
+    ap.add_argument("--during-retrain", type=float, default=0.4, help="share of kills aimed at a running retrain")
     ap.add_argument("--data", help="store directory (default: a new temporary one)")
     args = ap.parse_args(argv)
     rng = random.Random(args.seed)
     tmp = tempfile.TemporaryDirectory(prefix="soak-")
     data = Path(args.data) if args.data else Path(tmp.name) / "data"
-    cfg = Path(tmp.name) / "soak.yaml"
-    cfg.write_text(yaml.safe_dump(soak_config(data, args.retrain_every), sort_keys=False))
+    # Two configs on one store: retraining on (kills aimed at a running trainer) and off (kills of the
+    # pick loop alone; with retraining on, a trainer runs almost all the time on the instant cell).
+    configs = {}
+    for training in (True, False):
+        d = soak_config(data, args.retrain_every)
+        d["training"]["enabled"] = training
+        configs[training] = Path(tmp.name) / f"soak-{'train' if training else 'notrain'}.yaml"
+        configs[training].write_text(yaml.safe_dump(d, sort_keys=False))
     seen: set[str] = set()  # every uid a reader saw committed
     lost: set[str] = set()
     counts = {"kills": 0, "kills_during_retrain": 0, "records_lost": 0, "stale_trainers": 0,
               "verify_failures": 0, "start_failures": 0}
     t0 = time.monotonic()
     for i in range(args.kills):
+        aim_retrain = rng.random() < args.during_retrain
+        cfg = configs[aim_retrain]
         p = subprocess.Popen([sys.executable, "-m", "cell.cli", "run", "--config", str(cfg), "--data", str(data)],
                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=ROOT)
         if not wait(lambda: (s := status(data)) is not None and s["state"] == "running", 60):
@@ -114,7 +122,6 @@ def main(argv: list[str] | None = None) -> int:
             err = p.communicate()[1].decode(errors="replace").strip().splitlines()
             print(f"round {i}: the daemon did not start: {err[-1] if err else p.returncode}", file=sys.stderr)
             continue
-        aim_retrain = rng.random() < args.during_retrain
         if aim_retrain:
             wait(lambda: ((s := status(data)) or {}).get("retrain", {}).get("running"), 30)
         time.sleep(rng.uniform(0.0, 2.0 if aim_retrain else 1.5))

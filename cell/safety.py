@@ -3,7 +3,10 @@
 `SafeArm` wraps any `drivers.base.Arm`; the loop only ever holds the wrapper. Every commanded pose must
 keep the tooltip inside the workspace box, and below the bins' rims only inside a bin (so the tool never
 sweeps through a wall); every speed, acceleration and force threshold must be within the limits.
-`check_config` refuses a configuration whose own numbers break those rules, before anything moves.
+`check_config` refuses a configuration whose own numbers break those rules, before anything moves, and
+one whose pick loop could not work inside them (no room to poke between the walls, a probe that leaves
+the workspace, a simulated camera that sees no bin). `preflight` adds everything else `cell run` builds
+before it opens hardware (the robot model, the drivers, the trainer's settings): `cell check-config`.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from cell.config import Config
 from drivers.base import Arm, ContactResult, Gripper, SafetyViolation
 
 PATH_STEP = 0.01  # m between checked points along a linear move
+FLOOR_SLACK = 0.02  # m the compliant cup may go below a bin's floor (its compression plus braking)
 
 
 @dataclass(frozen=True)
@@ -76,7 +80,7 @@ class SafetyLimits:
         (the compliant cup may compress a little below the floor's surface)."""
         r = self.cup_radius
         return (np.all((pts[:, :2] >= b.lo[:2] + r) & (pts[:, :2] <= b.hi[:2] - r), axis=1)
-                & (pts[:, 2] >= b.lo[2] - 0.02))
+                & (pts[:, 2] >= b.lo[2] - FLOOR_SLACK))
 
     def check_segment(self, a: np.ndarray, b: np.ndarray, what: str) -> None:
         n = max(1, int(np.ceil(np.linalg.norm(b - a) / PATH_STEP)))
@@ -191,4 +195,162 @@ def check_config(cfg: Config, robot=None) -> list[str]:
         home = robot.fk(np.asarray(cfg.arm.home_q, float))[:3, 3]
         if not ws.contains(home):
             problems.append(f"arm.home_q: the home pose puts the tooltip at {np.round(home, 3).tolist()}, outside the workspace")
+    problems += _check_pokes(cfg, limits)
     return problems
+
+
+def _check_pokes(cfg: Config, limits: SafetyLimits) -> list[str]:
+    """The pick loop's own motions must pass the rules above: a poke anywhere the policy may choose, and
+    the probe down to just under the floor. Otherwise every (or every n-th) poke is refused at run time."""
+    problems: list[str] = []
+    ws, p, r = limits.workspace, cfg.policy, limits.cup_radius
+    for name, b in (("bins.pick", cfg.bins.pick), ("bins.place", cfg.bins.place)):
+        box = bin_box(b)
+        inner = min(b.size[0], b.size[1])
+        if 2 * p.wall_margin >= inner:
+            problems.append(f"policy.wall_margin: {p.wall_margin} m from each wall leaves nothing of {name} "
+                            f"({inner} m across) to poke")
+        floor = box.lo[2] - cfg.gripper.compression  # the probe ends the compression under the floor
+        if floor < ws.lo[2] - 1e-9:
+            problems.append(f"gripper.compression: the probe descends to z {floor:.4f} m in {name}, below the "
+                            f"workspace floor safety.workspace.min z {ws.lo[2]} m: every poke would be refused")
+    if cfg.gripper.compression > FLOOR_SLACK:
+        problems.append(f"gripper.compression: {cfg.gripper.compression} m under a bin floor is deeper than the "
+                        f"safety rules allow ({FLOOR_SLACK} m): every poke would be refused")
+    if p.wall_margin < r - 1e-9:
+        problems.append(f"policy.wall_margin: {p.wall_margin} m is less than the suction cup's radius "
+                        f"(gripper.cup_diameter / 2 = {r} m): pokes near a wall would be refused")
+    problems += _check_camera_view(cfg)
+    return problems
+
+
+def _check_camera_view(cfg: Config, n: int = 9) -> list[str]:
+    """With the camera's intrinsics in the config (simulated cameras), each bin's floor must be in view:
+    a camera that sees no bin leaves the policy no pixel to poke and the empty-bin check swapping forever."""
+    c = cfg.camera
+    if c.intrinsics is None or c.kind not in ("sim", "instant", "ur_emulator"):
+        return []  # a real camera reports its intrinsics only once connected
+    from kinematics import CameraModel
+    i = c.intrinsics
+    cam = CameraModel(c.width, c.height, i.fx, i.fy, i.ppx, i.ppy, model=i.model, coeffs=tuple(i.coeffs))
+    T_cam_base = np.linalg.inv(c.T_base_cam.matrix())
+    margin = max(cfg.policy.wall_margin, cfg.gripper.cup_diameter / 2)
+    problems = []
+    for name, b in (("bins.pick", cfg.bins.pick), ("bins.place", cfg.bins.place)):
+        box = bin_box(b)
+        lo, hi = box.lo[:2] + margin, box.hi[:2] - margin
+        if np.any(lo > hi):
+            continue  # no room to poke: reported above
+        gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], n), np.linspace(lo[1], hi[1], n))
+        pts = np.column_stack([gx.ravel(), gy.ravel(), np.full(n * n, box.lo[2])])
+        pc = pts @ T_cam_base[:3, :3].T + T_cam_base[:3, 3]
+        with np.errstate(invalid="ignore", over="ignore"):
+            uv = cam.project(pc)
+            seen = (pc[:, 2] > 0) & np.all((uv >= 0) & (uv <= [c.width - 1, c.height - 1]), axis=1)
+        if not seen.any():
+            problems.append(f"camera.T_base_cam: the camera does not see the floor of {name} (its image would "
+                            f"hold no pixel to poke there, and the bin would look empty forever)")
+    return problems
+
+
+# ---------------------------------------------------------------------------------------- preflight
+# Where a driver-construction error that names no field comes from, by the module that raised it.
+_DRIVER_FIELDS = {"sim_drivers.items": "sim.items", "sim_drivers.sensor": "camera.sensor", "sim_drivers.world": "sim"}
+_SECTIONS = ("cell", "camera", "arm", "gripper", "robot", "bins", "safety", "policy", "training", "sim")
+
+
+def _why(exc: BaseException) -> str:
+    if isinstance(exc, OSError) and exc.filename is not None:
+        return f"{exc.filename}: {exc.strerror or exc}"
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def _lines(exc: BaseException, field: str) -> list[str]:
+    """One problem a line, each starting with a dotted path: a multi-line error (a ConfigError listing
+    several fields) gives its items; a message that names no field gets `field`."""
+    text = str(exc).strip()
+    items = [line.strip() for line in text.splitlines()[1:] if line.strip()] if "\n" in text else []
+    out = []
+    for line in items or [_why(exc)]:
+        head = line.split(" ", 1)[0].rstrip(":")
+        named = head.split(".", 1)[0] in _SECTIONS and "." in head
+        out.append(line if named else f"{field}: {line}")
+    return out
+
+
+def _missing_sdk(exc: BaseException) -> bool:
+    while exc is not None:
+        if isinstance(exc, ImportError):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
+def preflight(cfg: Config) -> tuple[list[str], list[str]]:
+    """Everything `cell run` checks and builds before it opens hardware, as (problems, notes): the robot
+    model, `check_config`, the files the drivers and the trainer will read, the training settings the
+    trainer will refuse, and the drivers themselves, constructed (the simulated world is built; nothing
+    is connected) and closed again. Each problem starts with a field's dotted path. A note is what this
+    machine cannot check (a driver's SDK that is not installed here)."""
+    from pathlib import Path
+
+    from cell.hardware import build_hardware
+    from cell.loop import build_robot
+    from kinematics import read_ur_calibration
+
+    problems: list[str] = []
+    notes: list[str] = []
+    robot, calibration_ok = None, True
+    if cfg.robot.calibration is not None:
+        try:
+            read_ur_calibration(cfg.robot.calibration)
+        except Exception as exc:
+            problems += _lines(exc, "robot.calibration")
+            calibration_ok = False
+    if calibration_ok:
+        try:
+            robot = build_robot(cfg)
+        except Exception as exc:
+            problems += _lines(exc, "robot.model")
+    problems += check_config(cfg, robot)
+
+    d = Path(cfg.cell.data_dir).expanduser()
+    if d.exists() and not d.is_dir():
+        problems.append(f"cell.data_dir: {d} exists and is not a directory")
+    c = cfg.camera
+    replay = "replay" in (c.kind, cfg.arm.kind, cfg.gripper.kind)
+    if c.recording is not None and (replay or c.kind == "realsense"):
+        rec = Path(c.recording).expanduser()
+        if replay and not rec.is_dir():
+            problems.append(f"camera.recording: {rec}: no such store directory")
+        elif replay and not (rec / "store.sqlite").is_file():
+            problems.append(f"camera.recording: {rec}: not a dataset store (no store.sqlite)")
+        elif c.kind == "realsense" and not rec.is_file():
+            problems.append(f"camera.recording: {rec}: no such recording file")
+    t = cfg.training
+    if t.enabled and t.pretrained is not None and not Path(t.pretrained).expanduser().is_file():
+        problems.append(f"training.pretrained: {t.pretrained}: no such weights file")
+    if t.enabled and t.command is None:  # the default trainer, model.train, refuses what TrainConfig does
+        try:
+            from model.config import TrainConfig
+            TrainConfig.from_dict(t.model_dump(mode="json"))
+        except ImportError as exc:
+            notes.append(f"training: not checked: the trainer cannot be imported here ({_why(exc)})")
+        except Exception as exc:
+            problems += _lines(exc, "training")
+
+    if robot is None and any(p.startswith("robot.") for p in problems):
+        notes.append("drivers: not built, the robot model failed")
+        return problems, notes
+    kinds = f"{c.kind} camera, {cfg.arm.kind} arm, {cfg.gripper.kind} gripper"
+    try:
+        hw = build_hardware(cfg)
+    except Exception as exc:
+        if _missing_sdk(exc):
+            notes.append(f"drivers ({kinds}): not built: {_why(exc)}")
+        else:
+            field = _DRIVER_FIELDS.get(type(exc).__module__, f"camera.kind/arm.kind/gripper.kind ({kinds})")
+            problems += _lines(exc, field)
+    else:
+        hw.close()
+    return problems, notes

@@ -239,7 +239,7 @@ class Store:
         self.lock = threading.RLock()
         self._writer_lock = lock
         self._checkpoint = Checkpoint(root)
-        self._next_id = 0
+        self._next_id = self._count = self._last = 0
         self.swept: dict[str, int] = {"deleted_tmp": 0, "quarantined": 0}
 
     @property
@@ -345,6 +345,7 @@ class Store:
             "SELECT COUNT(*), COALESCE(MAX(id), 0), "
             "COALESCE((SELECT seq FROM sqlite_sequence WHERE name = 'records'), 0) FROM records").fetchone()
         self._next_id = max(last, seq) + 1
+        self._count, self._last = count, last
         self._checkpoint.write(count, last)
 
     def _check_checkpoint(self) -> None:
@@ -415,8 +416,9 @@ class Store:
             self._conn.execute(f"INSERT INTO records ({', '.join(names)}) VALUES ({', '.join('?' * len(names))})",
                                [row[n] for n in names])
             self._next_id = max(self._next_id, row["id"]) + 1
-            count, last = self._conn.execute("SELECT COUNT(*), MAX(id) FROM records").fetchone()
-            self._checkpoint.write(count, last)
+            self._count += 1
+            self._last = max(self._last, row["id"])
+            self._checkpoint.write(self._count, self._last)  # counted here: COUNT(*) is a scan
 
     def _write_frame(self, rel: Path, **arrays: np.ndarray | None) -> str:
         buf = io.BytesIO()

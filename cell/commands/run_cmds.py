@@ -35,6 +35,10 @@ def _run(args) -> int:
         raise _user_error(str(exc), 2)
     except StoreError as exc:  # a running daemon's store, a damaged or foreign directory: nothing touched
         raise _user_error(str(exc))
+    except Exception as exc:  # a robot model or driver the config names cannot be built: what check-config says
+        from cell.safety import preflight
+        problems = preflight(cfg)[0] or [f"{type(exc).__name__}: {exc}"]
+        raise _user_error(f"{args.config}: `cell run` refuses this configuration:\n  " + "\n  ".join(problems), 2)
     try:
         return daemon.run()
     except (CErr, StoreError) as exc:
