@@ -169,7 +169,7 @@ def _check_new_store_dir(root: Path) -> None:
                          f"(rebuild its records with `cell data recover {root}`)")
     if (root / f"{DB_NAME}-wal").is_file() and (root / f"{DB_NAME}-wal").stat().st_size:
         raise StoreError(f"{root}: a write-ahead log but {what}: refusing to write to a damaged store")
-    if (root / CHECKPOINT_NAME).exists():
+    if (Checkpoint(root).read() or (0, 0))[0] > 0:
         raise StoreError(f"{root}: its checkpoint counts committed records but it has {what}: "
                          f"refusing to write to a damaged store")
     foreign = sorted(p.name for p in root.iterdir() if p.name not in LAYOUT)

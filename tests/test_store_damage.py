@@ -334,3 +334,14 @@ def test_daemon_pauses_on_a_full_disk_and_resumes_by_itself(tmp_path, monkeypatc
         t.join(20)
     with Store.open(d.data_dir, readonly=True) as s:
         assert len(s) == d.session_picks and s.verify() == []
+
+
+def test_a_store_killed_before_its_first_record_opens_again(tmp_path):
+    Store.open(tmp_path, cell_id="c").close()
+    (tmp_path / DB_NAME).write_bytes(b"")  # killed while SQLite was creating it
+    for side in ("-wal", "-shm"):
+        (tmp_path / f"{DB_NAME}{side}").unlink(missing_ok=True)
+    with Store.open(tmp_path, cell_id="c") as s:
+        rgb, depth = frame()
+        s.append(dict(META, episode=0), rgb, depth)
+        assert len(s) == 1 and s.verify() == []
