@@ -258,7 +258,8 @@ class Store:
     def _open_readonly(cls, root: Path) -> "Store":
         db_path = root / DB_NAME
         if not db_path.is_file():
-            raise StoreError(f"{root}: not a dataset store (no {DB_NAME})")
+            hint = f"; `cell data recover {root}` rebuilds it from the frame files" if _frame_files(root) else ""
+            raise StoreError(f"{root}: not a dataset store (no {DB_NAME}){hint}")
         # mode=ro still needs to create the WAL index beside the database; on a read-only directory or
         # medium that fails, and immutable=1 (no locking, no WAL) is the way to read it.
         for uri in (f"file:{db_path}?mode=ro", f"file:{db_path}?immutable=1"):
@@ -277,7 +278,8 @@ class Store:
                 conn.close()
                 error = exc
                 break
-        raise StoreError(f"{db_path}: damaged or not a store database ({error})")
+        hint = f"; `cell data recover {root}` rebuilds it from the frame files" if _frame_files(root) else ""
+        raise StoreError(f"{db_path}: damaged or not a store database ({error}){hint}")
 
     @classmethod
     def _open_writable(cls, root: Path, cell_id: str | None) -> "Store":
