@@ -302,8 +302,12 @@ class Store:
                 store._init_schema(readonly=False)
                 store._check_checkpoint()
                 store._start_writing()
-            except sqlite3.DatabaseError as exc:
+            except (OSError, sqlite3.DatabaseError) as exc:
                 conn.close()
+                if is_disk_full(exc) or shutil.disk_usage(root).free < (1 << 20):  # SQLite may say "I/O error"
+                    raise DiskFull(f"{root}: the disk is full ({exc}): free some space, then start again") from None
+                if isinstance(exc, OSError):
+                    raise StoreError(f"{root}: cannot open for writing ({exc.strerror or exc})") from None
                 raise StoreError(f"{db_path}: damaged or not a store database ({exc}); nothing was written: "
                                  f"`cell data verify {root}` and `cell data recover {root}`") from None
             except StoreError:

@@ -345,3 +345,19 @@ def test_a_store_killed_before_its_first_record_opens_again(tmp_path):
         rgb, depth = frame()
         s.append(dict(META, episode=0), rgb, depth)
         assert len(s) == 1 and s.verify() == []
+
+
+def test_opening_on_a_full_disk_is_one_clear_error(tmpfs):
+    make_store(tmpfs / "s", 1)
+    (tmpfs / "s" / "store.checkpoint").unlink()  # so opening must write a new one
+    with open(tmpfs / "filler", "wb") as f:
+        try:
+            while True:
+                f.write(b"\0" * 65536)
+        except OSError:
+            pass
+    with pytest.raises(StoreError, match="disk is full|disk full"):
+        Store.open(tmpfs / "s", cell_id="c")
+    (tmpfs / "filler").unlink()
+    with Store.open(tmpfs / "s", cell_id="c") as s:
+        assert len(s) == 1 and s.verify() == []
