@@ -75,13 +75,18 @@ class ControlServer:
                 raise ControlError(f"another daemon is already running on {self.path.parent}")
             self.path.unlink()  # left by a daemon that was killed
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        # Bound under a temporary name and renamed into place once listening, so a client never finds a
+        # socket that refuses it (between bind and listen, connect gets ECONNREFUSED).
+        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}")
+        tmp.unlink(missing_ok=True)
         old = os.umask(0o177)  # created 0600: never a moment when others could connect
         try:
-            self.sock.bind(str(self.path))
+            self.sock.bind(str(tmp))
         finally:
             os.umask(old)
-        os.chmod(self.path, 0o600)
+        os.chmod(tmp, 0o600)
         self.sock.listen(128)
+        os.replace(tmp, self.path)
         self.sock.setblocking(False)
         self._uid = os.getuid()
         self._conns: dict[int, _Conn] = {}  # by fd, oldest first

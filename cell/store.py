@@ -172,7 +172,7 @@ def _check_new_store_dir(root: Path) -> None:
     if (Checkpoint(root).read() or (0, 0))[0] > 0:
         raise StoreError(f"{root}: its checkpoint counts committed records but it has {what}: "
                          f"refusing to write to a damaged store")
-    foreign = sorted(p.name for p in root.iterdir() if p.name not in LAYOUT)
+    foreign = sorted(p.name for p in root.iterdir() if p.name not in LAYOUT and not p.name.startswith(".control.sock."))
     if foreign:
         raise StoreError(f"{root}: not a dataset store and not empty (it holds {', '.join(foreign[:3])}"
                          f"{', ...' if len(foreign) > 3 else ''}): give a new or empty directory")
