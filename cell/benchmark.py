@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -57,12 +57,16 @@ PRESETS = {
     "standard": Preset(
         picks={"consumer": 2600, "adversarial": 2600}, camera_px=128, n_items=(6, 10), test_picks=1500,
         test_episodes=20, collections=2,
-        train=dict(backbone="small", crop_px=64, epochs=6, batch_size=32, lr=3e-3, num_workers=0, cache="always",
-                   warmup_epochs=1, eval_every=6),
+        # Whole frames at 64 px, not crops of the native 128 px: networks trained on 64 px crops did worse on
+        # whole frames than whole-frame training (tests/test_model_crops.py: 23.6-24.6 against 14.3-15.2 mm),
+        # and a 128 px frame is only four stride-32 cells across. Crops pay at frames well above 128 px.
+        train=dict(backbone="small", image_size=64, epochs=6, batch_size=32, lr=3e-3, num_workers=0, cache="always",
+                   warmup_epochs=1, eval_every=2),
         seeds=3, rgb_seeds=1, prior="cup_min_residual", extra_seeds=1, ae_epochs=4, ae_image_size=64,
         curve=(125, 250, 500, 1000), workers=2,
         note="2 CPU cores in <= 45 minutes: 2,600 training pokes per item set from two collection seeds, a "
-             "1,500-poke test collection, native 128 px trained on 64 px crops, 3 seeds for the RGB-D rows"),
+             "1,500-poke test collection, a 128 px sensor trained on whole frames at 64 px, 3 seeds for the RGB-D "
+             "rows, the best validation epoch kept"),
     "paper-sim": Preset(
         picks={"consumer": 12000, "adversarial": 6000}, camera_px=512, n_items=(15, 25), test_picks=3000,
         test_episodes=40, collections=2,
@@ -70,7 +74,7 @@ PRESETS = {
                    warmup_epochs=3, eval_every=5),
         seeds=3, beta_nll=0.5, prior="cup_min_residual", extra_seeds=3, curve=(500, 1000, 2000, 4000),
         note="for a GPU: ResNet-101 FPN at 320 px on 12k / 6k training pokes, a fifth and two fifths of the "
-             "paper's 58k / 15k; trained from scratch (the preset gives no pretrained weights)"),
+             "paper's 58k / 15k; trained from scratch unless --set pretrained=PATH gives a backbone's weights"),
 }
 
 
@@ -127,14 +131,21 @@ class _SetRun:
 
 
 def run_benchmark(preset_name: str | Preset, out: Path, seed: int = 0, items: Path | None = None,
-                  say: Callable[[str], None] = print) -> dict:
-    """`preset_name`: a name from PRESETS, or a Preset of one's own (tests use tiny ones)."""
+                  say: Callable[[str], None] = print, training: dict | None = None) -> dict:
+    """`preset_name`: a name from PRESETS, or a Preset of one's own (tests use tiny ones). `training`: fields
+    that override the preset's training settings for every model (e.g. `pretrained`), checked here."""
     if isinstance(preset_name, Preset):
         preset, preset_name = preset_name, "custom"
     elif preset_name in PRESETS:
         preset = PRESETS[preset_name]
     else:
         raise ValueError(f"unknown preset {preset_name!r}: choose one of {', '.join(PRESETS)}")
+    if training:
+        from model.config import TrainConfig
+        preset = replace(preset, train={**preset.train, **training})
+        TrainConfig.from_dict(preset.train)  # a bad key or value: ConfigError (a ValueError) naming it
+        if training.get("pretrained") and not Path(training["pretrained"]).is_file():
+            raise FileNotFoundError(f"--set pretrained={training['pretrained']}: no such file")
     sets = {items.stem: items} if items else {n: item_file(n) for n in preset.picks}
     for path in sets.values():
         if not path.is_file():

@@ -137,10 +137,31 @@ class SafetySection(Section):
     max_descent_speed: float = Field(default=0.05, gt=0, le=0.5)  # while probing for contact (m/s)
     clearance: float = Field(default=0.10, ge=0, le=1.0)  # safe travel height above the bins' rims (m)
     max_force: float = Field(default=60.0, gt=0, le=500.0)  # the highest contact force allowed (N)
+    max_approach_speed: float = Field(default=0.25, gt=0, le=1.0)  # the fast guarded approach to a stand-off (m/s)
+
+
+class ApproachSection(Section):
+    """The depth-guided approach (cell/loop.py `_plan_approach`): fast (guarded) down to a stand-off k * sigma +
+    margin over the contact the promoted model predicts (or the sensor's depth with `sensor_sigma`), then the probe
+    at policy.descent_speed; the slow descent from travel height wherever the prediction is not to be trusted.
+    k and margin may be written negative so that `cell check-config` can say why that is unsafe."""
+
+    guided: bool = True
+    k: float = Field(default=3.0, ge=-100.0, le=100.0)  # stand-off in sigmas over the predicted contact
+    margin: float = Field(default=0.01, ge=-1.0, le=1.0)  # m added to the stand-off
+    speed: float = Field(default=0.25, gt=0, le=3.0)  # m/s of the fast part (<= safety.max_approach_speed)
+    max_sigma: float = Field(default=0.03, gt=0, le=1.0)  # m: a larger sigma takes the slow descent
+    max_disagreement: float = Field(default=0.05, gt=0, le=1.0)  # m: |z-hat - sensor depth| beyond this: slow
+    wall_distance: float = Field(default=0.05, ge=0, le=1.0)  # m: a target this close to a pick-bin wall: slow
+    sensor_sigma: float = Field(default=0.02, gt=0, le=1.0)  # m: the sensor's sigma while no model is promoted
 
 
 class PolicySection(Section):
-    kind: Literal["random", "above_floor"] = "random"
+    kind: Literal["random", "above_floor", "uncertainty"] = "random"
+    # uncertainty: pixels drawn with odds (1 - mix) * uniform + mix * the model's variance (plus the floor),
+    # so mix 0 is the paper's random policy; without a promoted model it is the random policy.
+    uncertainty_mix: float = Field(default=0.7, ge=0, le=1)
+    variance_floor: float = Field(default=0.005 ** 2, gt=0, le=1.0)  # m^2 added to every pixel's variance
     wall_margin: float = Field(default=0.03, ge=0, le=0.5)  # keep this far from bin walls (m)
     floor_margin: float = Field(default=0.01, ge=0, le=0.5)  # above_floor: min height over the floor (m)
     descent_speed: float = Field(default=0.03, gt=0)
@@ -148,7 +169,13 @@ class PolicySection(Section):
     empty_after_failures: int = Field(default=8, ge=1)  # consecutive failures that mean "bin empty"
     empty_depth_tolerance: float = Field(default=0.01, ge=0)  # m; bin region within this of the floor = empty
     empty_detection: Literal["failures", "depth", "any"] = "any"  # any: either criterion
+    # Whose depth the "depth" criterion reads: the promoted model's z-hat sees the transparent and mirrored
+    # items the sensor misses. auto: empty only when the promoted model's depth and the sensor's both say so (the
+    # model vetoes the sensor, a poor model cannot empty a bin the sensor sees items in), else the sensor alone;
+    # model: the model's alone.
+    empty_source: Literal["auto", "sensor", "model"] = "auto"
     seed: Seed = 0
+    approach: ApproachSection = ApproachSection()  # the depth-guided approach
 
 
 class RetrainSection(Section):

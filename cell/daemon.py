@@ -32,6 +32,7 @@ from store import Store, StoreError, is_disk_full
 
 MIN_FREE_BYTES = 4 << 20  # room for a few frames before a disk-full pause ends
 MAX_PROGRAM_STOPS = 3  # attempts in a row the controller's watchdog may end before the cell pauses
+MAX_SWAPS_IN_A_ROW = 4  # bin swaps without a poke between them (each bin found empty twice): wait for a person
 
 
 class UnsafeConfig(ValueError):
@@ -143,11 +144,13 @@ class Daemon:
         self.state: DaemonState = DaemonState.STARTING
         self.fault: str | None = None
         self.started, self.session_picks, self.session_successes = time.time(), 0, 0
+        self.cell_seconds = 0.0  # time the cell spent in attempts this session, on its own clock (Hardware.clock)
         self._stop_requested = False
         self._pending_cmds: list[str] = []  # accepted by `handle`, not yet applied by `_apply`
         self._disk_full: str | None = None
         self._paused_for_disk = False
         self._program_stops = 0  # attempts in a row that the controller ended by stopping its program
+        self._swaps_in_a_row = 0  # attempts in a row that found the pick bin empty and swapped
         self._lock = threading.Lock()
         self._status: dict[str, Any] = {}
         self.status_line = StatusLine(status_stream)
@@ -258,6 +261,7 @@ class Daemon:
             try:
                 from model.inference import Predictor
                 self.predictor, self.model_loaded = Predictor.load(path, device="cpu"), entry.get("version")
+                self.loop.use_model(self.predictor, self.model_loaded)  # the next frame's approach, policy, empty check
                 self.log("model_loaded", version=self.model_loaded, path=str(path))
             except Exception as exc:  # a bad model file must not stop the cell
                 self.log("model_load_failed", version=entry.get("version"), error=str(exc))
@@ -297,6 +301,9 @@ class Daemon:
     def _publish(self, force: bool = False) -> None:
         s = self.loop.state
         hours = max(time.time() - self.started, 1e-6) / 3600
+        # Cell time (simulated in sim, wall on a real cell) measures the cell; wall time also counts the host's
+        # pauses and, in sim, how fast this machine simulates.
+        cell_hours = self.cell_seconds / 3600
         status = {
             "state": self.state, "reason": self.fault, "cell_id": self.cfg.cell.id, "pid": os.getpid(),
             "data_dir": str(self.data_dir), "picks": self.session_picks,
@@ -305,15 +312,22 @@ class Daemon:
             "picks_per_hour": self.session_picks / hours, "pick_bin": s.pick_bin, "place_bin": s.place_bin,
             "episode": s.episode, "swaps": s.swaps, "last_pick": s.last_pick, "uptime_s": time.time() - self.started,
             "retrain": self.retrain.status(), "model_loaded": self.model_loaded,
+            "cell_seconds": self.cell_seconds,
+            "picks_per_cell_hour": self.session_picks / cell_hours if cell_hours > 0 else 0.0,
+            "seconds_per_pick_cell": self.cell_seconds / self.session_picks if self.session_picks else None,
+            # Of the loop's pokes this run (timed-out descents it stored included), those the model's depth guided.
+            "guided_share": s.guided / s.picks if s.picks else 0.0, "guided": s.guided, "overshoots": s.overshoots,
         }
         with self._lock:
             self._status = status
         m = status["retrain"]["model_metrics"]
         model = f" model {m['val_rmse_mm']:.1f} mm vs sensor {m.get('val_sensor_rmse_mm', float('nan')):.1f} mm (val)" \
             if "val_rmse_mm" in m else ""
+        guided = f", guided {status['guided_share']:.0%}" if self.model_loaded is not None else ""
         self.status_line.show(
             f"[{self.state}] picks {self.session_picks} ({status['success_rate']:.0%} ok, "
-            f"{status['picks_per_hour']:.0f}/h) pick bin {s.pick_bin} episode {s.episode} swaps {s.swaps}"
+            f"{status['picks_per_cell_hour']:.0f}/cell-h, wall {status['picks_per_hour']:.0f}/h{guided}) "
+            f"pick bin {s.pick_bin} episode {s.episode} swaps {s.swaps}"
             f"{' training' if self.retrain.running else ''}{model}{' - ' + self.fault if self.fault else ''}",
             force)
 
@@ -372,9 +386,17 @@ class Daemon:
                 if self.state == DaemonState.PAUSED:
                     self._set_state(DaemonState.RUNNING, None)
 
+    def _timed_attempt(self) -> dict[str, Any] | None:
+        """The loop's attempt, its time on the cell's clock added to the session's, whether it ends well or not."""
+        t0 = self.hw.clock()
+        try:
+            return self.loop.attempt()
+        finally:
+            self.cell_seconds += max(self.hw.clock() - t0, 0.0)
+
     def _attempt(self) -> None:
         try:
-            rec = self.loop.attempt()
+            rec = self._timed_attempt()
         except (OSError, sqlite3.OperationalError) as exc:  # the loop's own bookkeeping on a full disk
             if not is_disk_full(exc):
                 raise
@@ -419,8 +441,19 @@ class Daemon:
             return
         self._program_stops = 0
         if rec is not None:
+            self._swaps_in_a_row = 0
             self.session_picks += 1
             self.session_successes += rec["y"]
+            return
+        self._swaps_in_a_row += 1
+        if self._swaps_in_a_row >= MAX_SWAPS_IN_A_ROW:  # both bins look empty: swapping on would spin for ever
+            self._swaps_in_a_row = 0
+            self._park()
+            self._set_state(DaemonState.AWAITING_RESET,
+                            f"both bins look empty ({MAX_SWAPS_IN_A_ROW} bin swaps in a row without a poke, "
+                            f"policy.empty_detection {self.cfg.policy.empty_detection}, empty_source "
+                            f"{self.cfg.policy.empty_source}): refill the pick bin (A), then confirm with "
+                            "`cell reset-bins --confirm`")
 
     def _shutdown(self, server: ControlServer) -> None:
         self.log("stopping", picks=self.session_picks)

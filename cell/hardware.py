@@ -8,6 +8,7 @@ A driver's module is imported only when its kind is named, so a missing SDK neve
 from __future__ import annotations
 
 import contextlib
+import time
 import typing
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -135,6 +136,14 @@ class Hardware:
     # The simulated operator: refills `pick_bin` with fresh items (None on real cells, where a person does).
     reset_bins: Callable[..., None] | None = None
     sim: object | None = field(default=None, repr=False)
+
+    def clock(self) -> float:
+        """Now (s) on the cell's own clock, the time the cell itself spends: the simulated world's time where the
+        cell is simulated (its motions, seal waits and camera reads advance it; `cell run` in sim is far from real
+        time), else the host's monotonic clock (real cells, the UR emulator, instant and replayed cells, whose
+        drivers take host time only). Only differences mean anything."""
+        world = getattr(self.sim, "world", None)
+        return float(world.time) if world is not None else time.monotonic()
 
     def connect(self) -> None:
         for dev in (self.camera, self.arm, self.gripper):

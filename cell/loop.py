@@ -11,18 +11,20 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
 
 from cell.config import Config
+from cell.depth_model import Prediction, frame_key, predict_frame
 from cell.hardware import Hardware
-from cell.policy import EmptyBinDetector, Grasp, make_policy
+from cell.policy import EmptyBinDetector, Grasp, deproject_pixels, make_policy
 from cell.safety import SafeArm, SafetyLimits
 from drivers.base import CameraTimeout, DriverError, Frame, StopReason, VacuumFault
 from kinematics import CameraModel, IKError, build_robot, contact_to_pixel
 from kinematics.arm_view import arm_hides_bin
+from kinematics.footprint import cup_radius_px, footprint_values
 from store import AsyncWriter, Poke, Store
 
 TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # tool z along -base z: the suction cup points at the floor
@@ -34,6 +36,10 @@ STILL_TIMEOUT = 2.0  # s: an arm still creeping after a blocking move returned i
 AT_CLEAR_RAD = 1e-3  # joint distance under which the arm is already at the camera-clear pose
 REACHED_M = 1e-3  # a move's end is reached within this (a controller stops a fraction of a mm short)
 CARRY_SAMPLES = 11  # poses along a carry checked by the view test before it starts (4 cm apart on 0.4 m)
+MIRROR_TOLERANCE = 0.01  # m: sensor depth this far below the bin floor is a reflection (a mirror), not a surface
+# m: a fast part shorter than this gains nothing over the slow descent (at 0.25 m/s and a 1 m/s^2 ramp, 2 cm take
+# 0.28 s against 0.4 s at 0.05 m/s)
+MIN_FAST_TRAVEL = 0.02
 
 
 def wait_until_still(arm, sleep: Callable[[float], None] = time.sleep) -> bool:
@@ -64,6 +70,28 @@ class CameraFault(RuntimeError):
 
 
 @dataclass
+class Approach:
+    """How a poke goes down (`PickLoop._plan_approach`), and what it acted on: stored with the record as
+    poke.extra["approach"] so that reaching a surface early or late is auditable."""
+
+    guided: bool  # fast to the stand-off, then the probe; False: the slow descent from travel height
+    fallback: str | None  # why not guided: disabled, no_frame, wall, hole, mirror, bad_prediction, sigma, disagreement, no_gain
+    source: str | None  # whose depth: "model" (the promoted model's z-hat) or "sensor" (with policy.approach.sensor_sigma)
+    model: str | None  # the model's registry version
+    z_hat_cam: float | None  # the depth acted on at the commanded pixel (m, camera frame)
+    sigma: float | None  # its sigma (m)
+    standoff_z: float | None  # where the fast part ends (m, base frame), guided only
+    fast_travel: float = 0.0  # m the fast part went down
+    overshoot: bool = False  # the fast part ended in contact: the surface was above the stand-off
+    contact_speed: float = 0.0  # m/s the cup met the surface at (commanded)
+    xy: tuple[float, float] | None = None  # guided: where the arm goes down (base m), the ray at z-hat
+
+    def record(self) -> dict[str, Any]:
+        """A JSON-able dict (a model's NaN is stored as None)."""
+        return {k: None if isinstance(v, float) and not np.isfinite(v) else v for k, v in asdict(self).items()}
+
+
+@dataclass
 class LoopState:
     """Everything `cell status` reports about the loop; persisted pieces live in the store's meta."""
 
@@ -74,6 +102,8 @@ class LoopState:
     consecutive_failures: int = 0
     swaps: int = 0
     swaps_this_episode: int = 0
+    guided: int = 0  # pokes whose approach went fast to a stand-off over the predicted surface (this run)
+    overshoots: int = 0  # of those, contacts during the fast part: the surface was above the stand-off
     last_pick: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -90,6 +120,8 @@ class PickLoop:
         self.arm = SafeArm(hw.arm, self.limits, self.robot)
         self.policy = make_policy(cfg.policy)
         self.empty = EmptyBinDetector(cfg.policy.empty_depth_tolerance, cfg.policy.wall_margin)
+        self._empty_source: str | None = None  # whose depth the last empty-bin check read (logged when it changes)
+        self._empty_fallback_logged = False  # empty_source "model" without a prediction: said once
         self.T_base_cam = cfg.camera.T_base_cam.matrix()
         s = cfg.safety
         self.speed, self.accel = s.max_speed, s.max_acceleration
@@ -98,6 +130,11 @@ class PickLoop:
         self.homed = False  # the run's first motion (after connect, after a recover) is a joint move home
         self._ahead: tuple[str, Frame] | None = None  # (pick bin, frame) captured on the way to the place bin
         self._end_hides = False  # the last carry's view test: the arm at the place bin hides the pick bin
+        # The promoted model (model.inference.Predictor or anything with predict(rgb, depth) -> (z, var)) and its
+        # registry version: set by the daemon's hot load, None until a model is promoted.
+        self.predictor, self.model_version = None, None
+        self._prediction: tuple[tuple, Prediction] | None = None  # (frame key, its prediction)
+        self._approach: Approach | None = None  # how the last poke went down (_poke)
 
     def close(self) -> None:
         """Waits until every submitted record is on disk."""
@@ -243,11 +280,67 @@ class PickLoop:
                     self.sleep(min(0.1 * 2 ** attempt, 5.0))
         raise CameraFault(f"camera gave no frame in {c.retries + 1} tries of {c.timeout_s} s")
 
+    def use_model(self, predictor, version: str | None) -> None:
+        """From the next frame on, `predictor` drives the cell (None: back to the sensor alone)."""
+        self.predictor, self.model_version, self._prediction = predictor, version, None
+
+    def prediction(self, frame: Frame) -> Prediction | None:
+        """The promoted model's depth and variance for `frame` (computed once per frame), or None without a
+        model. A model that fails on a frame is logged and not used for it: the sensor alone still works."""
+        predictor, key = self.predictor, frame_key(frame)
+        if predictor is None:
+            return None
+        if self._prediction is not None and self._prediction[0] == key:
+            return self._prediction[1]
+        try:
+            pred = predict_frame(predictor, frame, self.model_version)
+        except Exception as exc:  # a model is an optimisation: a bad one must not stop the cell
+            self.log("model_predict_failed", model=self.model_version, error=f"{type(exc).__name__}: {exc}")
+            return None
+        self._prediction = (key, pred)
+        return pred
+
     def check_empty(self, frame: Frame) -> bool:
+        """Is the pick bin empty, by `policy.empty_detection`: failures in a row, or (the "depth" criterion) next
+        to nothing above its floor in the depth map `policy.empty_source` names (`_empty_depth`); with "auto" and
+        a model, in the model's depth and the sensor's both."""
         p = self.cfg.policy
         by_failures = self.state.consecutive_failures >= p.empty_after_failures
-        by_depth = self.empty.is_empty(frame, self.limits.bins[self.state.pick_bin], self.T_base_cam)
-        return {"failures": by_failures, "depth": by_depth, "any": by_failures or by_depth}[p.empty_detection]
+        by_depth, source, raised = False, None, None
+        if p.empty_detection != "failures":
+            bin_box = self.limits.bins[self.state.pick_bin]
+            depth, source = self._empty_depth(frame)
+            raised = self.empty.raised_fraction(depth, frame, bin_box, self.T_base_cam)
+            by_depth = raised < self.empty.max_fraction
+            if by_depth and source == "model" and p.empty_source == "auto":
+                # auto: the model may only veto "empty" (it sees the glass and mirrors the sensor misses); a bin the
+                # sensor sees items in is not empty whatever the model says, so a poor model cannot swap for ever.
+                sensed = self.empty.raised_fraction(frame.depth, frame, bin_box, self.T_base_cam)
+                if sensed >= self.empty.max_fraction:
+                    by_depth, source, raised = False, "sensor", sensed
+            if source != self._empty_source:
+                self._empty_source = source
+                self.log("empty_source", source=source, model=self.model_version if source == "model" else None)
+        empty = {"failures": by_failures, "depth": by_depth, "any": by_failures or by_depth}[p.empty_detection]
+        if empty:
+            self.log("bin_empty", bin=self.state.pick_bin, by_failures=by_failures, by_depth=by_depth, source=source,
+                     raised_fraction=None if raised is None else round(raised, 4))
+        return empty
+
+    def _empty_depth(self, frame: Frame) -> tuple[np.ndarray, str]:
+        """(depth map, "model" or "sensor") for the empty-bin check: the promoted model's z-hat, which sees the
+        transparent and mirrored items the sensor misses, unless `policy.empty_source` says sensor or there
+        is no prediction for the frame."""
+        wanted = self.cfg.policy.empty_source
+        pred = None if wanted == "sensor" else self.prediction(frame)
+        if pred is not None:
+            self._empty_fallback_logged = False
+            return pred.z, "model"
+        if wanted == "model" and not self._empty_fallback_logged:
+            self._empty_fallback_logged = True
+            self.log("empty_source_fallback", note="policy.empty_source is model, but there is no model prediction: "
+                     "the sensor's depth decides until there is")
+        return frame.depth, "sensor"
 
     def swap_bins(self) -> None:
         s = self.state
@@ -266,15 +359,16 @@ class PickLoop:
         if self.check_empty(frame):
             self.swap_bins()
             return None
-        grasp = self.policy.choose(frame, self.limits.bins[self.state.pick_bin], self.T_base_cam)
+        grasp = self.policy.choose(frame, self.limits.bins[self.state.pick_bin], self.T_base_cam, self.prediction(frame))
         self._timed_out = None
         try:
-            result, success, carried = self._poke(grasp)
+            result, success, carried = self._poke(grasp, frame)
         except DriverError as exc:
             self._store_timed_out(frame, grasp, exc)
             raise
         poke, summary = self._label(frame, grasp, result, success)
         poke.extra["carried"] = carried
+        self._count_approach(poke)
         uid = self.writer.submit(poke)
         s = self.state
         s.picks += 1
@@ -295,10 +389,19 @@ class PickLoop:
             return
         poke, summary = self._label(frame, grasp, cut, False)
         poke.extra.update(carried=False, interrupted=f"{type(exc).__name__}: {exc}")
+        self._count_approach(poke)
         uid = self.writer.submit(poke)
         self.state.picks += 1
         self.state.consecutive_failures += 1
         self.log("pick", uid=uid, carried=False, interrupted=str(exc), **summary)
+
+    def _count_approach(self, poke: Poke) -> None:
+        """The approach the poke took into its record (poke.extra["approach"]), and into the session's counters."""
+        plan = self._approach
+        poke.extra["approach"] = None if plan is None else plan.record()
+        if plan is not None:
+            self.state.guided += int(plan.guided)
+            self.state.overshoots += int(plan.overshoot)
 
     def _hides_pick_bin(self, q: np.ndarray) -> bool:
         """The view test (kinematics.arm_view): do the arm's proxies at `q` reach into the pick bin's image?"""
@@ -368,17 +471,121 @@ class PickLoop:
             return
         self.log("capture_ahead", frame_number=self._ahead[1].frame_number, during_carry=False)
 
-    def _poke(self, grasp: Grasp):
-        """Returns (contact result, y = seal at contact, whether an item came along on the lift).
+    def _plan_approach(self, frame: Frame, grasp: Grasp) -> Approach:
+        """How to go down at the commanded pixel: guided (fast to a stand-off over the predicted contact, then the
+        probe) where the prediction is to be trusted, else the slow descent from travel height, with the reason.
+        The prediction is the promoted model's (z-hat, sigma) there, or without one the sensor's depth with
+        policy.approach.sensor_sigma: a hole, or a mirror's reading from below the floor, gives no shortcut."""
+        a, b = self.cfg.policy.approach, self.limits.bins[self.state.pick_bin]
+        u, v = grasp.pixel
+        h, w = frame.depth.shape
+        d = float(frame.depth[int(np.clip(round(v), 0, h - 1)), int(np.clip(round(u), 0, w - 1))])
+        cam = CameraModel.from_intrinsics(frame.intrinsics)
+
+        def point(z_cam: float) -> np.ndarray:  # the base-frame point of the pixel's ray at camera depth z_cam
+            pts, _ = deproject_pixels(np.array([[u, v]], float), np.array([z_cam]), cam, self.T_base_cam, float(b.lo[2]))
+            return pts[0]
+
+        def height(z_cam: float) -> float:
+            return float(point(z_cam)[2])
+
+        sensed = bool(np.isfinite(d) and d > 0)
+        trusted = sensed and height(d) >= b.lo[2] - MIRROR_TOLERANCE
+        pred = self.prediction(frame)
+        if pred is not None:
+            (z_hat, sigma), source = pred.at(u, v), "model"
+        else:
+            z_hat, sigma, source = (d, a.sensor_sigma, "sensor") if trusted else (None, None, "sensor")
+        plan = Approach(False, None, source, pred.model if pred is not None else None, z_hat, sigma, None,
+                        contact_speed=float(self.cfg.policy.descent_speed))
+        wall = float(np.min(b.half_xy - np.abs(b.local_xy(np.asarray(grasp.target, float))[0])))
+        if not a.guided:
+            plan.fallback = "disabled"
+        elif wall < a.wall_distance:
+            plan.fallback = "wall"  # the cup's rim could catch the wall, where no prediction looks
+        elif z_hat is None:
+            plan.fallback = "mirror" if sensed else "hole"
+        elif not (np.isfinite(z_hat) and np.isfinite(sigma) and z_hat > 0):
+            plan.fallback = "bad_prediction"
+        elif sigma > a.max_sigma:
+            plan.fallback = "sigma"
+        elif source == "model" and trusted and abs(z_hat - d) > a.max_disagreement:
+            plan.fallback = "disagreement"  # a sensor hole (or mirror) is no check: the model alone decides there
+        else:
+            # The camera looks down, so a nearer depth is a higher point: z-hat - k sigma is as high as the contact
+            # is likely to be (k sigmas), and the margin on top leaves the fast part room to brake. The cup stops
+            # on the first point its rim touches: by the sensor the nearest reading under its footprint counts, not
+            # the pixel's alone (at an item's edge the pixel may see the floor beside it). Never above travel height,
+            # nor under the floor plus the margin: nothing lies under the floor.
+            near = self._nearest_under_cup(frame, pred, u, v, z_hat, z_hat - a.k * sigma)
+            standoff = min(height(near) + a.margin, self.limits.travel_z)
+            plan.standoff_z = float(max(standoff, b.lo[2] + a.margin))
+            # The arm goes down where the ray meets the predicted surface, not where it meets the sensor's (on a
+            # glass the sensor's point lies on the floor, centimetres away along an oblique ray).
+            at = point(z_hat)
+            plan.xy = (float(at[0]), float(at[1]))
+            if self.limits.travel_z - plan.standoff_z < MIN_FAST_TRAVEL:
+                plan.fallback = "no_gain"  # a surface just under travel height: the ramps would eat the gain
+            elif float(np.min(b.half_xy - np.abs(b.local_xy(at)[0]))) < a.wall_distance:
+                plan.fallback = "wall"
+            else:
+                plan.guided = True
+        return plan
+
+    def _nearest_under_cup(self, frame: Frame, pred: Prediction | None, u: float, v: float, z_hat: float,
+                           at_pixel: float) -> float:
+        """The nearest camera depth the cup may meet when centred on (u, v), never farther than `at_pixel` (the
+        pixel's own): by the sensor, the minimum of its depth - k sensor_sigma over the cup's footprint (a disc of the
+        cup's diameter at depth z-hat, plus a pixel for rounding; holes skipped), since a pixel's reading does not
+        know the cup; by the model, whose z-hat at a pixel already is where the cup centred there stops (what the
+        labels are), the minimum of z-hat - k sigma within a pixel (rounding)."""
+        a = self.cfg.policy.approach
+        if pred is not None:
+            near = footprint_values(pred.z - a.k * np.sqrt(np.maximum(pred.var, 0.0)), u, v, 1.0)
+        else:
+            r = cup_radius_px(frame.intrinsics.fx, z_hat, self.cfg.gripper.cup_diameter) + 1.0
+            near = footprint_values(frame.depth, u, v, r) - a.k * a.sensor_sigma
+        return float(min(at_pixel, near.min())) if near.size else at_pixel
+
+    def _fast_approach(self, plan: Approach, name: str):
+        """The guided approach's fast part: a guarded descent at policy.approach.speed from travel height to the
+        stand-off (SafeArm.approach_until_contact; the seal is not watched, the force is). Ending at the stand-off
+        the cup is in free air: a seal read there pauses the cell. A contact on the way is an overshoot (the
+        surface was above the stand-off): its label stands, and it is counted, logged and recorded."""
+        a, p, g = self.cfg.policy.approach, self.cfg.policy, self.hw.gripper
+        travel = self.arm.tcp_pose()[2, 3] - plan.standoff_z
+        fast = self.arm.approach_until_contact(a.speed, travel, p.force_threshold)
+        plan.fast_travel = float(fast.travel)
+        if fast.reason == StopReason.TRAVEL_LIMIT:
+            if g.has_seal():
+                g.vacuum_off()
+                raise VacuumFault(f"the vacuum reads a seal with the cup in free air at the stand-off over bin {name} "
+                                  "(an item stuck on the cup, or the vacuum switch stuck high): check the cup and the "
+                                  "switch, then `cell resume`")
+        elif fast.reason in (StopReason.FORCE, StopReason.VACUUM_SEAL):
+            plan.overshoot, plan.contact_speed = True, float(a.speed)
+            above = float(self.robot.tooltip_position(fast.q)[2]) - plan.standoff_z
+            self.log("overshoot", speed=a.speed, above_standoff=round(above, 4), reason=fast.reason.value,
+                     source=plan.source, model=plan.model, z_hat_cam=plan.z_hat_cam, sigma=plan.sigma)
+        return fast
+
+    def _poke(self, grasp: Grasp, frame: Frame | None = None):
+        """Returns (contact result, y = seal at contact, whether an item came along on the lift); how it went
+        down (`_plan_approach` on `frame`; without one the slow descent) is left in `self._approach`.
 
         The vacuum takes time to build (ejector, hose and switch: 50-300 ms), so `y` is decided at the
         contact pose after up to `gripper.seal_wait_s`, not at the instant the descent stopped. A seal read
-        with the cup in free air is never a label: at travel height or at the rim it pauses the cell
-        (VacuumFault); on the way down to the rim it is not watched at all."""
+        with the cup in free air is never a label: at travel height, at the rim or at the stand-off it pauses
+        the cell (VacuumFault); on the way down to the rim (or fast to the stand-off) it is not watched at all."""
         p, g, gc = self.cfg.policy, self.hw.gripper, self.cfg.gripper
         name = self.state.pick_bin
         b = self.limits.bins[name]
-        self._rise_and_go(grasp.target[0], grasp.target[1])
+        if frame is not None:
+            plan = self._plan_approach(frame, grasp)
+        else:
+            plan = Approach(False, "no_frame", None, None, None, None, None, contact_speed=float(p.descent_speed))
+        self._approach = plan
+        self._rise_and_go(*(plan.xy if plan.guided else grasp.target[:2]))
         g.vacuum_on()
         if g.has_seal():
             g.vacuum_off()  # over the pick bin: a stuck item falls back where it came from
@@ -389,7 +596,9 @@ class PickLoop:
         # standing up out of it, which the force still stops on (and which may then seal, below).
         above = self.limits.travel_z - b.hi[2]
         first = None
-        if above > 1e-4:
+        if plan.guided:
+            first = self._fast_approach(plan, name)
+        elif above > 1e-4:
             first = self.arm.descend_until_contact(p.descent_speed, above, p.force_threshold, None)
             if first.reason == StopReason.TRAVEL_LIMIT and g.has_seal():
                 g.vacuum_off()
@@ -397,7 +606,8 @@ class PickLoop:
                                   "stuck on the cup, or the vacuum switch stuck high): check the cup and the switch, "
                                   "then `cell resume`")
         if first is None or first.reason == StopReason.TRAVEL_LIMIT:
-            # Probe down to just under the floor: the cup's compliance absorbs the last millimetres.
+            # Probe down to just under the floor (from the rim, or the stand-off): the cup's compliance absorbs the
+            # last millimetres.
             travel = self.arm.tcp_pose()[2, 3] - b.lo[2] + gc.compression
             result = self.arm.descend_until_contact(p.descent_speed, travel, p.force_threshold, g)
             if first is not None:
@@ -455,7 +665,7 @@ class PickLoop:
             gt_seg=frame.ground_truth.get("segmentation"),
             extra={"frame_number": frame.frame_number, "camera_serial": frame.serial,
                    "frame_timestamp": float(frame.timestamp), "frame_timestamp_domain": frame.timestamp_domain,
-                   "from_sensor": grasp.from_sensor,
+                   "from_sensor": grasp.from_sensor, "policy": grasp.policy,
                    "travel": float(result.travel), "backdated_s": float(result.backdated_s),
                    **{k: v for k, v in gt.items() if isinstance(v, (str, int, float, type(None)))}},
         )
@@ -470,9 +680,10 @@ class PickLoop:
         `attempt` labels; nothing is stored, counted or saved in the loop's state."""
         chosen, self.state.pick_bin = self.state.pick_bin, bin_name
         try:
-            result, success, carried = self._poke(grasp)
+            result, success, carried = self._poke(grasp, frame)
             poke, summary = self._label(frame, grasp, result, success)
         finally:
             self.state.pick_bin = chosen
         poke.extra["carried"] = carried
+        poke.extra["approach"] = self._approach.record()
         return poke, {**summary, "carried": carried}

@@ -228,6 +228,22 @@ class SafeArm(Arm):
         self.limits.check_segment(start, start - [0.0, 0.0, max_travel], "descend_until_contact")
         return self.arm.descend_until_contact(speed, max_travel, force_threshold, gripper)
 
+    def approach_until_contact(self, speed: float, max_travel: float, force_threshold: float) -> ContactResult:
+        """The depth-guided approach's fast part: a guarded descent (force-stopped, the seal not watched) at up to
+        safety.max_approach_speed, down to a stand-off over the predicted surface. The one place that speed is
+        allowed: every other descent keeps to safety.max_descent_speed."""
+        s = self.limits.s
+        if not (0 < speed <= s.max_approach_speed):
+            raise SafetyViolation(f"approach_until_contact: speed {speed} is outside (0, {s.max_approach_speed}] "
+                                  "(safety.max_approach_speed)")
+        if not (0 < force_threshold <= s.max_force):
+            raise SafetyViolation(f"approach_until_contact: force threshold {force_threshold} N is outside (0, {s.max_force}]")
+        if not (np.isfinite(max_travel) and max_travel > 0):
+            raise SafetyViolation(f"approach_until_contact: travel {max_travel} m must be a positive number")
+        start = self.arm.tcp_pose()[:3, 3]
+        self.limits.check_segment(start, start - [0.0, 0.0, max_travel], "approach_until_contact")
+        return self.arm.descend_until_contact(speed, max_travel, force_threshold, None)
+
 
 def check_config(cfg: Config, robot=None) -> list[str]:
     """Reasons this config is unsafe to run (empty when it is fine)."""
@@ -249,6 +265,7 @@ def check_config(cfg: Config, robot=None) -> list[str]:
                         f"{cfg.safety.max_descent_speed}")
     if cfg.policy.force_threshold > cfg.safety.max_force:
         problems.append(f"policy.force_threshold: {cfg.policy.force_threshold} N exceeds safety.max_force")
+    problems += _check_approach(cfg)
     pick, place = bin_box(cfg.bins.pick), bin_box(cfg.bins.place)
     if pick.overlaps_xy(place):
         problems.append("bins: the pick and place bins overlap")
@@ -261,6 +278,23 @@ def check_config(cfg: Config, robot=None) -> list[str]:
             problems.append(f"arm.home_q: the home pose puts the tooltip at {np.round(home, 3).tolist()}, outside the workspace")
         problems += _check_camera_clear(cfg, limits, robot)
     problems += _check_pokes(cfg, limits)
+    return problems
+
+
+def _check_approach(cfg: Config) -> list[str]:
+    """The depth-guided approach (policy.approach): its fast part within its limit, and a stand-off that is over
+    the predicted surface, not under it (a negative k or margin aims the fast part into what it predicts)."""
+    a, s = cfg.policy.approach, cfg.safety
+    problems = []
+    if a.speed > s.max_approach_speed:
+        problems.append(f"policy.approach.speed: {a.speed} m/s exceeds safety.max_approach_speed {s.max_approach_speed}")
+    if s.max_approach_speed > s.max_speed:
+        problems.append(f"safety.max_approach_speed: {s.max_approach_speed} m/s exceeds safety.max_speed {s.max_speed}")
+    if a.k < 0:
+        problems.append(f"policy.approach.k: {a.k} is negative: the stand-off would be below the predicted surface")
+    if a.margin < 0:
+        problems.append(f"policy.approach.margin: {a.margin} m is negative: the stand-off would be below the predicted "
+                        "surface")
     return problems
 
 

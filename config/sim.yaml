@@ -51,16 +51,20 @@ safety:
   max_acceleration: 3.0
   max_joint_speed: 2.0
   max_descent_speed: 0.1
+  max_approach_speed: 0.25  # the depth-guided approach's fast part
   clearance: 0.08
   max_force: 60.0
 
 policy:
-  kind: random
+  kind: random  # or uncertainty: poke where the promoted model is unsure (uncertainty_mix: 0.7, variance_floor: 2.5e-05)
   wall_margin: 0.03
   descent_speed: 0.05
   force_threshold: 15.0
   empty_after_failures: 20
   empty_detection: any
+  empty_source: auto  # the depth criterion: the promoted model's depth and the sensor's must both say empty
+  # fast to k sigmas + margin over the predicted surface, then the probe (config/ur5e_realsense.yaml has each field)
+  approach: {guided: true, k: 3.0, margin: 0.01, speed: 0.25}
 
 retrain:
   every: 500

@@ -85,9 +85,13 @@ safety:                       # enforced in one place (cell/safety.py) before an
   max_descent_speed: 0.05     # speed limit while probing for contact (m/s)
   clearance: 0.08             # travel height above the highest bin rim (m)
   max_force: 60.0             # the highest contact force threshold allowed (N)
+  max_approach_speed: 0.25    # speed limit of the depth-guided approach's fast part, a guarded descent (m/s)
 
 policy:
   kind: random                # random (the paper's) | above_floor (favours pixels the sensor sees above the floor)
+                              # | uncertainty (favours pixels where the promoted model is unsure; random until one is)
+  uncertainty_mix: 0.7        # uncertainty: odds (1 - mix) * uniform + mix * the model's variance; 0 is random
+  variance_floor: 2.5e-05     # uncertainty: added to every pixel's variance (m^2; (5 mm)^2): every pixel keeps some odds
   wall_margin: 0.03           # keep grasps this far from the bin walls
   floor_margin: 0.01          # above_floor: minimum height over the floor
   descent_speed: 0.03         # probing speed (must be <= safety.max_descent_speed)
@@ -95,7 +99,17 @@ policy:
   empty_after_failures: 8     # this many failures in a row mean the pick bin is empty
   empty_depth_tolerance: 0.01 # or: the bin region within this of the floor depth means empty
   empty_detection: any        # failures | depth | any
+  empty_source: auto          # depth criterion by: auto (model and sensor both; no model: the sensor) | sensor | model
   seed: 0                     # random seed of the policy
+  approach:                   # depth-guided: fast to a stand-off over the predicted surface, then the probe
+    guided: true              # false: always the slow descent from travel height
+    k: 3.0                    # the stand-off is k sigmas (of the promoted model's prediction) plus margin over it
+    margin: 0.01              # m on top of k sigmas: room for the fast part to brake
+    speed: 0.25               # the fast part (m/s, must be <= safety.max_approach_speed)
+    max_sigma: 0.03           # a larger sigma (m) at the pixel takes the slow descent
+    max_disagreement: 0.05    # the model this far (m) from the sensor's depth takes the slow descent (a hole: the model decides)
+    wall_distance: 0.05       # a target this close (m) to a pick-bin wall takes the slow descent
+    sensor_sigma: 0.02        # no model yet: the sensor's depth with this sigma (m); a hole or a mirror: the slow descent
 
 retrain:                      # when the daemon retrains (in its own process, beside the pick loop)
   enabled: true

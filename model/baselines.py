@@ -15,11 +15,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from kinematics.footprint import CUP_DIAMETER_M, cup_radius_px, footprint_values  # noqa: F401 (model.baselines' public names)
 from model.data import load_frame, open_store, sensor_at
 from model.metrics import point_metrics
 
 GF_SIGMAS_PX = tuple(float(0.5 * 2 ** (k / 2)) for k in range(17))  # 0.5 .. 128 px, a factor sqrt(2) apart
-CUP_DIAMETER_M = 0.034  # the default of gripper.cup_diameter; callers pass the cell's own
 CUP_REDUCTIONS = {"min": 0.0, "p10": 0.1, "median": 0.5}  # row suffix -> quantile of the footprint's depths
 
 
@@ -99,24 +99,6 @@ def gaussian_at_points(depths: list[np.ndarray], g: np.ndarray, sigmas) -> np.nd
 def at_points(depths: list[np.ndarray], g: np.ndarray) -> np.ndarray:
     """Sensor value at each grasp pixel (nearest valid ring, see model.data.sensor_at)."""
     return np.array([sensor_at(d, u, v) for d, (u, v) in zip(depths, g)], np.float64)
-
-
-def cup_radius_px(fx: float, z: float, cup_diameter: float = CUP_DIAMETER_M) -> float:
-    """The cup's radius in pixels at depth z (pinhole: f * (d / 2) / z)."""
-    return float(fx) * (cup_diameter / 2.0) / float(z)
-
-
-def footprint_values(depth: np.ndarray, u: float, v: float, radius_px: float) -> np.ndarray:
-    """The valid sensor depths whose pixel centres lie within `radius_px` of (u, v) (a closed disc)."""
-    h, w = depth.shape
-    c0, c1 = max(int(np.floor(u - radius_px)), 0), min(int(np.ceil(u + radius_px)), w - 1)
-    r0, r1 = max(int(np.floor(v - radius_px)), 0), min(int(np.ceil(v + radius_px)), h - 1)
-    if c0 > c1 or r0 > r1:
-        return np.zeros(0)
-    win = depth[r0:r1 + 1, c0:c1 + 1]
-    yy, xx = np.mgrid[r0:r1 + 1, c0:c1 + 1]
-    inside = ((xx - u) ** 2 + (yy - v) ** 2 <= radius_px**2) & _valid(win)
-    return win[inside].astype(np.float64)
 
 
 def cup_footprint_depths(depths: list[np.ndarray], g: np.ndarray, fx: np.ndarray, cup_diameter: float = CUP_DIAMETER_M,

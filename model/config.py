@@ -69,7 +69,10 @@ class TrainConfig:
     # keep decoded frames in memory (auto: if under cache_max_mb)
     cache: Literal["auto", "always", "never"] = "auto"
     cache_max_mb: _bounded(int, ge=0, le=1 << 20) = 2048
-    eval_every: _bounded(int, ge=1, le=100_000) = 1  # epochs between test-split evaluations
+    eval_every: _bounded(int, ge=1, le=100_000) = 1  # epochs between validation evaluations
+    # Early stopping on validation: at the end, keep the weights of the evaluated epoch with the lowest
+    # validation RMSE (every `eval_every` epochs and the last); false: the last epoch's.
+    restore_best: bool = True
     seed: Seed = 0
     min_train: _bounded(int, ge=1, le=10**9) = 16  # fewer usable train pokes than this is an error (exit status 3)
     exclude_reasons: tuple[str, ...] = ("travel_limit", "timeout")  # stops that touched nothing

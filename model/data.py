@@ -136,6 +136,13 @@ def read_records(root: str | Path, split: str | None = None, max_id: int | None 
     return _read_split(root, split, max_id, exclude_reasons)[0]
 
 
+def split_counts(root: str | Path, exclude_reasons=DEFAULT_EXCLUDE) -> dict:
+    """How training reads a store: usable pokes per split (train, val, test) and how validation was carved."""
+    recs, by = _read_split(root, None, None, exclude_reasons)
+    counts = {s: sum(r["split"] == s for r in recs) for s in ("train", "val", "test")}
+    return {**counts, "val_by": by, "excluded_reasons": list(exclude_reasons or ())}
+
+
 # ---------------------------------------------------------------------------------------- geometry
 def normalise_pixels(u, v, width: int, height: int) -> tuple:
     return 2.0 * (np.asarray(u) + 0.5) / width - 1.0, 2.0 * (np.asarray(v) + 0.5) / height - 1.0

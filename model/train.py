@@ -41,6 +41,7 @@ import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
@@ -91,6 +92,15 @@ class RunState:
     step: int = 0  # optimiser steps done
     history: list[dict] = field(default_factory=list)  # one row per epoch done, as in metrics.jsonl
     metrics: dict = field(default_factory=dict)
+    # restore_best: the weights and metrics of the evaluated epoch with the lowest validation RMSE so far
+    best: dict | None = None  # {"epoch", "metrics", "net" (a CPU state dict)}
+
+    def keep_if_best(self, net: torch.nn.Module) -> None:
+        rmse = self.metrics.get("val_rmse_mm")
+        if rmse is None or not np.isfinite(rmse) or (self.best is not None and rmse >= self.best["metrics"]["val_rmse_mm"]):
+            return
+        self.best = {"epoch": self.epoch, "metrics": dict(self.metrics),
+                     "net": {k: v.detach().to("cpu", copy=True) for k, v in net.state_dict().items()}}
 
     def finished(self, cfg: TrainConfig) -> bool:
         return bool(self.history) and self.history[-1]["epoch"] == cfg.epochs
@@ -127,6 +137,8 @@ def _run(roots: list[str], *, cfg: TrainConfig, out: Path, dd: Dist, registry, p
         if dd.main and (state.epoch % cfg.eval_every == 0 or state.epoch == cfg.epochs):
             state.metrics = evaluate(net, data, cfg=cfg, device=dd.device)
             row.update(state.metrics)
+            if cfg.restore_best:
+                state.keep_if_best(net)
         state.history.append(row)
         if dd.main:
             with open(out / METRICS, "a") as f:
@@ -135,6 +147,12 @@ def _run(roots: list[str], *, cfg: TrainConfig, out: Path, dd: Dist, registry, p
             save_checkpoint(out / CHECKPOINT, state=state, identity=identity, max_ids=data.max_ids, net=net,
                             opt=opt, sched=sched, finished=state.epoch == cfg.epochs)
         dd.barrier()
+    if state.finished(cfg) and state.best is not None and state.best["epoch"] != state.epoch:
+        # Early stopping as a choice on validation: the model kept is the best evaluated epoch's.
+        net.load_state_dict(state.best["net"])
+        state.metrics = {**state.best["metrics"], "restored_epoch": state.best["epoch"]}
+        say(f"restored the weights of epoch {state.best['epoch']} (validation RMSE "
+            f"{state.best['metrics']['val_rmse_mm']:.2f} mm, the lowest evaluated)")
     return finish(net, data, state, cfg=cfg, dd=dd, out=out, registry=registry, promote=promote, say=say,
                   on_finish=on_finish)
 
@@ -395,7 +413,9 @@ def save_checkpoint(path: Path, *, state: RunState, identity: dict, max_ids: dic
     atomic_torch_save(path, {
         "identity": identity, "max_ids": max_ids, "epoch": state.epoch, "step": state.step,
         "net": net.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
-        "history": json.dumps(state.history), "finished": finished})
+        "history": json.dumps(state.history), "finished": finished,
+        "best": None if state.best is None else {"epoch": state.best["epoch"], "metrics": json.dumps(state.best["metrics"]),
+                                                 "net": state.best["net"]}})
 
 
 def load_checkpoint(path: Path, identity: dict, log) -> dict | None:
@@ -420,7 +440,10 @@ def resume_from(ck: dict, *, net, opt, sched) -> RunState:
     net.load_state_dict(ck["net"])
     opt.load_state_dict(ck["opt"])
     sched.load_state_dict(ck["sched"])
-    return RunState(epoch=ck["epoch"], step=ck["step"], history=json.loads(ck["history"]))
+    best = ck.get("best")
+    if best is not None:
+        best = {"epoch": best["epoch"], "metrics": json.loads(best["metrics"]), "net": best["net"]}
+    return RunState(epoch=ck["epoch"], step=ck["step"], history=json.loads(ck["history"]), best=best)
 
 
 @contextlib.contextmanager

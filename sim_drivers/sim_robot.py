@@ -1,7 +1,7 @@
 """The simulated UR arm and suction gripper, acting on the bin world.
 
 The arm is kinematic: a move checks the safety limits and reachability (IK within joint limits), then
-teleports and lets simulated time pass (distance / speed). A descent ray-casts the cup's footprint (a disc
+teleports and lets simulated time pass (distance / speed plus the ramps). A descent ray-casts the cup's footprint (a disc
 under the tooltip) to find where it first touches, stops after the compliant cup has compressed, and
 reports joint angles from IK of that true contact pose plus encoder noise. Whether the cup seals depends
 on the surface under it; a sealed item rides along with the tool until the vacuum is switched off. The
@@ -24,6 +24,18 @@ from sim_drivers.world import SCENE, BinWorld
 G = 9.81
 WATCH_STEPS = 20  # steps of a watched move (move_to_while): 2 cm apart on a 0.4 m carry
 SEALED_LEVEL = 0.9  # the vacuum a leak-free seal settles at (of the generator's full vacuum)
+# m/s^2 a descent ramps up to its speed at (and down again at its travel limit), as drivers.ur's descent moveL
+# does: negligible at probing speeds (25 ms at 0.05 m/s), a quarter of a second at a fast approach's 0.25 m/s.
+DESCENT_ACCELERATION = 1.0
+
+
+def descent_time(distance: float, speed: float, to_rest: bool, acceleration: float = DESCENT_ACCELERATION) -> float:
+    """Seconds a descent from rest takes to cover `distance` at `speed`: the ramp up at `acceleration`, and with
+    `to_rest` the ramp down to a standstill at the end (a travel limit); a contact stops it where it is."""
+    d, v, a = max(float(distance), 0.0), float(speed), float(acceleration)
+    if to_rest:
+        return 2.0 * float(np.sqrt(d / a)) if d * a < v * v else d / v + v / a
+    return float(np.sqrt(2.0 * d / a)) if 2.0 * d * a < v * v else d / v + v / (2.0 * a)
 
 
 def disc_samples(radius: float, rings: int = 3) -> np.ndarray:
@@ -318,8 +330,14 @@ class SimArm(Arm):
 
     def descend_until_contact(self, speed: float, max_travel: float, force_threshold: float,
                               gripper: Gripper | None = None) -> ContactResult:
-        if not (0 < speed <= self.safety.max_descent_speed):
-            raise SafetyViolation(f"descent speed {speed} is outside (0, {self.safety.max_descent_speed}]")
+        s = self.safety
+        # The controller's own bound: a probe watching the seal at up to max_descent_speed; an unwatched guarded
+        # descent (the depth-guided approach's fast part, cell.safety.SafeArm.approach_until_contact) up to
+        # max_approach_speed.
+        limit = s.max_descent_speed if gripper is not None else max(s.max_descent_speed,
+                                                                    getattr(s, "max_approach_speed", 0.0))
+        if not (0 < speed <= limit):
+            raise SafetyViolation(f"descent speed {speed} is outside (0, {limit}]")
         if not (0 < force_threshold <= self.safety.max_force):
             raise SafetyViolation(f"force threshold {force_threshold} is outside (0, {self.safety.max_force}]")
         if max_travel <= 0:
@@ -360,7 +378,7 @@ class SimArm(Arm):
         T[2, 3] = z_stop
         if touch is not None:
             grip.touch = Touch(touch.item, touch.seal_prob, touch.leak, T.copy())
-            t_touch = self.world.time + max(tip[2] - z_top, 0.0) / speed
+            t_touch = self.world.time + descent_time(tip[2] - z_top, speed, to_rest=False)
             if grip.on and grip.try_seal(t_touch):
                 # The vacuum builds after the seal: a descent watching the switch stops on it only if it trips
                 # before the cup bottoms out; otherwise the force stops it and the seal shows a moment later.
@@ -385,7 +403,7 @@ class SimArm(Arm):
             raise SafetyViolation(f"contact pose at z={T[2, 3]:.4f} is unreachable: {exc}") from None
         travel = float(tip[2] - T[2, 3])
         self.q = q
-        self.world.advance(travel / speed)
+        self.world.advance(descent_time(travel, speed, to_rest=reason == StopReason.TRAVEL_LIMIT))
         self.world.carry(T)
         q_meas = q + self.encoder_noise * self.rng.standard_normal(q.shape)
         return ContactResult(q=q_meas, tcp_pose=self.robot.fk(q_meas), force=float(grip.contact_force),

@@ -122,6 +122,22 @@ def wait_until(cond, timeout: float, what: str):
     raise AssertionError(f"timed out waiting for {what}")
 
 
+def wait_for(pred, timeout=20.0, what="condition"):
+    """pred()'s first truthy value, polled every 0.05 s; a daemon not answering yet (ControlError) is waited on;
+    AssertionError naming `what` after `timeout` s."""
+    from cell.control import ControlError
+    end = time.time() + timeout
+    while time.time() < end:
+        try:
+            v = pred()
+            if v:
+                return v
+        except ControlError:
+            pass
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
 def connected_ur(cfg):
     """The UR arm and gripper of `cfg`, connected (for a module fixture to yield from), closed after."""
     from drivers.ur import build_ur

@@ -238,7 +238,7 @@ def test_the_client_bounds_what_it_reads(tmp_path):
                         for _ in range(256):  # 16 MB, no newline
                             c.sendall(b"x" * 65536)
                     elif mode["m"] == "silent":
-                        time.sleep(3)
+                        c.recv(1)  # no answer until the client gives up and hangs up (not a fixed sleep, which raced the next request)
                     elif mode["m"] == "list":
                         c.sendall(b"[1, 2]\n")
                 except OSError:

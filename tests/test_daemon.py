@@ -13,24 +13,11 @@ import numpy as np
 import pytest
 
 from cell.config import load_config
-from cell.control import ControlError, request
+from cell.control import request
 from cell.daemon import Daemon
 from cell.hardware import build_hardware
-from conftest import ROOT, instant_dict, write_config
+from conftest import ROOT, instant_dict, wait_for, write_config
 from store import Store
-
-
-def wait_for(pred, timeout=20.0, what="condition"):
-    end = time.time() + timeout
-    while time.time() < end:
-        try:
-            v = pred()
-            if v:
-                return v
-        except ControlError:
-            pass
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def start(cfg_path, data, *extra):
@@ -219,3 +206,20 @@ def test_status_without_a_daemon_is_a_clear_error(tmp_path):
     out = subprocess.run([sys.executable, "-m", "cell.cli", "status", "--data", str(tmp_path)],
                          capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 3 and "no cell is running" in out.stderr
+
+
+def test_both_bins_empty_waits_for_a_person_instead_of_swapping_for_ever(in_process):
+    """Every bin looks empty (a detector that always says so): after MAX_SWAPS_IN_A_ROW swaps without a poke the
+    cell parks and awaits a bin reset, with a reason naming the detector; confirming the reset pokes again."""
+    from cell.daemon import MAX_SWAPS_IN_A_ROW
+    d, hw, t = in_process
+    swaps = status(d.data_dir)["swaps"]
+    real = d.loop.check_empty
+    d.loop.check_empty = lambda frame: True
+    s = wait_for(lambda: (st := status(d.data_dir))["state"] == "awaiting_reset" and st, what="awaiting reset")
+    assert "both bins look empty" in s["reason"] and "empty_source" in s["reason"]
+    assert s["swaps"] - swaps == MAX_SWAPS_IN_A_ROW  # then it stopped swapping
+    d.loop.check_empty = real
+    n = s["picks"]
+    request(d.data_dir, "confirm-reset")
+    wait_for(lambda: status(d.data_dir)["picks"] > n, what="picks after the reset")

@@ -146,3 +146,37 @@ def test_two_gloo_processes_end_with_identical_weights_and_learn(store, tmp_path
     assert _states_equal(a, b)
     rows = [json.loads(line) for line in (tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()]
     assert len(rows) == 3 and rows[-1]["train_loss"] < rows[0]["train_loss"]
+
+
+def test_the_model_kept_is_the_best_validation_epochs(store, tmp_path, monkeypatch):
+    """restore_best: the validation RMSE falls, then rises; the saved model is epoch 2's weights, not the last's."""
+    import model.train as mt
+    real, seen, scores = mt.evaluate, {}, iter([30.0, 20.0, 25.0])
+
+    def evaluate(net, data, *, cfg, device):
+        m = real(net, data, cfg=cfg, device=device)
+        m["val_rmse_mm"] = next(scores, m["val_rmse_mm"])
+        seen[len(seen) + 1] = {k: v.clone() for k, v in net.state_dict().items()}
+        return m
+    monkeypatch.setattr(mt, "evaluate", evaluate)
+    res = train(store, TrainConfig(**{**QUICK, "epochs": 3}), tmp_path / "best", progress=False)
+    saved, _ = load_model(tmp_path / "best" / "model.pt", torch.device("cpu"))
+    assert res["metrics"]["restored_epoch"] == 2 and res["metrics"]["val_rmse_mm"] == 20.0
+    assert _states_equal(saved.state_dict(), seen[2]) and not _states_equal(saved.state_dict(), seen[3])
+    scores = iter([10.0, 20.0, 30.0])
+    res = train(store, TrainConfig(**{**QUICK, "epochs": 3, "restore_best": False, "seed": 1}), tmp_path / "last",
+                progress=False)
+    assert "restored_epoch" not in res["metrics"]  # (the scores ran out: the real evaluation's RMSE)
+
+
+def test_data_info_shows_the_splits_training_reads(store, capsys):
+    """`cell data info`: the validation split training carves out of the stored train split, beside the store's."""
+    assert cell_main(["data", "info", str(store)]) == 0
+    out = capsys.readouterr().out
+    assert "train: 90 records" in out.replace("  ", " ") and "test : 10 records" in out
+    line = next(x for x in out.splitlines() if "as training reads it" in x)
+    train_n, val_n = (int(line.split(k)[1].split()[0].strip(",")) for k in ("train ", "validation "))
+    assert train_n + val_n == 90 and 0 < val_n < 30 and "(by poke" in line and "test 10" in line
+    assert cell_main(["data", "info", str(store), "--json"]) == 0
+    t = json.loads(capsys.readouterr().out)["training_splits"]
+    assert (t["train"], t["val"], t["test"], t["val_by"]) == (train_n, val_n, 10, "poke")

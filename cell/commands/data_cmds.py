@@ -19,6 +19,11 @@ def _open(path):
 def _info(args) -> int:
     with _open(args.dir) as store:
         info = store.info()
+    from model.data import DataError, split_counts
+    try:
+        info["training_splits"] = split_counts(args.dir)
+    except DataError as exc:  # the store's own counts above still stand
+        info["training_splits"] = {"error": str(exc)}
     if args.json:
         print(json.dumps(info, indent=2))
         return 0
@@ -28,6 +33,13 @@ def _info(args) -> int:
         s = info["splits"].get(split, {"records": 0, "successes": 0})
         print(f"  {split:5s}: {s['records']} records, {s['successes']} successes")
     print("  stop reasons: " + ", ".join(f"{k} {v}" for k, v in sorted(info["stop_reasons"].items())))
+    t = info["training_splits"]
+    if "error" in t:
+        print(f"  as training reads it: {t['error']}")
+    else:
+        print(f"  as training reads it (usable pokes, without {', '.join(t['excluded_reasons']) or 'nothing'}): "
+              f"train {t['train']}, validation {t['val']} (by {t['val_by']}: used for early stopping and promotion), "
+              f"test {t['test']} (read once, for the report)")
     return 0
 
 

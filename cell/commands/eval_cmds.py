@@ -13,10 +13,23 @@ def _say(msg: str) -> None:
     print(f"{time.strftime('%H:%M:%S')} {msg}", file=sys.stderr, flush=True)
 
 
+def _training_overrides(pairs: list[str]) -> dict:
+    """`--set key=value` pairs -> training fields (values read as YAML scalars: 3e-3, true, null, a path)."""
+    from ruamel.yaml import YAML
+    out = {}
+    for pair in pairs:
+        key, eq, value = pair.partition("=")
+        if not eq or not key.strip():
+            raise UserError(f"--set {pair!r}: expected KEY=VALUE, e.g. --set pretrained=weights/resnet101.pt", 2)
+        out[key.strip()] = YAML(typ="safe").load(value) if value.strip() else None
+    return out
+
+
 def _benchmark(args) -> int:
     from cell.benchmark import run_benchmark
     try:
-        results = run_benchmark(args.preset, Path(args.out), args.seed, Path(args.items) if args.items else None, _say)
+        results = run_benchmark(args.preset, Path(args.out), args.seed, Path(args.items) if args.items else None, _say,
+                                training=_training_overrides(args.set))
     except (ValueError, FileNotFoundError) as exc:
         raise UserError(str(exc), 2)
     from model.report import table_markdown
@@ -56,6 +69,9 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, help="output folder (report.md, results.json, figures/, data/)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--items", help="an item set YAML to benchmark instead of consumer and adversarial")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a training setting of the preset for every model, e.g. --set pretrained=PATH "
+                        "(paper-sim gives no pretrained weights otherwise) or --set epochs=40")
     p.set_defaults(func=_benchmark)
     p = sub.add_parser("eval", help="sensor baselines and the registry's models on a collected store")
     p.add_argument("--data", required=True, help="a store a cell collected")

@@ -75,6 +75,7 @@ def _status(args) -> int:
         f"picks this run: {s['picks']}   records in store: {s['records']}"
         + (f" (+{s['queued']} queued for the writer)" if s.get("queued") else ""),
         f"success rate: {s['success_rate']:.1%}   picks/hour: {s['picks_per_hour']:.0f}",
+        _cell_time_line(s),
         f"pick bin: {s['pick_bin']}   place bin: {s['place_bin']}   episode: {s['episode']}   swaps: {s['swaps']}",
         f"training: {'running' if r['running'] else 'idle'}   last retrain: {r['last'].get('status', 'never')}",
     ]
@@ -86,6 +87,20 @@ def _status(args) -> int:
                      f"mm (raw sensor {m.get('sensor_rmse_mm', float('nan')):.1f} mm on the same {m.get('test_n', '?')} picks)")
     print("\n".join(lines))
     return 0
+
+
+def _cell_time_line(s: dict) -> str:
+    """The rate on the cell's own clock (simulated in sim) beside the wall-clock rate, and how often the model's
+    depth guided the approach."""
+    wall = f"wall {s['picks_per_hour']:,.0f}/h"
+    if s.get("seconds_per_pick_cell") is None:
+        line = f"cell time: no picks yet ({s.get('cell_seconds', 0.0):.1f} s in attempts), {wall}"
+    else:
+        line = f"cell time: {s['picks_per_cell_hour']:,.0f} picks/cell-hour ({s['seconds_per_pick_cell']:.1f} s/pick), {wall}"
+    if s.get("model_loaded") is not None or s.get("guided"):
+        n = s.get("overshoots", 0)
+        line += f"; guided approaches {s.get('guided_share', 0.0):.0%} ({n} overshoot{'' if n == 1 else 's'})"
+    return line
 
 
 def _reset_bins(args) -> int:

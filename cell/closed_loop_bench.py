@@ -1,0 +1,638 @@
+"""Issue 15's measurements of the closed loop (bench/closed_loop.py prints them as one table).
+
+1. Cell time per poke on the simulated cell at config/ur5e_realsense.yaml's speeds and accelerations, the slow
+   descent (policy.approach.guided false) against the depth-guided approach, per item set, with a model trained on
+   random pokes of that set: the median simulated seconds per poke each way and their ratio, and over the guided
+   pokes the overshoots (contacts above the stand-off at fast speed, as the loop counts them and as the labels
+   show them), the fallbacks by reason and the labels' RMSE against the sim's ground truth (`gt_z_cam`). Both
+   runs check for empty bins by the sensor's depth, so that the approach alone differs (a poorly trained model's
+   z-hat can call every bin empty, and the loop then swaps bins for ever); the model's check is measured in 4.
+2. The same through the real UR driver (ur_rtde) against the UR emulator, in wall-clock seconds (real time),
+   slow and guided pokes alternating on one connection so that both see the same piles.
+3. Learning curves on adversarial items, random against uncertainty-led poking, from the same seed: stages of
+   pokes collected in one store per policy; before each later stage the uncertainty-led run retrains on what it
+   has and collects the next stage with that model. At each stage a model is trained on the stage's pokes and
+   scored on one common, separately seeded test collection, against the best sensor baseline fitted on the same
+   pokes (cell.bench_eval); the crossing is model.stats' (DbP's interval wholly below the baseline's).
+4. The false-"empty" rate of the empty-bin check by the sensor's depth and by the model's, on adversarial bins
+   (cell.empty_eval), with Wilson 95 % intervals.
+
+Every stage keeps what it made under OUT (stores, models, per-run results), and a rerun reuses what is finished.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import statistics
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from cell.bench_collect import ROOT, TEST_SEED_OFFSET, item_file, sim_config
+
+REAL_CELL = ROOT / "config" / "ur5e_realsense.yaml"
+UR_EMULATOR_CONFIG = ROOT / "config" / "sim_ur.yaml"
+# What the real cell's file sets about how fast the cell moves (dotted paths; those it does not set keep sim.yaml's).
+SPEED_KEYS = ("safety.max_speed", "safety.max_acceleration", "safety.max_joint_speed", "safety.max_descent_speed",
+              "safety.max_approach_speed", "policy.descent_speed", "policy.approach.speed", "gripper.seal_wait_s")
+STANDOFF_TOL_M = 1e-4  # a label this close to (or above) the stand-off was a contact in the fast part
+SETS = ("consumer", "adversarial")
+
+
+@dataclass(frozen=True)
+class Mode:
+    """The sizes of one run. `camera_px` and `n_items` are what cell.bench_collect.sim_config reads."""
+
+    name: str
+    camera_px: int = 128  # simulated sensor (square)
+    n_items: tuple[int, int] = (6, 10)  # items per bin fill
+    model_pokes: int = 2000  # random pokes per item set that the timing runs' model is trained on
+    model_train: dict = field(default_factory=dict)  # over config/sim.yaml's training section
+    slow_pokes: int = 300  # pokes of the slow-descent run per item set
+    guided_pokes: int = 1000  # the guided run goes on until this many pokes were guided ...
+    max_guided_run: int = 2000  # ... or it has made this many pokes
+    emulator_pokes: int = 50  # each way, alternating
+    stages: tuple[int, ...] = (125, 250, 500, 1000)  # learning-curve pokes collected
+    curve_train: dict = field(default_factory=dict)  # the curve's models (small, 32 px: cell.benchmark's smoke)
+    curve_epoch_cap: float = 2.0  # a smaller stage trains up to this many times the epochs (towards equal steps)
+    test_picks: int = 400  # the learning curve's test collection: usable pokes, at least ...
+    test_episodes: int = 20  # ... in this many episodes
+    empty_bins: int = 100  # adversarial piles (and as many empty bins) for the false-empty rates
+    items_per_bin: int = 2
+    bootstrap: int = 2000
+
+
+SMOKE_TRAIN = dict(backbone="small", image_size=32, epochs=8, batch_size=32, lr=3e-3, num_workers=0, cache="always",
+                   warmup_epochs=2, eval_every=8)
+MODES = {
+    "full": Mode("full", model_train=dict(num_workers=0, cache="always", lr=3e-3, eval_every=2),
+                 curve_train=SMOKE_TRAIN),
+    # Indicative figures in about 40 minutes of 2 cores: half the model's pokes and a fifth of the guided ones.
+    "medium": Mode("medium", model_pokes=1000, model_train=dict(num_workers=0, cache="always", lr=3e-3, epochs=10,
+                                                                eval_every=2),
+                   slow_pokes=100, guided_pokes=200, max_guided_run=400, emulator_pokes=20, stages=(125, 250, 500),
+                   curve_train=SMOKE_TRAIN, test_picks=300, test_episodes=15, empty_bins=40),
+    "quick": Mode("quick", camera_px=64, n_items=(4, 6), model_pokes=60,
+                  model_train=dict(image_size=32, epochs=2, num_workers=0, cache="always", lr=3e-3, eval_every=2,
+                                   min_train=8),
+                  slow_pokes=10, guided_pokes=10, max_guided_run=20, emulator_pokes=5, stages=(40, 80),
+                  curve_train={**SMOKE_TRAIN, "epochs": 2, "warmup_epochs": 0, "eval_every": 2, "min_train": 8},
+                  test_picks=40, test_episodes=4, empty_bins=4, bootstrap=200),
+}
+
+
+# ------------------------------------------------------------------------------------------- configs
+def _set(d: dict, dotted: str, value) -> None:
+    *parents, leaf = dotted.split(".")
+    for key in parents:
+        d = d.setdefault(key, {})
+    d[leaf] = value
+
+
+def _get(d: dict, dotted: str):
+    for key in dotted.split("."):
+        if not isinstance(d, dict) or key not in d:
+            return None
+        d = d[key]
+    return d
+
+
+def real_speeds(path: Path = REAL_CELL) -> dict[str, Any]:
+    """The speeds, accelerations and seal wait config/ur5e_realsense.yaml sets (SPEED_KEYS), by dotted path."""
+    d = yaml.safe_load(Path(path).read_text())
+    return {k: v for k in SPEED_KEYS if (v := _get(d, k)) is not None}
+
+
+def loop_dict(d: dict, *, guided: bool, kind: str = "random", speeds: bool = True) -> dict:
+    """`d` (a config as a dict) at the real cell's speeds, with the approach guided or not and the policy `kind`."""
+    if speeds:
+        for k, v in real_speeds().items():
+            _set(d, k, v)
+    _set(d, "policy.approach.guided", bool(guided))
+    _set(d, "policy.kind", kind)
+    _set(d, "retrain.enabled", False)
+    return d
+
+
+def sim_loop_config(mode: Mode, items: Path, data_dir: Path, seed: int, *, guided: bool, kind: str = "random",
+                    speeds: bool = True, overrides: dict[str, Any] | None = None):
+    """cell.bench_collect.sim_config's simulated cell, through `loop_dict`, then `overrides` (dotted paths)."""
+    from cell.config import parse_config
+    base = sim_config(mode, items, data_dir, seed)
+    d = loop_dict(base.model_dump(mode="json", exclude_unset=True), guided=guided, kind=kind, speeds=speeds)
+    for k, v in (overrides or {}).items():
+        _set(d, k, v)
+    return parse_config(d, f"closed-loop:{items.stem}")
+
+
+def train_dict(mode: Mode, seed: int) -> dict:
+    """The timing runs' model: config/sim.yaml's training section with the mode's changes."""
+    d = yaml.safe_load((ROOT / "config" / "sim.yaml").read_text())["training"]
+    return {**d, **mode.model_train, "seed": seed, "device": "auto"}
+
+
+# ---------------------------------------------------------------------------------- an oracle model
+class GroundTruthOracle:
+    """A stand-in model for tests: the sim frame's ground-truth depth plus `bias` (m; positive: it predicts the
+    surface deeper, i.e. lower, than it is), with sigma `sigma` everywhere. `attach(hw)` lets it see the frames'
+    ground truth (a predictor is handed only rgb and depth)."""
+
+    def __init__(self, bias: float = 0.0, sigma: float = 0.002):
+        self.bias, self.sigma = float(bias), float(sigma)
+        self._truth: dict[int, np.ndarray] = {}
+
+    def attach(self, hw) -> None:
+        read = hw.camera.read
+
+        def remembering(*a, **k):
+            frame = read(*a, **k)
+            self._truth = {id(frame.rgb): np.asarray(frame.ground_truth["depth"], np.float32)}
+            return frame
+        hw.camera.read = remembering
+
+    def predict(self, rgb, depth):
+        gt = self._truth[id(rgb)]
+        return gt + np.float32(self.bias), np.full(gt.shape, self.sigma ** 2, np.float32)
+
+
+# ------------------------------------------------------------------------------------- driving a loop
+@dataclass
+class LoopRun:
+    """What one run of the pick loop did: a summary per poke (`poke_summary`), and the cell's time."""
+
+    pokes: list[dict]
+    swap_seconds: float  # cell time of attempts that swapped bins instead of poking
+    clock_span: float  # the cell clock from the first attempt to the end of the last
+    guided: int  # the loop's own counters (LoopState)
+    overshoots: int
+    errors: list[str]
+
+
+def poke_summary(poke) -> dict:
+    """The fields of a stored poke the measurements read."""
+    e = poke.extra
+    return {"y": int(poke.y), "reason": poke.reason, "z": float(poke.z), "z_cam": float(poke.z_cam),
+            "gt_z_cam": None if poke.gt_z_cam is None else float(poke.gt_z_cam), "approach": e.get("approach"),
+            "policy": e.get("policy"), "optical_class": e.get("optical_class"), "episode": int(poke.episode)}
+
+
+def drive(loop, hw, want: int, say: Callable[[str], None], label: str, stop: Callable[[list], bool] | None = None,
+          before_attempt: Callable[[int], None] | None = None, max_errors: int = 5, max_swaps: int = 12) -> LoopRun:
+    """Attempts of `loop` until it has stored `want` pokes (or `stop(pokes)`), each poke with its cell time
+    (`hw.clock()`, simulated in sim) and wall time. A driver error parks the arm and goes on (up to `max_errors`);
+    `max_swaps` bin swaps in a row without a poke stop it (an empty-bin check that calls every bin empty)."""
+    from drivers.base import DriverError, ProtectiveStop
+    pokes: list[dict] = []
+    submit = loop.writer.submit
+
+    def keep(record, *a, **k):
+        pokes.append(poke_summary(record))
+        return submit(record, *a, **k)
+    loop.writer.submit = keep
+    swap_s, errors, swaps = 0.0, [], 0
+    t_start, w_start, last_say = hw.clock(), time.monotonic(), time.monotonic()
+    while len(pokes) < want and not (stop and stop(pokes)):
+        if before_attempt is not None:
+            before_attempt(len(pokes))
+        n, t0, w0 = len(pokes), hw.clock(), time.monotonic()
+        try:
+            rec = loop.attempt()
+        except DriverError as exc:
+            errors.append(f"{type(exc).__name__}: {exc}")
+            say(f"{label} driver error ({len(errors)}): {errors[-1]}")
+            if len(errors) > max_errors:
+                raise
+            if isinstance(exc, ProtectiveStop):
+                loop.recover()
+            loop.park()
+            rec = None
+        dt, dw = hw.clock() - t0, time.monotonic() - w0
+        if len(pokes) > n:  # one record per attempt (a timed-out descent stored before its error counts too)
+            pokes[-1].update(cell_s=dt, wall_s=dw)
+        elif rec is None:
+            swap_s += dt
+        swaps = 0 if len(pokes) > n else swaps + 1
+        if swaps >= max_swaps:
+            raise RuntimeError(f"{label} {swaps} attempts in a row without a poke: the empty-bin check calls every "
+                               f"bin empty (policy.empty_source {loop.cfg.policy.empty_source}, model {loop.model_version})")
+        if time.monotonic() - last_say > 30:
+            last_say = time.monotonic()
+            say(f"{label}   {len(pokes)}/{want} pokes ({time.monotonic() - w_start:.0f} s)")
+    loop.close()
+    return LoopRun(pokes, swap_s, hw.clock() - t_start, loop.state.guided, loop.state.overshoots, errors)
+
+
+def run_sim_loop(cfg, data_dir: Path, want: int, predictor=None, version: str | None = None,
+                 say: Callable[[str], None] = print, label: str = "", stop=None) -> LoopRun:
+    """The pick loop on the simulated cell of `cfg`, storing into `data_dir` until it holds `want` records (what is
+    there counts), with `predictor` (or none) as the promoted model."""
+    from cell.hardware import build_hardware
+    from cell.loop import PickLoop
+    from store import Store
+    hw = build_hardware(cfg)
+    if hasattr(predictor, "attach"):
+        predictor.attach(hw)
+    hw.connect()
+    try:
+        with Store.open(data_dir, cell_id=cfg.cell.id) as store:
+            have = len(store)
+            loop = PickLoop(cfg, hw, store)
+            loop.use_model(predictor, version)
+            loop.simulated_reset()  # as the daemon starts: a fresh simulated world is a fresh bin fill
+            loop.park()
+            return drive(loop, hw, want - have, say, label, stop)
+    finally:
+        hw.close()
+
+
+# ------------------------------------------------------------------------------------------ summaries
+def guided_count(pokes: list[dict]) -> int:
+    return sum(bool((p.get("approach") or {}).get("guided")) for p in pokes)
+
+
+def _share(n: int, of: int) -> float | None:
+    return n / of if of else None
+
+
+def label_rmse_mm(pokes: list[dict], exclude=("travel_limit", "timeout")) -> tuple[float | None, int]:
+    """RMSE (mm) of the labels' camera depth against the sim's true surface there, over the usable pokes."""
+    err = [p["z_cam"] - p["gt_z_cam"] for p in pokes if p["gt_z_cam"] is not None and p["reason"] not in exclude]
+    return (float(np.sqrt(np.mean(np.square(err))) * 1000) if err else None), len(err)
+
+
+def overshot_by_label(p: dict) -> bool:
+    """A guided poke whose label (FK at contact) lies at or above its stand-off: the cup met the surface in the
+    fast part (the probe starts at the stand-off and only goes down). Independent of the loop's own flag."""
+    a = p.get("approach") or {}
+    return bool(a.get("guided")) and a.get("standoff_z") is not None and p["z"] >= a["standoff_z"] - STANDOFF_TOL_M
+
+
+def summarise(run: LoopRun) -> dict:
+    """Seconds per poke, guidance, overshoots, fallbacks and label quality of one run."""
+    pokes = [p for p in run.pokes if "cell_s" in p]
+    secs = [p["cell_s"] for p in pokes]
+    guided = [p for p in pokes if (p.get("approach") or {}).get("guided")]
+    over = [p for p in guided if p["approach"].get("overshoot")]
+    by_label = [p for p in guided if overshot_by_label(p)]
+    fallbacks = Counter((p.get("approach") or {}).get("fallback") or "none" for p in pokes if not
+                        (p.get("approach") or {}).get("guided"))
+    rmse, n_label = label_rmse_mm(pokes)
+    g_rmse, g_n = label_rmse_mm(guided)
+    return {
+        "n": len(pokes), "median_s": statistics.median(secs) if secs else None,
+        "mean_s": float(np.mean(secs)) if secs else None,
+        "median_wall_s": statistics.median([p["wall_s"] for p in pokes]) if pokes else None,  # the emulator's figure
+        "per_poke_with_swaps_s": (sum(secs) + run.swap_seconds) / len(secs) if secs else None,
+        "clock_span_s": run.clock_span, "swap_s": run.swap_seconds,
+        "guided": len(guided), "guided_share": _share(len(guided), len(pokes)),
+        "median_s_guided_only": statistics.median([p["cell_s"] for p in guided]) if guided else None,
+        "loop_guided": run.guided, "loop_overshoots": run.overshoots,
+        "overshoots": len(over), "overshoots_by_label": len(by_label),
+        "overshoots_fast": sum(1 for p in over if p["approach"].get("contact_speed", 0) > 0),
+        "overshoot_speeds": sorted({p["approach"].get("contact_speed") for p in over}),
+        "overshoot_above_standoff_mm_max": max([(p["z"] - p["approach"]["standoff_z"]) * 1000 for p in by_label],
+                                               default=None),
+        "fallbacks": {k: {"n": v, "share": v / len(pokes)} for k, v in fallbacks.most_common()},
+        "sources": dict(Counter((p.get("approach") or {}).get("source") or "none" for p in pokes)),
+        "label_rmse_mm": rmse, "label_n": n_label, "label_rmse_guided_mm": g_rmse, "label_guided_n": g_n,
+        "success_rate": _share(sum(p["y"] for p in pokes), len(pokes)), "errors": run.errors,
+    }
+
+
+def _saved(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _save(path: Path, data: dict) -> dict:
+    from cell.bench_eval import clean
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(clean(data), indent=1, default=str))
+    tmp.replace(path)
+    return clean(data)
+
+
+def _fresh(d: Path) -> Path:
+    """`d` emptied (an interrupted run of this bench made it): a timing run starts from a fresh store."""
+    if d.exists():
+        shutil.rmtree(d)
+    d.mkdir(parents=True)
+    return d
+
+
+# ---------------------------------------------------------------------------------------- the bench
+class ClosedLoopBench:
+    def __init__(self, mode: Mode, out: Path, seed: int = 0, say: Callable[[str], None] = print,
+                 emulator: bool = True):
+        self.mode, self.out, self.seed, self.say, self.emulator = mode, Path(out), seed, say, emulator
+        self.t0 = time.monotonic()
+        self.models: dict[str, dict] = {}
+        self.timings: dict[str, dict] = {}
+
+    def log(self, msg: str) -> None:
+        self.say(f"[{time.monotonic() - self.t0:5.0f} s] {msg}")
+
+    def run(self) -> dict:
+        results: dict[str, Any] = {"mode": asdict(self.mode), "seed": self.seed, "speeds": real_speeds()}
+        for name in SETS:
+            self.models[name] = self.train_model(name)
+        results["models"] = self.models
+        for name in SETS:
+            self.timings[name] = self.timing(name)
+        results["sim"] = self.timings
+        results["emulator"] = self.emulator_run() if self.emulator else None
+        results["learning_curve"] = self.learning_curves()
+        results["false_empty"] = self.false_empty()
+        results["seconds"] = time.monotonic() - self.t0
+        return _save(self.out / "results.json", results)
+
+    # ----------------------------------------------------------------------------- 1. timing in sim
+    def predictor(self, name: str):
+        from model.inference import Predictor
+        return Predictor.load(self.models[name]["model"], device="cpu")
+
+    def train_model(self, name: str) -> dict:
+        """Random pokes of item set `name` (cell.bench_collect.collect: the collection daemon) and a model on them."""
+        from cell.bench_collect import collect
+        from cell.bench_fit import run_job
+        data = self.out / "data" / name
+        collect(self.mode, name, item_file(name), data, self.seed, self.log, want=self.mode.model_pokes)
+        t0, tc = time.monotonic(), train_dict(self.mode, self.seed)
+        self.log(f"[{name}] training the model ({tc['backbone']}, {tc['image_size']} px, {tc['epochs']} epochs; "
+                 "reused if trained already)")
+        res = run_job("dbp", (str(data),), tc, self.out / "models" / name, None)
+        m = res["metrics"]
+        self.log(f"[{name}] model on {self.mode.model_pokes} random pokes: validation {_mm(m.get('val_rmse_mm'))} mm "
+                 f"(n={m.get('val_n')}, {'reused' if res.get('reused') else f'{time.monotonic() - t0:.0f} s'})")
+        return {"model": res["model"], "pokes": self.mode.model_pokes, "val_rmse_mm": m.get("val_rmse_mm"),
+                "train_n": m.get("train_n"), "val_n": m.get("val_n")}
+
+    def timing(self, name: str) -> dict:
+        """The slow and the guided run on item set `name`, from the same sim seed, with the set's model."""
+        out, m = {}, self.mode
+        for way in ("slow", "guided"):
+            path = self.out / "loop" / f"{name}_{way}.json"
+            if (done := _saved(path)) is not None:
+                self.log(f"[{name} {way}] reused {path}")
+                out[way] = done
+                continue
+            data = _fresh(self.out / "loop" / f"{name}_{way}")
+            # The sensor's empty-bin check in both: the approach alone differs (the model's check is measured in 4.,
+            # and a poorly trained model's calls every bin empty).
+            cfg = sim_loop_config(m, item_file(name), data, self.seed + 11, guided=way == "guided",
+                                  overrides={"policy.empty_source": "sensor"})
+            want = m.slow_pokes if way == "slow" else m.max_guided_run
+            stop = None if way == "slow" else (lambda pokes: guided_count(pokes) >= m.guided_pokes)
+            self.log(f"[{name} {way}] {'up to ' if stop else ''}{want} pokes on the simulated cell"
+                     + (f", until {m.guided_pokes} are guided" if stop else ""))
+            run = run_sim_loop(cfg, data, want, self.predictor(name), f"{name}-model", self.log, f"[{name} {way}]", stop)
+            out[way] = _save(path, summarise(run))
+            s = out[way]
+            self.log(f"[{name} {way}] {s['n']} pokes, median {_num(s['median_s'], '.2f')} s of cell time, "
+                     f"{s['guided']} guided, {s['overshoots']} overshoots")
+        out["speedup"] = _ratio(out["slow"]["median_s"], out["guided"]["median_s"])
+        return out
+
+    # ------------------------------------------------------------------------------ 2. the emulator
+    def emulator_run(self) -> dict:
+        path = self.out / "emulator" / "results.json"
+        if (done := _saved(path)) is not None:
+            self.log(f"[emulator] reused {path}")
+            return done
+        n = self.mode.emulator_pokes
+        self.log(f"[emulator] {n} slow and {n} guided pokes, alternating, through ur_rtde against the UR emulator "
+                 "(real time)")
+        runs = run_emulator(_fresh(self.out / "emulator" / "run"), 2 * n, self.predictor("consumer"), "consumer-model",
+                            self.log)
+        res = {way: summarise(run) for way, run in runs.items()}
+        res["speedup"] = _ratio(res["slow"]["median_wall_s"], res["guided"]["median_wall_s"])
+        self.log(f"[emulator] median wall s/poke slow {_num(res['slow']['median_wall_s'], '.2f')}, guided "
+                 f"{_num(res['guided']['median_wall_s'], '.2f')}")
+        return _save(path, res)
+
+    # --------------------------------------------------------------------------- 3. learning curves
+    def learning_curves(self) -> dict:
+        from cell import bench_eval as be
+        from cell.bench_collect import collect
+        from model.stats import learning_curve_crossing
+        m, name = self.mode, "adversarial"
+        items = item_file(name)
+        test = self.out / "curve" / "test"
+        collect(m, name, items, test, self.seed + TEST_SEED_OFFSET, self.log, want=m.test_picks,
+                min_episodes=m.test_episodes, role="test")
+        cup = float(sim_config(m, items, test, self.seed).gripper.cup_diameter)
+        out: dict[str, Any] = {"stages": list(m.stages), "test_store": str(test)}
+        for kind in ("random", "uncertainty"):
+            root = self.out / "curve" / kind
+            store, model, points = root / "store", None, []
+            for n in m.stages:
+                # The same empty-bin check for both (the sensor's): the policies alone differ.
+                cfg = sim_loop_config(m, items, store, self.seed + _held(store), guided=False, kind=kind, speeds=False,
+                                      overrides={"policy.empty_source": "sensor"})
+                if _held(store) < n:
+                    self.log(f"[curve {kind}] collecting to {n} pokes" + (" with the last stage's model" if model else ""))
+                    run_sim_loop(cfg, store, n, model, f"stage-{points[-1]['pokes']}" if model else None, self.log,
+                                 f"[curve {kind}]")
+                result, roots = self.stage_model(kind, store, n, cfg.training.exclude_reasons)
+                d = be.load_set(name, roots, test, cfg.training.exclude_reasons)
+                rows, preds = be.baseline_rows(d, cup, m.bootstrap, self.seed)
+                best, _ = be.best_baseline(rows, len(d.train.z), be.n_val(d))
+                p = be.predict_test(d, result["model"], "cpu")
+                point = be.curve_point(d, n, result, p, rows[best], preds[best], m.bootstrap, self.seed)
+                point.update(best=best, test_n=len(d.z), test_episodes=int(len(np.unique(d.episodes))),
+                             policies=_policies(store, n))
+                points.append(point)
+                self.log(f"[curve {kind}] {n} pokes: DbP RGB-D {point['dbp'][0]:.1f} mm "
+                         f"[{point['dbp'][1]:.1f}, {point['dbp'][2]:.1f}], {best} {point['baseline'][0]:.1f} mm "
+                         f"[{point['baseline'][1]:.1f}, {point['baseline'][2]:.1f}] (test n={len(d.z)})")
+                from model.inference import Predictor
+                model = Predictor.load(result["model"], device="cpu") if kind == "uncertainty" else None
+            crossing = learning_curve_crossing({p["pokes"]: p["dbp"] for p in points},
+                                               {p["pokes"]: p["baseline"] for p in points})
+            out[kind] = {"points": points, "crossing_pokes": crossing}
+        return out
+
+    def stage_model(self, kind: str, store: Path, n: int, exclude) -> tuple[dict, list[Path]]:
+        """A model trained on the first `n` pokes of `store` (a copy of their usable train pokes: later stages add
+        to the store, and a rerun must train on the same pokes)."""
+        from cell.bench_collect import prefix_stores
+        from cell.bench_fit import run_job
+        from model.data import read_records
+        m = self.mode
+        ids = _record_ids(store)
+        usable = read_records(store, "trainval", max_id=ids[n - 1], exclude_reasons=exclude)
+        roots = prefix_stores([store], len(usable), self.out / "curve" / f"{kind}_{n}", exclude)
+        cfg = {**m.curve_train, "seed": self.seed, "device": "auto"}
+        scale = max(1.0, min(m.curve_epoch_cap, max(m.stages) / n))
+        cfg.update(epochs=max(1, round(cfg.get("epochs", 8) * scale)),
+                   warmup_epochs=round(cfg.get("warmup_epochs", 0) * scale))
+        cfg["eval_every"] = cfg["epochs"]
+        self.log(f"[curve {kind}] training on the first {n} pokes ({len(usable)} usable, {cfg['epochs']} epochs; reused "
+                 "if trained already)")
+        res = run_job("dbp", tuple(str(r) for r in roots), cfg, self.out / "models" / f"curve_{kind}_{n}", None)
+        return res, roots
+
+    # ----------------------------------------------------------------------------- 4. false empties
+    def false_empty(self) -> dict:
+        from cell.empty_eval import false_empty_rates
+        path = self.out / "false_empty.json"
+        if (done := _saved(path)) is not None:
+            self.log(f"[false empty] reused {path}")
+            return done
+        m, name = self.mode, "adversarial"
+        cfg = sim_loop_config(m, item_file(name), self.out / "false_empty_cell", self.seed + 23, guided=False)
+        self.log(f"[false empty] {m.empty_bins} adversarial piles of {m.items_per_bin} items and {m.empty_bins} empty bins")
+        r = false_empty_rates(cfg, self.predictor(name), m.empty_bins, m.items_per_bin, seed=self.seed + 23)
+        for who in ("sensor", "model"):
+            r[who]["false_empty_ci"] = list(wilson(r[who]["false_empty_n"], r["n_full"]))
+            r[who]["false_full_ci"] = list(wilson(r[who]["false_full_n"], r["n_empty"]))
+        return _save(path, r)
+
+
+def run_emulator(data_dir: Path, pokes: int, predictor, version: str, say: Callable[[str], None]) -> dict[str, LoopRun]:
+    """Pokes through drivers.ur (ur_rtde) against the UR emulator's bin world at the real cell's speeds, slow and
+    guided alternating on one loop (one connection, the same piles), in real time: {"slow": run, "guided": run}."""
+    from cell.config import load_config
+    from cell.hardware import build_hardware
+    from cell.loop import PickLoop
+    from sim_drivers.ur_emulator.testing import EmulatorProcess
+    from store import Store
+    cfgs = {}
+    for way in ("slow", "guided"):
+        d = loop_dict(yaml.safe_load(UR_EMULATOR_CONFIG.read_text()), guided=way == "guided")
+        d["cell"]["data_dir"] = str(data_dir / "store")
+        d["policy"]["empty_source"] = "sensor"  # as in the sim's timing runs: the approach alone differs
+        path = data_dir / f"{way}.yaml"
+        path.write_text(yaml.safe_dump(d))
+        cfgs[way] = load_config(path)
+    with EmulatorProcess(data_dir / "slow.yaml", world="bins", log=data_dir / "emulator.log"):
+        hw = build_hardware(cfgs["slow"])
+        hw.connect()
+        try:
+            with Store.open(data_dir / "store", cell_id=cfgs["slow"].cell.id) as store:
+                loop = PickLoop(cfgs["slow"], hw, store)
+                loop.use_model(predictor, version)
+                loop.new_episode("A")
+                loop.start_motion()
+
+                def alternate(done: int) -> None:  # the approach's settings are read per poke (_plan_approach)
+                    loop.cfg = cfgs["guided" if done % 2 else "slow"]
+                run = drive(loop, hw, pokes, say, "[emulator]", before_attempt=alternate)
+        finally:
+            hw.close()
+    split = {"slow": [], "guided": []}
+    for i, p in enumerate(run.pokes):
+        split["guided" if i % 2 else "slow"].append(p)
+    return {way: LoopRun(ps, 0.0, run.clock_span, guided_count(ps),
+                         sum(bool((p.get("approach") or {}).get("overshoot")) for p in ps), run.errors)
+            for way, ps in split.items()}
+
+
+# ------------------------------------------------------------------------------------------- helpers
+def _held(store: Path) -> int:
+    from store import Store
+    if not (store / "store.sqlite").exists():
+        return 0
+    with Store.open(store, readonly=True) as s:
+        return len(s)
+
+
+def _record_ids(store: Path) -> list[int]:
+    from store import StoreReader
+    with StoreReader.open(store) as r:
+        return [int(row["id"]) for row in r.rows(["id"])]
+
+
+def _policies(store: Path, n: int) -> dict:
+    """How the first `n` pokes of a store were chosen (poke.extra["policy"])."""
+    from store import StoreReader
+    with StoreReader.open(store) as r:
+        rows = r.rows(["extra"], limit=n)
+    return dict(Counter((row["extra"] or {}).get("policy") or "none" for row in rows))
+
+
+def wilson(k: int, n: int, level: float = 0.95) -> tuple[float | None, float | None]:
+    if not n:
+        return None, None
+    from scipy.stats import binomtest
+    ci = binomtest(int(k), int(n)).proportion_ci(level, method="wilson")
+    return float(ci.low), float(ci.high)
+
+
+def _ratio(a, b) -> float | None:
+    return a / b if a is not None and b else None
+
+
+def _num(x, fmt: str = ".1f") -> str:
+    return "-" if x is None else format(x, fmt)
+
+
+def _mm(x) -> str:
+    return _num(x, ".1f")
+
+
+def _pct(x) -> str:
+    return "-" if x is None else f"{100 * x:.0f}%"
+
+
+# ---------------------------------------------------------------------------------------------- table
+def table(r: dict) -> str:
+    """The one table of a run's results (bench/closed_loop.py prints it)."""
+    sim, em, lc, fe = r["sim"], r.get("emulator"), r["learning_curve"], r["false_empty"]
+    sp = r["speeds"]
+    rows: list[tuple[str, str, str, str]] = []
+
+    def both(label, fn, target=""):
+        rows.append((label, *(fn(sim[n]) for n in SETS), target))
+
+    both("sim cell s/poke, slow descent (median, n)", lambda s: f"{_num(s['slow']['median_s'], '.2f')} (n={s['slow']['n']})")
+    both("sim cell s/poke, guided approach (median, n)", lambda s: f"{_num(s['guided']['median_s'], '.2f')} (n={s['guided']['n']})")
+    both("speed-up, slow / guided (medians)", lambda s: f"{_num(s['speedup'], '.2f')}x", ">= 2x consumer")
+    both("  guided pokes only (median s)", lambda s: _num(s["guided"]["median_s_guided_only"], ".2f"))
+    both("  incl. bin swaps (mean s/poke, slow / guided)",
+         lambda s: f"{_num(s['slow']['per_poke_with_swaps_s'], '.2f')} / {_num(s['guided']['per_poke_with_swaps_s'], '.2f')}")
+    both("guided pokes (share of the guided run)", lambda s: f"{s['guided']['guided']} ({_pct(s['guided']['guided_share'])})",
+         f"{r['mode']['guided_pokes']}")
+    both("overshoots at fast speed: loop / by label",
+         lambda s: f"{s['guided']['overshoots_fast']} / {s['guided']['overshoots_by_label']}", "0")
+    both("fallbacks (share of the guided run's pokes)",
+         lambda s: ", ".join(f"{k} {_pct(v['share'])}" for k, v in s["guided"]["fallbacks"].items()) or "none")
+    both("label RMSE vs sim truth, slow / guided (mm)",
+         lambda s: f"{_mm(s['slow']['label_rmse_mm'])} / {_mm(s['guided']['label_rmse_mm'])}")
+    rows.append(("model: random pokes it learnt from, validation RMSE (mm)",
+                 *(f"{r['models'][n]['pokes']}, {_mm(r['models'][n]['val_rmse_mm'])}" for n in SETS), ""))
+    if em:
+        rows.append(("UR emulator wall s/poke, slow / guided (median)",
+                     f"{_num(em['slow']['median_wall_s'], '.2f')} / {_num(em['guided']['median_wall_s'], '.2f')} "
+                     f"(n={em['slow']['n']}+{em['guided']['n']})", "-", ">= 50 pokes each"))
+        rows.append(("UR emulator speed-up; guided pokes, overshoots", f"{_num(em['speedup'], '.2f')}x; "
+                     f"{em['guided']['guided']}, {em['guided']['overshoots']}", "-", ""))
+    for kind in ("random", "uncertainty"):
+        pts = lc[kind]["points"]
+        cross = lc[kind]["crossing_pokes"]
+        rows.append((f"learning curve, {kind}: DbP / best sensor (mm)", "-",
+                     "; ".join(f"{p['pokes']}: {p['dbp'][0]:.1f} / {p['baseline'][0]:.1f}" for p in pts), ""))
+        rows.append((f"  {kind}: pokes to fall below the sensor", "-",
+                     str(cross) if cross is not None else f"not within {max(lc['stages'])}", "< 1000"))
+    for who in ("sensor", "model"):
+        f = fe[who]
+        lo, hi = f["false_empty_ci"]
+        rows.append((f"false 'empty', {who} (95 % CI)", "-",
+                     f"{_pct(f['false_empty'])} [{_pct(lo)}, {_pct(hi)}] ({f['false_empty_n']}/{fe['n_full']})", ""))
+    head = (f"closed loop, {r['mode']['name']} mode, seed {r['seed']}: cell time at ur5e_realsense.yaml's speeds "
+            f"(tool {sp.get('safety.max_speed')} m/s, {sp.get('safety.max_acceleration')} m/s^2, joints "
+            f"{sp.get('safety.max_joint_speed')} rad/s, descent {sp.get('policy.descent_speed')} m/s)")
+    cols = ("measure", *SETS, "target")
+    widths = [max(len(str(x[i])) for x in [cols, *rows]) for i in range(4)]
+    line = lambda x: "  ".join(str(v).ljust(w) for v, w in zip(x, widths, strict=True)).rstrip()  # noqa: E731
+    return "\n".join([head, line(cols), line(["-" * w for w in widths]), *map(line, rows)])

@@ -1,0 +1,132 @@
+"""Cell time: the daemon's rates on the cell's own clock (simulated time in sim, monotonic elsewhere) beside the
+wall-clock rate, and the closed loop's guided share, in the status and in `cell status`."""
+
+import io
+import os
+import threading
+import time
+from types import SimpleNamespace
+
+import pytest
+
+import conftest
+from cell.cli import main as cell_main
+from cell.config import load_config
+from cell.control import request
+from cell.daemon import Daemon
+from cell.hardware import Hardware, build_hardware
+from conftest import instant_dict, sim_dict, write_config
+
+
+def wait_for(pred, timeout=60.0, what="condition"):
+    return conftest.wait_for(pred, timeout, what)
+
+
+def status(d):
+    return request(d.data_dir, "status")
+
+
+def run_daemon(cfg_dict, tmp_path, stream=None):
+    cfg = load_config(write_config(tmp_path, cfg_dict))
+    d = Daemon(cfg, hardware=build_hardware(cfg), status_stream=stream or open(os.devnull, "w"))
+    t = threading.Thread(target=d.run, daemon=True)
+    return d, t
+
+
+def stop(d, t):
+    if t.is_alive():
+        request(d.data_dir, "stop")
+        t.join(30)
+
+
+@pytest.fixture
+def paused_sim_daemon(tmp_path):
+    """A daemon on the simulated cell, paused after a few picks, with each attempt's span of simulated time."""
+    cfg = sim_dict()
+    cfg["cell"]["data_dir"] = str(tmp_path / "data")
+    cfg["retrain"]["enabled"] = False
+    cfg["sim"]["n_items"] = [4, 6]
+    d, t = run_daemon(cfg, tmp_path)
+    spans = []
+    attempt = d.loop.attempt
+
+    def timed():  # the world's own time around each attempt, read here independently of the daemon
+        t0 = d.hw.sim.world.time
+        try:
+            return attempt()
+        finally:
+            spans.append(d.hw.sim.world.time - t0)
+    d.loop.attempt = timed
+    t.start()
+    try:
+        wait_for(lambda: status(d)["picks"] >= 3, what="three sim picks")
+        request(d.data_dir, "pause")
+        wait_for(lambda: status(d)["state"] == "paused", what="the pause")
+        yield d, spans
+    finally:
+        stop(d, t)
+
+
+def test_sim_picks_per_cell_hour_is_picks_over_simulated_seconds(paused_sim_daemon):
+    d, spans = paused_sim_daemon
+    s = status(d)
+    assert d.hw.sim is not None and d.hw.clock() == d.hw.sim.world.time
+    picks, cell_s = s["picks"], sum(spans)
+    assert s["cell_seconds"] == pytest.approx(cell_s, rel=1e-9)
+    assert s["picks_per_cell_hour"] == pytest.approx(picks * 3600 / cell_s, rel=1e-9)
+    assert s["seconds_per_pick_cell"] == pytest.approx(cell_s / picks, rel=1e-9)
+    assert 0.5 < s["seconds_per_pick_cell"] < 60  # a poke's motions, seal waits and frames in simulated seconds
+    # The wall rate counts how fast this host simulates (and the start-up): a different figure.
+    assert abs(s["picks_per_cell_hour"] - s["picks_per_hour"]) > 0.2 * s["picks_per_hour"]
+
+
+def test_guided_share_and_overshoots_in_status_and_cell_status(paused_sim_daemon, capsys):
+    d, _ = paused_sim_daemon
+    s, st = status(d), d.loop.state
+    # No model yet: the approach is guided by the sensor's depth where it can be (policy.approach.sensor_sigma).
+    assert (s["guided"], s["overshoots"], s["model_loaded"]) == (st.guided, st.overshoots, None)
+    assert s["guided_share"] == pytest.approx(st.guided / st.picks)
+    assert cell_main(["status", "--data", str(d.data_dir)]) == 0
+    out = capsys.readouterr().out
+    line = next(l for l in out.splitlines() if l.startswith("cell time: "))
+    assert ("guided approaches" in line) == (st.guided > 0)
+    assert f"{s['picks_per_cell_hour']:,.0f} picks/cell-hour ({s['seconds_per_pick_cell']:.1f} s/pick)" in line
+
+    st.guided, st.overshoots = 2, 1  # set by hand: the status reports the loop's counters
+    d.model_loaded = "v3"
+    s = wait_for(lambda: (r := status(d))["guided"] == 2 and r, what="the guided count in the status")
+    assert s["guided_share"] == pytest.approx(2 / st.picks) and s["overshoots"] == 1 and s["model_loaded"] == "v3"
+    assert cell_main(["status", "--data", str(d.data_dir)]) == 0
+    line = next(l for l in capsys.readouterr().out.splitlines() if l.startswith("cell time: "))
+    # (The wall rate goes down while the cell stands paused: only its place in the line is checked.)
+    head, wall = line.split(", wall ")
+    assert head == f"cell time: {s['picks_per_cell_hour']:,.0f} picks/cell-hour ({s['seconds_per_pick_cell']:.1f} s/pick)"
+    assert wall.split("/h; ")[1] == f"guided approaches {2 / st.picks:.0%} (1 overshoot)" and wall.split("/h")[0][0].isdigit()
+
+
+def test_instant_cell_runs_on_the_host_clock(tmp_path):
+    stream = io.StringIO()  # not a terminal: forced lines only (state changes, the stop)
+    d, t = run_daemon(instant_dict(tmp_path / "data"), tmp_path, stream)
+    t.start()
+    try:
+        wait_for(lambda: status(d)["picks"] >= 3, what="instant picks")
+        request(d.data_dir, "pause")
+        s = wait_for(lambda: (r := status(d))["state"] == "paused" and r, what="the pause")
+    finally:
+        stop(d, t)
+    assert d.hw.sim is None
+    # Host time: attempts take some of the wall time since start-up, never more.
+    assert 0 < s["cell_seconds"] < s["uptime_s"]
+    assert s["picks_per_cell_hour"] > s["picks_per_hour"] > 0
+    assert "/cell-h, wall " in stream.getvalue()
+
+
+def test_clock_is_monotonic_without_a_simulated_world():
+    hw = Hardware(camera=None, arm=None, gripper=None)  # a real cell's drivers: no simulated world
+    before = time.monotonic()
+    now = hw.clock()
+    assert before <= now <= time.monotonic()
+    world = SimpleNamespace(time=12.5)
+    assert Hardware(None, None, None, sim=SimpleNamespace(world=world)).clock() == 12.5
+    world.time = 14.0  # simulated time passes only when the world says so
+    assert Hardware(None, None, None, sim=SimpleNamespace(world=world)).clock() == 14.0

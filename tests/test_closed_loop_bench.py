@@ -1,0 +1,48 @@
+"""The closed-loop bench's bookkeeping (cell/closed_loop_bench.py, bench/closed_loop.py) on a few pokes of the
+simulated cell at the real cell's speeds, driven by a ground-truth oracle in place of a trained model."""
+
+import pytest
+
+from cell.bench_collect import item_file
+from cell.closed_loop_bench import GroundTruthOracle, Mode, real_speeds, run_sim_loop, sim_loop_config, summarise
+
+pytest.importorskip("mujoco")
+
+TINY = Mode("test", camera_px=64, n_items=(12, 16))
+# Pokes on items (above_floor), none refused for the wall: the fast part then has a surface to meet.
+ON_ITEMS = {"policy.approach.wall_distance": 0.03}
+
+
+def run(tmp_path, name, guided, oracle, pokes, seed=5):
+    cfg = sim_loop_config(TINY, item_file("consumer"), tmp_path / name, seed, guided=guided, kind="above_floor",
+                          overrides=ON_ITEMS)
+    return cfg, run_sim_loop(cfg, tmp_path / name, pokes, oracle, "oracle", lambda msg: None, name)
+
+
+def test_an_oracle_that_puts_the_surface_too_low_overshoots_and_every_overshoot_is_counted(tmp_path):
+    # 3 cm deeper than the truth with sigma 1 mm: the stand-off (3 sigma + 1 cm over the prediction) lies under the
+    # surface of every item, so the fast part meets it.
+    cfg, loop_run = run(tmp_path, "biased", True, GroundTruthOracle(bias=0.03, sigma=0.001), 6)
+    s = summarise(loop_run)
+    assert s["guided"] >= 2 and s["overshoots"] >= 1, s
+    # The loop's counter, the records' flags and the labels (FK at contact at or above the stand-off) agree.
+    assert s["overshoots"] == s["loop_overshoots"] == s["overshoots_by_label"] == s["overshoots_fast"], s
+    assert s["overshoot_speeds"] == [cfg.policy.approach.speed] and s["overshoot_above_standoff_mm_max"] > 0
+
+
+def test_cell_seconds_per_poke_are_simulated_time_and_the_guided_approach_takes_less(tmp_path):
+    speeds = real_speeds()
+    cfg, slow = run(tmp_path, "slow", False, GroundTruthOracle(), 4)
+    assert cfg.safety.max_speed == speeds["safety.max_speed"] and cfg.policy.descent_speed == speeds["policy.descent_speed"]
+    _, guided = run(tmp_path, "guided", True, GroundTruthOracle(sigma=0.002), 4)
+    s, g = summarise(slow), summarise(guided)
+    for r in (slow, guided):  # every second of the sim clock is a poke's or a bin swap's
+        assert sum(p["cell_s"] for p in r.pokes) + r.swap_seconds == pytest.approx(r.clock_span, abs=1e-9)
+    # A slow descent crawls from travel height down to the rim at descent speed: in simulated seconds at least
+    # clearance / descent speed per poke, far more than the wall time this host takes to simulate it.
+    crawl = cfg.safety.clearance / cfg.policy.descent_speed
+    assert min(p["cell_s"] for p in slow.pokes) > crawl > 2 * max(p["wall_s"] for p in slow.pokes)
+    # (The oracle knows the surface at the pixel, not where the cup's rim first meets it: at an item's edge it can
+    # overshoot, which the records and the labels must then agree on.)
+    assert s["guided"] == 0 and g["guided"] >= 2 and g["overshoots"] == g["overshoots_by_label"] == g["loop_overshoots"], g
+    assert g["median_s"] < s["median_s"], (s, g)

@@ -1,0 +1,433 @@
+"""The depth-guided approach (issue 15): with a prediction to trust, the cup goes fast (a guarded descent at
+policy.approach.speed) to a stand-off k * sigma + margin over the predicted contact and probes from there; a
+contact during the fast part is an overshoot, counted, logged and stored; where the prediction is not to be
+trusted the slow descent from travel height runs as before, and every record says which it was and why.
+
+The predictor is an oracle built from the simulated frame's ground truth: per pixel the depth where the cup
+stops (the nearest surface under its footprint plus the cup's compression, what the labels are), with a bias
+and a sigma of the test's choosing, so that the control logic is driven deterministically."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from cell.config import load_config
+from cell.hardware import Hardware, build_sim_cell
+from cell.loop import PickLoop
+from cell.policy import Grasp, deproject_pixels
+from cell.safety import SafeArm, SafetyLimits, check_config
+from conftest import emulator_fixtures, sim_dict, sim_ur_dict, write_config
+from drivers.base import ContactResult, SafetyViolation, StopReason
+from kinematics import CameraModel, build_robot
+from store import Store
+
+
+class Tap:
+    """Keeps the frame `camera` gave last (the loop predicts for the frame it read last: captured at the clear
+    pose, or ahead during a carry)."""
+
+    def __init__(self, camera):
+        self.frame, read = None, camera.read
+
+        def reading(*args, **kwargs):
+            self.frame = read(*args, **kwargs)
+            return self.frame
+        camera.read = reading
+
+
+class Oracle:
+    """A model that knows the truth: z-hat = where the cup stops (the nearest surface under its footprint, plus
+    its compression) + `bias`, sigma `sigma` everywhere, for the frame `tap` saw last."""
+
+    def __init__(self, cfg, tap: Tap | None = None, bias: float = 0.0, sigma: float = 0.003):
+        self.cfg, self.tap, self.bias, self.sigma = cfg, tap, bias, sigma
+
+    def footprint(self, frame, op=cv2.erode) -> np.ndarray:
+        """`op` (erode: the minimum, dilate: the maximum) of the true depth over the cup's footprint at each pixel:
+        a disc of the cup's radius at that pixel's depth, rounded up to whole pixels."""
+        gt = frame.ground_truth["depth"].astype(np.float32)
+        r_px = np.ceil(self.cfg.gripper.cup_diameter / 2 * frame.intrinsics.fx / gt).astype(int)
+        out = np.empty_like(gt)
+        for r in np.unique(r_px):
+            disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+            out[r_px == r] = op(gt, disc, borderType=cv2.BORDER_REPLICATE)[r_px == r]
+        return out
+
+    def contact_depth(self, frame) -> np.ndarray:
+        return self.footprint(frame) + self.cfg.gripper.compression
+
+    def predict(self, rgb, depth):
+        assert depth is self.tap.frame.depth, "the oracle predicts for the frame the camera gave last"
+        z = self.contact_depth(self.tap.frame) + self.bias
+        return z, np.full(z.shape, self.sigma ** 2, np.float32)
+
+
+def candidates(lp: PickLoop, frame, wall=(0.06, 1.0), min_height: float = -1.0, max_height: float = 1.0):
+    """(u, v) pixels of the pick bin where the whole cup lands on one surface (the truth under its footprint
+    varies by under 1 cm: a tilted top, not an edge), the sensor agrees with the truth within 1 cm, the target
+    is `wall` (min, max) from the nearest wall, and the contact is `min_height`..`max_height` over the floor."""
+    oracle = Oracle(lp.cfg)
+    z = oracle.contact_depth(frame)
+    gt = frame.ground_truth["depth"]
+    flat = oracle.footprint(frame, cv2.dilate) - oracle.footprint(frame) < 0.01
+    b = lp.limits.bins[lp.state.pick_bin]
+    h, w = gt.shape
+    vv, uu = np.mgrid[0:h, 0:w]
+    uv = np.column_stack([uu.ravel(), vv.ravel()]).astype(float)
+    d = frame.depth.ravel()
+    cam = CameraModel.from_intrinsics(frame.intrinsics)
+    pts, valid = deproject_pixels(uv, d, cam, lp.T_base_cam, float(b.lo[2]))
+    contact, _ = deproject_pixels(uv, z.ravel(), cam, lp.T_base_cam, float(b.lo[2]))
+    dist = np.min(b.half_xy - np.abs(b.local_xy(pts)), axis=1)
+    height = contact[:, 2] - b.lo[2]
+    with np.errstate(invalid="ignore"):
+        ok = (valid & flat.ravel() & (np.abs(d - z.ravel()) < 0.01) & (dist >= wall[0]) & (dist <= wall[1])
+              & (height >= min_height) & (height <= max_height))
+    return uv[ok]
+
+
+class PixelPolicy:
+    """Pokes where `select(frame)` says (its first candidate unless told otherwise); `edit(frame, u, v)` may
+    change the frame's depth there first (a hole, a mirror), as the sensor would have seen it."""
+
+    def __init__(self, lp: PickLoop, select, edit=None):
+        self.lp, self.select, self.edit = lp, select, edit
+
+    def choose(self, frame, bin_box, T_base_cam, prediction=None) -> Grasp:
+        u, v = self.select(frame)
+        cam = CameraModel.from_intrinsics(frame.intrinsics)
+        d = np.array([frame.depth[int(v), int(u)]])
+        pts, valid = deproject_pixels(np.array([[u, v]], float), d, cam, T_base_cam, float(bin_box.lo[2]))
+        if self.edit is not None:  # after the target: it stays where the pixel was chosen, clear of the walls
+            self.edit(frame, int(u), int(v))
+        return Grasp((float(u), float(v)), pts[0], bool(valid[0]), "test")
+
+
+def sim_loop(tmp_path, name: str = "sim", n_items: int = 4, **over):
+    """A parked pick loop on the simulated cell of config/sim.yaml (a low pile of `n_items`, no early
+    retracts), its sim cell and its log."""
+    d = sim_dict()
+    d["cell"]["data_dir"] = str(tmp_path / f"data-{name}")
+    d["retrain"]["enabled"] = False
+    d["sim"].update(n_items=[n_items, n_items], early_retract_fraction=0.0)
+    for dotted, value in over.items():
+        node = d
+        *parents, leaf = dotted.split(".")
+        for key in parents:
+            node = node.setdefault(key, {})
+        node[leaf] = value
+    cfg = load_config(write_config(tmp_path, d, f"{name}.yaml"))
+    robot = build_robot(cfg.robot)
+    cell = build_sim_cell(cfg, robot=robot)
+    store = Store.open(tmp_path / f"store-{name}", cell_id="t")
+    events = []
+    lp = PickLoop(cfg, Hardware(cell.camera, cell.arm, cell.gripper, cell.reset_bins, cell), store,
+                  log=lambda e, **k: events.append((e, k)), sleep=lambda s: None, robot=robot)
+    lp.park()
+    lp.events, lp.cell, lp.tap = events, cell, Tap(cell.camera)
+    return lp
+
+
+def close(*loops) -> None:
+    for lp in loops:
+        lp.close()
+        lp.store.close()
+
+
+def records(lp: PickLoop):
+    lp.writer.flush()
+    return [r.poke() for r in lp.store.records()]
+
+
+def spy_descents(lp: PickLoop) -> list[tuple[str, float]]:
+    """(which, speed) of every descent the loop commands from now on: "fast" through SafeArm's approach."""
+    seen = []
+    approach, descend = lp.arm.approach_until_contact, lp.arm.descend_until_contact
+
+    def fast(speed, travel, force):
+        seen.append(("fast", speed))
+        return approach(speed, travel, force)
+
+    def slow(speed, travel, force, gripper=None):
+        seen.append(("slow", speed))
+        return descend(speed, travel, force, gripper)
+    lp.arm.approach_until_contact, lp.arm.descend_until_contact = fast, slow
+    return seen
+
+
+# ----------------------------------------------------------------------------------------- guided vs slow
+@pytest.mark.parametrize("where", ["floor", "item"])
+def test_a_guided_poke_is_faster_than_the_slow_descent_and_lands_the_same_label(tmp_path, where):
+    """Two identical cells (same seed, same frames), one guided by the oracle, one with the slow descent, poke
+    the same pixel: the guided poke takes less simulated time, and its label is the slow one's within 2 mm."""
+    guided, slow = sim_loop(tmp_path, "guided"), sim_loop(tmp_path, "slow", **{"policy.approach.guided": False})
+    try:
+        fg, fs = guided.capture(), slow.capture()
+        assert np.array_equal(fg.depth, fs.depth, equal_nan=True)
+        height = (-1.0, 0.02) if where == "floor" else (0.03, 0.16)
+        uv = candidates(guided, fg, min_height=height[0], max_height=height[1])
+        assert len(uv), f"no flat {where} pixel clear of the walls"
+        u, v = uv[len(uv) // 2]
+        guided.use_model(Oracle(guided.cfg, guided.tap, sigma=0.003), "oracle")
+        times, labels = {}, {}
+        for name, lp, frame in (("guided", guided, fg), ("slow", slow, fs)):
+            grasp = PixelPolicy(lp, lambda f: (u, v)).choose(frame, lp.limits.bins["A"], lp.T_base_cam)
+            t0 = lp.cell.world.time
+            result, success, carried = lp._poke(grasp, frame)
+            times[name] = lp.cell.world.time - t0
+            labels[name] = (lp.robot.tooltip_position(result.q)[2], result.reason, success, carried, lp._approach)
+        plan = labels["guided"][4]
+        assert plan.guided and plan.source == "model" and not plan.overshoot and plan.fast_travel > 0.02
+        assert labels["slow"][4].fallback == "disabled" and not labels["slow"][4].guided
+        assert labels["guided"][1] == labels["slow"][1] != StopReason.TRAVEL_LIMIT
+        assert abs(labels["guided"][0] - labels["slow"][0]) < 0.002, labels
+        assert labels["guided"][2:4] == labels["slow"][2:4]  # the same seal, the same carry: the same rest of the poke
+        assert times["guided"] < times["slow"] - 0.1, times
+        print(f"\n{where}: simulated s per poke: slow {times['slow']:.2f}, guided {times['guided']:.2f} "
+              f"(fast part {plan.fast_travel * 1000:.0f} mm at {guided.cfg.policy.approach.speed} m/s)")
+    finally:
+        close(guided, slow)
+
+
+def test_an_overshoot_is_counted_logged_and_stored(tmp_path):
+    """An oracle that puts the surface 5 cm too deep where the sensor sees nothing (a hole: no disagreement check
+    vetoes the model): the fast part meets the item above its stand-off. The label stands (the driver's reason,
+    FK of the contact), and the loop counts, logs and records it."""
+    lp = sim_loop(tmp_path)
+    try:
+        truth = Oracle(lp.cfg)
+        lp.use_model(Oracle(lp.cfg, lp.tap, bias=0.05, sigma=0.003), "too-deep")
+        chosen = {}
+
+        def on_an_item(frame):
+            uv = candidates(lp, frame, min_height=0.04)
+            assert len(uv), "no flat item top clear of the walls"
+            chosen["uv"], chosen["z_cam"] = uv[0], float(truth.contact_depth(frame)[int(uv[0][1]), int(uv[0][0])])
+            return uv[0]
+        lp.policy = PixelPolicy(lp, on_an_item, _hole)
+        lp.attempt()
+        (rec,) = records(lp)
+        a = rec.extra["approach"]
+        assert a["guided"] and a["overshoot"] and a["source"] == "model" and a["model"] == "too-deep"
+        assert a["contact_speed"] == lp.cfg.policy.approach.speed and a["fallback"] is None
+        assert rec.reason == StopReason.FORCE.value and a["fast_travel"] == pytest.approx(rec.extra["travel"])
+        assert lp.state.overshoots == 1 and lp.state.guided == 1
+        (ev,) = [k for e, k in lp.events if e == "overshoot"]
+        assert ev["speed"] == lp.cfg.policy.approach.speed
+        # 5 cm too deep, minus the stand-off's 3 sigma + margin (1.9 cm): the item was ~3 cm above the stand-off.
+        assert 0.02 < ev["above_standoff"] < 0.04 and rec.contact[2] - a["standoff_z"] == pytest.approx(ev["above_standoff"], abs=1e-4)
+        assert abs(rec.z_cam - chosen["z_cam"]) < 0.002  # the label is where the cup really stopped
+    finally:
+        close(lp)
+
+
+# --------------------------------------------------------------------------------------------- fallbacks
+def _hole(frame, u, v):
+    frame.depth[max(v - 2, 0):v + 3, max(u - 2, 0):u + 3] = np.nan  # what a transparent item leaves
+
+
+def _mirror(frame, u, v):
+    frame.depth[max(v - 2, 0):v + 3, max(u - 2, 0):u + 3] += 0.3  # a reflection: a surface 30 cm further away
+
+
+FALLBACKS = {  # reason: (oracle sigma, oracle bias or None for no model, wall distance of the pixel, depth edit)
+    "sigma": (0.05, 0.0, (0.06, 1.0), None),
+    "disagreement": (0.003, 0.08, (0.06, 1.0), None),
+    "wall": (0.003, 0.0, (0.035, 0.045), None),
+    "hole": (None, None, (0.06, 1.0), _hole),
+    "mirror": (None, None, (0.06, 1.0), _mirror),
+}
+
+
+def test_each_fallback_takes_the_slow_path_and_is_recorded(tmp_path):
+    """A large sigma, a model far from the sensor, a target near a wall, and with no model a sensor hole or a
+    mirror's reading from under the floor: each takes the slow descent from travel height (no fast part, every
+    descent at policy.descent_speed), and the record names the reason. Then one guided poke on the same loop."""
+    lp = sim_loop(tmp_path)
+    try:
+        seen = spy_descents(lp)
+        slow = lp.cfg.policy.descent_speed
+        for reason, (sigma, bias, wall, edit) in FALLBACKS.items():
+            lp.use_model(None if bias is None else Oracle(lp.cfg, lp.tap, bias, sigma), reason)
+            lp.policy = PixelPolicy(lp, lambda f, wall=wall: candidates(lp, f, wall=wall)[0], edit)
+            seen.clear()
+            assert lp.attempt() is not None
+            a = records(lp)[-1].extra["approach"]
+            assert a["fallback"] == reason and not a["guided"] and a["standoff_z"] is None, (reason, a)
+            assert a["fast_travel"] == 0.0 and not a["overshoot"] and a["contact_speed"] == slow
+            assert seen and all(kind == "slow" and speed == slow for kind, speed in seen), (reason, seen)
+            if bias is None:
+                assert a["source"] == "sensor" and a["z_hat_cam"] is None and a["model"] is None
+            else:
+                assert a["source"] == "model" and a["sigma"] == pytest.approx(sigma) and a["model"] == reason
+        # the sensor alone (no model, a depth it can trust): guided with policy.approach.sensor_sigma
+        lp.use_model(None, None)
+        lp.policy = PixelPolicy(lp, lambda f: candidates(lp, f, max_height=0.05)[0])
+        seen.clear()
+        lp.attempt()
+        a = records(lp)[-1].extra["approach"]
+        assert a["guided"] and a["source"] == "sensor" and a["sigma"] == lp.cfg.policy.approach.sensor_sigma
+        assert seen[0] == ("fast", lp.cfg.policy.approach.speed) and all(s == ("slow", slow) for s in seen[1:])
+        assert lp.state.guided == 1 and lp.state.overshoots == 0 and not a["overshoot"]
+    finally:
+        close(lp)
+
+
+# ------------------------------------------------------------------------------------------------- limits
+def _config(tmp_path, **policy_approach):
+    d = sim_dict()
+    d["cell"]["data_dir"] = str(tmp_path / "data")
+    d["policy"]["approach"] = {**d["policy"].get("approach", {}), **policy_approach}
+    return load_config(write_config(tmp_path, d))
+
+
+def test_check_config_flags_an_approach_faster_than_its_limit_and_a_stand_off_below_the_prediction(tmp_path):
+    assert not [p for p in check_config(_config(tmp_path)) if "approach" in p]
+    problems = check_config(_config(tmp_path, speed=0.3))
+    assert any(p.startswith("policy.approach.speed:") and "safety.max_approach_speed 0.25" in p for p in problems), problems
+    problems = check_config(_config(tmp_path, k=-1.0, margin=-0.01))
+    assert any(p.startswith("policy.approach.k:") for p in problems), problems
+    assert any(p.startswith("policy.approach.margin:") for p in problems), problems
+
+
+class SpyArm:
+    """An arm at travel height over the pick bin that records what reaches it."""
+
+    def __init__(self, z: float):
+        self.calls, self.pose = [], np.eye(4)
+        self.pose[:3, :3] = np.diag([1.0, -1.0, -1.0])
+        self.pose[:3, 3] = (0.45, -0.2, z)
+
+    def tcp_pose(self):
+        return self.pose.copy()
+
+    def descend_until_contact(self, *args):
+        self.calls.append(args)
+        return ContactResult(np.zeros(6), self.pose, 0.0, StopReason.TRAVEL_LIMIT, args[1])
+
+
+def test_safe_arm_refuses_an_approach_faster_than_its_limit_before_the_driver_sees_it(tmp_path):
+    cfg = _config(tmp_path)
+    limits = SafetyLimits(cfg)
+    spy = SpyArm(limits.travel_z)
+    arm = SafeArm(spy, limits, build_robot(cfg.robot))
+    s = cfg.safety
+    with pytest.raises(SafetyViolation, match="max_approach_speed"):
+        arm.approach_until_contact(s.max_approach_speed * 1.2, 0.1, 15.0)
+    with pytest.raises(SafetyViolation, match="force threshold"):
+        arm.approach_until_contact(s.max_approach_speed, 0.1, s.max_force * 2)
+    with pytest.raises(SafetyViolation, match="workspace"):  # the segment is checked as a descent's is
+        arm.approach_until_contact(s.max_approach_speed, 1.0, 15.0)
+    with pytest.raises(SafetyViolation, match="speed"):  # the approach's speed is not a probe's
+        arm.descend_until_contact(s.max_approach_speed, 0.1, 15.0)
+    assert spy.calls == []
+    arm.approach_until_contact(s.max_approach_speed, 0.1, 15.0)
+    assert spy.calls == [(s.max_approach_speed, 0.1, 15.0, None)]  # guarded, the seal not watched
+    # The simulated controller takes the fast speed only unwatched: a probe at it is refused there too.
+    cell = build_sim_cell(cfg)
+    with pytest.raises(SafetyViolation, match="descent speed"):
+        cell.arm.descend_until_contact(s.max_approach_speed, 0.05, 15.0, cell.gripper)
+    # Unwatched it goes, and its simulated time has the ramps a real descent's moveL has (1 m/s^2, as drivers.ur's):
+    # 0.1 m of free air (home hangs the tool 0.25 m over the gap between the bins) at 0.25 m/s is 0.4 s + 0.25 s.
+    t0 = cell.world.time
+    res = cell.arm.descend_until_contact(s.max_approach_speed, 0.1, 15.0)
+    assert res.reason == StopReason.TRAVEL_LIMIT and cell.world.time - t0 == pytest.approx(0.1 / 0.25 + 0.25 / 1.0)
+
+
+# ------------------------------------------------------------------------------ through ur_rtde and the emulator
+@pytest.fixture(scope="module")
+def cfg_path(tmp_path_factory):
+    d = sim_ur_dict(tmp_path_factory.mktemp("data"))
+    d["sim"]["n_items"] = [4, 4]
+    d["sim"]["early_retract_fraction"] = 0.0
+    path = tmp_path_factory.mktemp("cfg") / "ur.yaml"
+    path.write_text(yaml.safe_dump(d))
+    return path
+
+
+# --world bins after emulator_fixtures' --world flat: the MuJoCo bin world, whose frames carry ground truth
+cfg, emu = emulator_fixtures(time_scale=3.0, extra=("--world", "bins"))
+
+
+def test_guided_pokes_through_ur_rtde_and_the_emulator_reach_the_stand_off_without_overshoot(emu, cfg, tmp_path):
+    pytest.importorskip("rtde_control")
+    from cell.hardware import build_hardware
+
+    hw = build_hardware(cfg)
+    hw.connect()
+    store = Store.open(tmp_path / "store", cell_id="t")
+    events = []
+    try:
+        lp = PickLoop(cfg, hw, store, log=lambda e, **k: events.append((e, k)))
+        lp.use_model(Oracle(cfg, Tap(hw.camera), sigma=0.004), "oracle")
+        rng = np.random.default_rng(0)
+        # On items: the loop's probe ends compression under the floor, where the emulated cup is pressed too little
+        # for the force threshold (a travel-limit label, guided or not).
+        # ... and where the contact depth is flat over the pixel's neighbours too: the stand-off is taken from the
+        # nearest of them (rounding), so next to an edge it is higher than k sigma + margin, by design.
+        def flat_here(f):
+            z = Oracle(cfg).contact_depth(f)
+            ring = cv2.dilate(z, np.ones((3, 3), np.uint8)) - cv2.erode(z, np.ones((3, 3), np.uint8))
+            uv = candidates(lp, f, min_height=0.02)
+            uv = uv[ring[uv[:, 1].astype(int), uv[:, 0].astype(int)] < 0.005]
+            return uv[rng.integers(len(uv))]
+        lp.policy = PixelPolicy(lp, flat_here)
+        lp.park()
+        for _ in range(3):
+            assert lp.attempt() is not None
+        lp.close()
+        recs = [r.poke() for r in store.records()]
+    finally:
+        store.close()
+        hw.close()
+    assert len(recs) == 3 and lp.state.guided == 3 and lp.state.overshoots == 0
+    assert not [e for e, _ in events if e == "overshoot"]
+    for r in recs:
+        a = r.extra["approach"]
+        assert a["guided"] and not a["overshoot"] and a["source"] == "model" and a["model"] == "oracle"
+        assert a["contact_speed"] == cfg.policy.descent_speed and r.reason != "travel_limit", (a, r.contact, r.reason, r.extra["travel"], r.cmd, r.g)
+        # The fast part ended at the stand-off (3 sigma + 1 cm over the predicted contact), the probe below it.
+        assert a["fast_travel"] == pytest.approx(lp.limits.travel_z - a["standoff_z"], abs=0.002)
+        assert 0.01 < a["standoff_z"] - r.contact[2] < 0.04, (a, r.contact)
+        assert abs(r.z_cam - a["z_hat_cam"]) < 0.005  # the label where the oracle said
+
+
+def test_a_guided_poke_goes_down_where_the_ray_meets_the_predicted_surface(tmp_path):
+    """A transparent item: the sensor sees a hole, so the grasp's target is where the pixel's ray meets the floor,
+    centimetres from the item along the oblique ray. Guided by a model that knows the surface, the arm goes down
+    where the ray meets the predicted surface: the contact lies on the pixel's ray at z-hat, not over the floor point."""
+    lp = sim_loop(tmp_path)
+    try:
+        truth = Oracle(lp.cfg)
+        lp.use_model(Oracle(lp.cfg, lp.tap, sigma=0.003), "truth")
+        chosen = {}
+
+        def on_a_tall_item(frame):
+            uv = candidates(lp, frame, wall=(0.08, 1.0), min_height=0.05)
+            assert len(uv), "no flat item top clear of the walls"
+            chosen["uv"], chosen["z"] = uv[0], float(truth.contact_depth(frame)[int(uv[0][1]), int(uv[0][0])])
+            return uv[0]
+        class HoleFirst:  # the sensor saw a hole there: the target is where the ray meets the floor
+            def choose(self, frame, bin_box, T_base_cam, prediction=None):
+                u, v = on_a_tall_item(frame)
+                _hole(frame, int(u), int(v))
+                pts, valid = deproject_pixels(np.array([[u, v]], float), np.array([np.nan]),
+                                              CameraModel.from_intrinsics(frame.intrinsics), T_base_cam, float(bin_box.lo[2]))
+                chosen["grasp"] = Grasp((float(u), float(v)), pts[0], bool(valid[0]), "test")
+                return chosen["grasp"]
+        lp.policy = HoleFirst()
+        lp.attempt()
+        (rec,) = records(lp)
+        a, grasp = rec.extra["approach"], chosen["grasp"]
+        assert a["guided"] and not a["overshoot"] and not grasp.from_sensor
+        frame_cam = CameraModel.from_intrinsics(lp.tap.frame.intrinsics)
+        on_ray, _ = deproject_pixels(np.array([chosen["uv"]], float), np.array([chosen["z"]]), frame_cam, lp.T_base_cam, 0.0)
+        apart = float(np.linalg.norm(on_ray[0, :2] - grasp.target[:2]))
+        assert apart > 0.01, f"the floor point is only {apart * 1000:.1f} mm from the item's: no test"
+        assert np.allclose(a["xy"], on_ray[0, :2], atol=1e-6)
+        assert np.linalg.norm(np.asarray(rec.contact[:2]) - on_ray[0, :2]) < 0.002  # went down on the ray at z-hat
+    finally:
+        close(lp)
