@@ -150,9 +150,17 @@ class ApproachSection(Section):
     k: float = Field(default=3.0, ge=-100.0, le=100.0)  # stand-off in sigmas over the predicted contact
     margin: float = Field(default=0.01, ge=-1.0, le=1.0)  # m added to the stand-off
     speed: float = Field(default=0.25, gt=0, le=3.0)  # m/s of the fast part (<= safety.max_approach_speed)
-    max_sigma: float = Field(default=0.03, gt=0, le=1.0)  # m: a larger sigma takes the slow descent
+    # m: a larger sigma takes the slow descent. The variance head under-states its errors on glass: at 0.03, 4 of
+    # 82 guided adversarial pokes met the surface 5 sigmas early; none of 280 predictions at <= 0.02 would have
+    # (bench/closed_loop.py --mode medium, 1,000-poke models).
+    max_sigma: float = Field(default=0.02, gt=0, le=1.0)
     max_disagreement: float = Field(default=0.05, gt=0, le=1.0)  # m: |z-hat - sensor depth| beyond this: slow
     wall_distance: float = Field(default=0.05, ge=0, le=1.0)  # m: a target this close to a pick-bin wall: slow
+    # No model yet: guide by the sensor's depth (with sensor_sigma, the nearest reading under the cup). Off by
+    # default: the sensor is wrong on the very items this cell is for, and through the UR emulator the
+    # sensor-guided fast part met items above its stand-off hard enough for the controller's force limit (a
+    # protective stop, tests/test_ur_loop.py). Until a model is promoted every poke then takes the slow descent.
+    sensor_guided: bool = False
     sensor_sigma: float = Field(default=0.02, gt=0, le=1.0)  # m: the sensor's sigma while no model is promoted
 
 

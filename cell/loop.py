@@ -75,7 +75,7 @@ class Approach:
     poke.extra["approach"] so that reaching a surface early or late is auditable."""
 
     guided: bool  # fast to the stand-off, then the probe; False: the slow descent from travel height
-    fallback: str | None  # why not guided: disabled, no_frame, wall, hole, mirror, bad_prediction, sigma, disagreement, no_gain
+    fallback: str | None  # why not guided: disabled, no_frame, wall, no_model, hole, mirror, bad_prediction, sigma, disagreement, no_gain
     source: str | None  # whose depth: "model" (the promoted model's z-hat) or "sensor" (with policy.approach.sensor_sigma)
     model: str | None  # the model's registry version
     z_hat_cam: float | None  # the depth acted on at the commanded pixel (m, camera frame)
@@ -503,6 +503,8 @@ class PickLoop:
             plan.fallback = "disabled"
         elif wall < a.wall_distance:
             plan.fallback = "wall"  # the cup's rim could catch the wall, where no prediction looks
+        elif pred is None and not a.sensor_guided:
+            plan.fallback = "no_model"  # policy.approach.sensor_guided is off: the slow descent until a model is promoted
         elif z_hat is None:
             plan.fallback = "mirror" if sensed else "hole"
         elif not (np.isfinite(z_hat) and np.isfinite(sigma) and z_hat > 0):

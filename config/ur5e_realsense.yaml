@@ -106,10 +106,11 @@ policy:
     k: 3.0                    # the stand-off is k sigmas (of the promoted model's prediction) plus margin over it
     margin: 0.01              # m on top of k sigmas: room for the fast part to brake
     speed: 0.25               # the fast part (m/s, must be <= safety.max_approach_speed)
-    max_sigma: 0.03           # a larger sigma (m) at the pixel takes the slow descent
+    max_sigma: 0.02           # a larger sigma (m) at the pixel takes the slow descent (0.03 overshot on glass)
     max_disagreement: 0.05    # the model this far (m) from the sensor's depth takes the slow descent (a hole: the model decides)
     wall_distance: 0.05       # a target this close (m) to a pick-bin wall takes the slow descent
-    sensor_sigma: 0.02        # no model yet: the sensor's depth with this sigma (m); a hole or a mirror: the slow descent
+    sensor_guided: false      # no model yet: true guides by the sensor's depth (it overshot on items it misreads)
+    sensor_sigma: 0.02        # sensor_guided: the sensor's depth with this sigma (m); a hole or a mirror: the slow descent
 
 retrain:                      # when the daemon retrains (in its own process, beside the pick loop)
   enabled: true

@@ -245,8 +245,17 @@ FALLBACKS = {  # reason: (oracle sigma, oracle bias or None for no model, wall d
 def test_each_fallback_takes_the_slow_path_and_is_recorded(tmp_path):
     """A large sigma, a model far from the sensor, a target near a wall, and with no model a sensor hole or a
     mirror's reading from under the floor: each takes the slow descent from travel height (no fast part, every
-    descent at policy.descent_speed), and the record names the reason. Then one guided poke on the same loop."""
-    lp = sim_loop(tmp_path)
+    descent at policy.descent_speed), and the record names the reason. Then one guided poke on the same loop,
+    guided by the sensor alone (policy.approach.sensor_guided, off by default: then no_model)."""
+    off = sim_loop(tmp_path, "off")
+    try:
+        off.policy = PixelPolicy(off, lambda f: candidates(off, f, max_height=0.05)[0])
+        off.attempt()
+        a = records(off)[-1].extra["approach"]
+        assert a["fallback"] == "no_model" and not a["guided"] and off.state.guided == 0
+    finally:
+        close(off)
+    lp = sim_loop(tmp_path, **{"policy.approach.sensor_guided": True})
     try:
         seen = spy_descents(lp)
         slow = lp.cfg.policy.descent_speed
