@@ -130,7 +130,10 @@ def test_live_keeps_refreshing_the_png_until_ctrl_c(tmp_path):
     png = tmp_path / "out" / "view.png"
     proc = subprocess.Popen([sys.executable, "-m", "cell.cli", "camera", "view", "--config", str(path), "--out",
                              str(tmp_path / "out"), "--live", "--every", "0.1"], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+                            stderr=subprocess.STDOUT, text=True,
+                            # Ctrl-C as on a terminal: a shell's background job (`cmd &`) hands its children
+                            # SIGINT ignored, and a Python started so never sees KeyboardInterrupt.
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         stamps = set()
         deadline = time.monotonic() + 30
