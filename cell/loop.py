@@ -540,13 +540,12 @@ class PickLoop:
         pixel's own): by the sensor, the minimum of its depth - k sensor_sigma over the cup's footprint (a disc of the
         cup's diameter at depth z-hat, plus a pixel for rounding; holes skipped), since a pixel's reading does not
         know the cup; by the model, whose z-hat at a pixel already is where the cup centred there stops (what the
-        labels are), the minimum of z-hat - k sigma within a pixel (rounding)."""
+        labels are), the pixel's own."""
         a = self.cfg.policy.approach
         if pred is not None:
-            near = footprint_values(pred.z - a.k * np.sqrt(np.maximum(pred.var, 0.0)), u, v, 1.0)
-        else:
-            r = cup_radius_px(frame.intrinsics.fx, z_hat, self.cfg.gripper.cup_diameter) + 1.0
-            near = footprint_values(frame.depth, u, v, r) - a.k * a.sensor_sigma
+            return at_pixel
+        r = cup_radius_px(frame.intrinsics.fx, z_hat, self.cfg.gripper.cup_diameter) + 1.0
+        near = footprint_values(frame.depth, u, v, r) - a.k * a.sensor_sigma
         return float(min(at_pixel, near.min())) if near.size else at_pixel
 
     def _fast_approach(self, plan: Approach, name: str):

@@ -14,14 +14,14 @@ side twice. The moveL ends at the travel limit whatever the host does, and for t
 script's RTDE watchdog (ur_rtde setWatchdog: `rtde_set_watchdog("input_int_register_0", f, "stop")`) is
 set to f = `descent_watchdog_hz(speed)` and kicked every cycle; when no kick arrives for 1/f s the
 controller stops the program and the arm brakes. Bound: after the host's last kick the tool descends at
-most WATCHDOG_TRAVEL (3 mm up to 0.1 m/s; less below 0.03 m/s, where f stays at 10 Hz; v x 30 ms above
-0.1 m/s, where f stays at the host-jitter cap of 33 Hz: 7.5 mm at 0.25 m/s) plus its braking distance
+most WATCHDOG_TRAVEL (3 mm up to 0.06 m/s; less below 0.03 m/s, where f stays at 10 Hz; v x 50 ms above
+0.06 m/s, where f stays at the host-jitter cap of 20 Hz: 5 mm at 0.1 m/s, 12.5 mm at 0.25 m/s) plus its braking distance
 (~v * w_lead / (2 * decel), the wrist leading at ~3 rad/s per m/s: ~1.5 mm at 0.1 m/s with the emulator's
 10 rad/s^2, ~9 mm at 0.25 m/s), and never past z0 - max_travel. The same descent serves the depth-guided
 approach's fast part (up to safety.max_approach_speed, 0.25 m/s by default, gripper None): its travel limit
 is the stand-off over the predicted surface, so a dead host leaves the cup at the stand-off at worst, the
 moveL braking into it at DESCENT_ACCELERATION. Only a surface above the stand-off (an overshoot) is met at
-speed, and a host dying just then lets the tool go on ~7.5 + ~9 mm past its last kick (the cup's
+speed, and a host dying just then lets the tool go on ~12.5 + ~9 mm past its last kick (the cup's
 compression and then the controller's own force limit take it). A live host stops within a cycle of the
 force threshold: one cycle of travel (0.5 mm at 0.25 m/s and 500 Hz) plus the stopJ's braking
 (STOP_DECELERATION: ~3 mm at 0.25 m/s; ur_rtde's moveUntilContact brakes with stopl(3) in the script,
@@ -72,9 +72,10 @@ MOVE_STOP_DECELERATION = 3.0  # rad/s^2 when a move that timed out is stopped (i
 REACHED_TOL = 1e-3  # m: a finished move must leave the tool this close to its target
 TRAVEL_TOL = 1e-4  # m: the descent's moveL has reached its travel limit
 WATCHDOG_TRAVEL = 0.003  # m the tool may descend between the host's last kick and the controller's stop
-# The watchdog rate's range. Above: slack for host jitter, 30 ms (a Python host on a busy machine was seen to
-# miss a 12 ms watchdog, 83 Hz, at a fast approach's 0.25 m/s); probing speeds up to 0.1 m/s stay under it.
-WATCHDOG_HZ = (10.0, 1.0 / 0.03)
+# The watchdog rate's range. Above: slack for host jitter, 50 ms (a Python host was seen to miss a 12 ms
+# watchdog, 83 Hz, at a fast approach's 0.25 m/s, and a 30 ms one on this 2-core machine); probing speeds up to
+# 0.06 m/s stay under it.
+WATCHDOG_HZ = (10.0, 20.0)
 IDLE_WATCHDOG_HZ = 0.01  # after a descent (the script cannot remove a watchdog): 100 s between commands
 MOVE_TIME_FACTOR, MOVE_TIME_MARGIN = 2.0, 2.0  # a move times out after 2 x its nominal duration + 2 s
 DESCENT_TIME_FACTOR, DESCENT_TIME_MARGIN = 1.5, 1.0  # (of scaled time: time x speed scaling)
@@ -97,7 +98,7 @@ def backdate(seen, latency: float):
 
 def descent_watchdog_hz(speed: float) -> float:
     """The watchdog rate for a descent at `speed`: at most WATCHDOG_TRAVEL of silent descent, within WATCHDOG_HZ
-    (at a fast approach's 0.25 m/s the jitter cap decides: 30 ms, 7.5 mm)."""
+    (at a fast approach's 0.25 m/s the jitter cap decides: 50 ms, 12.5 mm)."""
     return float(np.clip(speed / WATCHDOG_TRAVEL, *WATCHDOG_HZ))
 
 

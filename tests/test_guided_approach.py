@@ -375,15 +375,7 @@ def test_guided_pokes_through_ur_rtde_and_the_emulator_reach_the_stand_off_witho
         rng = np.random.default_rng(0)
         # On items: the loop's probe ends compression under the floor, where the emulated cup is pressed too little
         # for the force threshold (a travel-limit label, guided or not).
-        # ... and where the contact depth is flat over the pixel's neighbours too: the stand-off is taken from the
-        # nearest of them (rounding), so next to an edge it is higher than k sigma + margin, by design.
-        def flat_here(f):
-            z = Oracle(cfg).contact_depth(f)
-            ring = cv2.dilate(z, np.ones((3, 3), np.uint8)) - cv2.erode(z, np.ones((3, 3), np.uint8))
-            uv = candidates(lp, f, min_height=0.02)
-            uv = uv[ring[uv[:, 1].astype(int), uv[:, 0].astype(int)] < 0.005]
-            return uv[rng.integers(len(uv))]
-        lp.policy = PixelPolicy(lp, flat_here)
+        lp.policy = PixelPolicy(lp, lambda f: (uv := candidates(lp, f, min_height=0.02))[rng.integers(len(uv))])
         lp.park()
         for _ in range(3):
             assert lp.attempt() is not None
