@@ -30,6 +30,26 @@ COLLECTION_SEED_STRIDE = 100_003  # sim seed of training collection k: seed + k 
 TEST_SEED_OFFSET = 7_000_001  # sim seed of the test collection: seed + offset
 
 
+def made_here(d: Path) -> Path:
+    """The marker beside directory `d` saying a benchmark made it (beside, not in: a store refuses foreign files)."""
+    return d.parent / f".{d.name}.made-by-benchmark"
+
+
+def fresh_dir(d: Path) -> Path:
+    """`d`, empty and marked as the benchmark's. An existing `d` is emptied only if a benchmark made it (its
+    `made_here` marker): anything else is refused untouched, since a benchmark deletes only what it made."""
+    d = Path(d)
+    if d.exists():
+        if not made_here(d).is_file():
+            raise FileExistsError(f"{d} exists and no benchmark made it (no {made_here(d).name} beside it): move it "
+                                  "away or choose another --out")
+        shutil.rmtree(d)
+    d.parent.mkdir(parents=True, exist_ok=True)
+    made_here(d).write_text("made by a benchmark, which may empty the directory on a rerun\n")
+    d.mkdir()
+    return d
+
+
 def item_file(name: str) -> Path:
     return ROOT / "config" / "items" / f"{name}.yaml"
 
@@ -197,11 +217,11 @@ def prefix_stores(roots: list[Path], pokes: int, out: Path, exclude_reasons) -> 
     for i, (root, recs, k) in enumerate(zip(roots, per_root, shares, strict=True)):
         d = out / str(i)
         dirs.append(d)
-        if (d / "store.sqlite").exists():
+        if (d / "store.sqlite").exists() and made_here(d).is_file():
             with Store.open(d, readonly=True) as s:
                 if len(s) == k:
                     continue
-            shutil.rmtree(d)  # an interrupted copy (this function made it): copy afresh
+        fresh_dir(d)  # an interrupted copy is copied afresh
         keep = {r["id"] for r in recs[:k]}
         with StoreReader.open(root) as src, Store.open(d, cell_id=f"prefix-{Path(root).name}") as dst:
             for rec in src.records(split="train"):

@@ -23,7 +23,6 @@ Every stage keeps what it made under OUT (stores, models, per-run results), and 
 from __future__ import annotations
 
 import json
-import shutil
 import statistics
 import time
 from collections import Counter
@@ -35,7 +34,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from cell.bench_collect import ROOT, TEST_SEED_OFFSET, item_file, sim_config
+from cell.bench_collect import ROOT, TEST_SEED_OFFSET, fresh_dir, item_file, sim_config
 
 REAL_CELL = ROOT / "config" / "ur5e_realsense.yaml"
 UR_EMULATOR_CONFIG = ROOT / "config" / "sim_ur.yaml"
@@ -322,14 +321,6 @@ def _save(path: Path, data: dict) -> dict:
     return clean(data)
 
 
-def _fresh(d: Path) -> Path:
-    """`d` emptied (an interrupted run of this bench made it): a timing run starts from a fresh store."""
-    if d.exists():
-        shutil.rmtree(d)
-    d.mkdir(parents=True)
-    return d
-
-
 # ---------------------------------------------------------------------------------------- the bench
 class ClosedLoopBench:
     def __init__(self, mode: Mode, out: Path, seed: int = 0, say: Callable[[str], None] = print,
@@ -386,7 +377,7 @@ class ClosedLoopBench:
                 self.log(f"[{name} {way}] reused {path}")
                 out[way] = done
                 continue
-            data = _fresh(self.out / "loop" / f"{name}_{way}")
+            data = fresh_dir(self.out / "loop" / f"{name}_{way}")
             # The sensor's empty-bin check in both: the approach alone differs (the model's check is measured in 4.,
             # and a poorly trained model's calls every bin empty).
             cfg = sim_loop_config(m, item_file(name), data, self.seed + 11, guided=way == "guided",
@@ -412,7 +403,7 @@ class ClosedLoopBench:
         n = self.mode.emulator_pokes
         self.log(f"[emulator] {n} slow and {n} guided pokes, alternating, through ur_rtde against the UR emulator "
                  "(real time)")
-        runs = run_emulator(_fresh(self.out / "emulator" / "run"), 2 * n, self.predictor("consumer"), "consumer-model",
+        runs = run_emulator(fresh_dir(self.out / "emulator" / "run"), 2 * n, self.predictor("consumer"), "consumer-model",
                             self.log)
         res = {way: summarise(run) for way, run in runs.items()}
         res["speedup"] = _ratio(res["slow"]["median_wall_s"], res["guided"]["median_wall_s"])
