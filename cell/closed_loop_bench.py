@@ -195,12 +195,23 @@ def drive(loop, hw, want: int, say: Callable[[str], None], label: str, stop: Cal
         pokes.append(poke_summary(record))
         return submit(record, *a, **k)
     loop.writer.submit = keep
+    # The cell time spent going down (the slow descent, or the fast part and the probe), against what a poke
+    # spends otherwise (travel, capture, seal wait, carry): what no approach can shorten bounds the speed-up.
+    down, descend = [0.0], hw.arm.descend_until_contact
+
+    def timed_descent(*a, **k):
+        t = hw.clock()
+        try:
+            return descend(*a, **k)
+        finally:
+            down[0] += hw.clock() - t
+    hw.arm.descend_until_contact = timed_descent
     swap_s, errors, swaps = 0.0, [], 0
     t_start, w_start, last_say = hw.clock(), time.monotonic(), time.monotonic()
     while len(pokes) < want and not (stop and stop(pokes)):
         if before_attempt is not None:
             before_attempt(len(pokes))
-        n, t0, w0 = len(pokes), hw.clock(), time.monotonic()
+        n, t0, w0, d0 = len(pokes), hw.clock(), time.monotonic(), down[0]
         try:
             rec = loop.attempt()
         except DriverError as exc:
@@ -214,7 +225,7 @@ def drive(loop, hw, want: int, say: Callable[[str], None], label: str, stop: Cal
             rec = None
         dt, dw = hw.clock() - t0, time.monotonic() - w0
         if len(pokes) > n:  # one record per attempt (a timed-out descent stored before its error counts too)
-            pokes[-1].update(cell_s=dt, wall_s=dw)
+            pokes[-1].update(cell_s=dt, wall_s=dw, descent_s=down[0] - d0)
         elif rec is None:
             swap_s += dt
         swaps = 0 if len(pokes) > n else swaps + 1
@@ -292,6 +303,9 @@ def summarise(run: LoopRun) -> dict:
         "clock_span_s": run.clock_span, "swap_s": run.swap_seconds,
         "guided": len(guided), "guided_share": _share(len(guided), len(pokes)),
         "median_s_guided_only": statistics.median([p["cell_s"] for p in guided]) if guided else None,
+        "median_descent_s": statistics.median([p["descent_s"] for p in pokes]) if pokes else None,
+        # The poke's time but its descent: even a descent taking no time leaves this.
+        "median_rest_s": statistics.median([p["cell_s"] - p["descent_s"] for p in pokes]) if pokes else None,
         "loop_guided": run.guided, "loop_overshoots": run.overshoots,
         "overshoots": len(over), "overshoots_by_label": len(by_label),
         "overshoots_fast": sum(1 for p in over if p["approach"].get("contact_speed", 0) > 0),
@@ -590,6 +604,9 @@ def table(r: dict) -> str:
     both("sim cell s/poke, guided approach (median, n)", lambda s: f"{_num(s['guided']['median_s'], '.2f')} (n={s['guided']['n']})")
     both("speed-up, slow / guided (medians)", lambda s: f"{_num(s['speedup'], '.2f')}x", ">= 2x consumer")
     both("  guided pokes only (median s)", lambda s: _num(s["guided"]["median_s_guided_only"], ".2f"))
+    both("  slow poke: descent / the rest (median s); bound at a 0 s descent",
+         lambda s: f"{_num(s['slow'].get('median_descent_s'), '.2f')} / {_num(s['slow'].get('median_rest_s'), '.2f')}; "
+                   f"{_num(_ratio(s['slow']['median_s'], s['slow'].get('median_rest_s')), '.2f')}x")
     both("  incl. bin swaps (mean s/poke, slow / guided)",
          lambda s: f"{_num(s['slow']['per_poke_with_swaps_s'], '.2f')} / {_num(s['guided']['per_poke_with_swaps_s'], '.2f')}")
     both("guided pokes (share of the guided run)", lambda s: f"{s['guided']['guided']} ({_pct(s['guided']['guided_share'])})",

@@ -224,6 +224,7 @@ class ReplayCameraSection(CameraSection):
 class SimArmSection(ArmSection):
     kind: Literal["sim"]
     encoder_noise_rad: float = Field(default=1e-5, ge=0, le=0.01)  # joint encoder noise (std)
+    force_limit: float = Field(default=150.0, gt=0)  # N: the arm's own TCP force limit (a UR's default), see peak_force
 
 
 class InstantArmSection(ArmSection):

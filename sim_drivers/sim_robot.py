@@ -27,6 +27,18 @@ SEALED_LEVEL = 0.9  # the vacuum a leak-free seal settles at (of the generator's
 # m/s^2 a descent ramps up to its speed at (and down again at its travel limit), as drivers.ur's descent moveL
 # does: negligible at probing speeds (25 ms at 0.05 m/s), a quarter of a second at a fast approach's 0.25 m/s.
 DESCENT_ACCELERATION = 1.0
+# A descent stopped by force goes on after the threshold for one control cycle and then brakes (drivers.ur: a stopJ
+# at 30 rad/s^2, the wrist leading at ~3 rad/s per m/s of tool speed), pressing into what it met with the stiffness
+# of the fully compressed cup (the UR emulator's K_HARD). Past the arm's own force limit the real controller
+# protective-stops: ~20 N at probing speeds, ~90 N at a fast approach's 0.25 m/s, ~280 N (a stop) at 0.5 m/s.
+REACTION_S = 0.002  # one RTDE cycle at 500 Hz
+BRAKING_S2_PER_M = 3.0 / (2 * 30.0)  # braking distance = this * speed^2
+K_PRESSED = 20000.0  # N/m
+
+
+def peak_force(threshold: float, speed: float) -> float:
+    """The TCP force at the end of a descent that the force stopped at `threshold` (N), moving at `speed` (m/s)."""
+    return float(threshold + K_PRESSED * (speed * REACTION_S + BRAKING_S2_PER_M * speed * speed))
 
 
 def descent_time(distance: float, speed: float, to_rest: bool, acceleration: float = DESCENT_ACCELERATION) -> float:
@@ -199,6 +211,7 @@ class SimArm(Arm):
         self.world, self.robot, self.gripper, self.rng = world, robot, gripper, rng
         self.safety = safety
         self.encoder_noise = arm.encoder_noise_rad
+        self.force_limit = arm.force_limit
         self.early_retract = sim.early_retract_fraction
         self.max_tilt = np.radians(sim.max_seal_tilt_deg)
         self.q = np.array(arm.home_q, dtype=float)
@@ -405,6 +418,12 @@ class SimArm(Arm):
         self.q = q
         self.world.advance(descent_time(travel, speed, to_rest=reason == StopReason.TRAVEL_LIMIT))
         self.world.carry(T)
+        if reason == StopReason.FORCE and touch is not None and not gt["early_retract"]:
+            peak = peak_force(force_threshold, speed)
+            if peak > self.force_limit:
+                self._stopped = True
+                raise ProtectiveStop(f"protective stop: {peak:.0f} N at the TCP, over the arm's force limit of "
+                                     f"{self.force_limit:g} N (a contact at {speed:g} m/s); call recover() to resume")
         q_meas = q + self.encoder_noise * self.rng.standard_normal(q.shape)
         return ContactResult(q=q_meas, tcp_pose=self.robot.fk(q_meas), force=float(grip.contact_force),
                              reason=reason, travel=travel, vacuum=grip.vacuum_level(), ground_truth=gt)

@@ -1,10 +1,13 @@
 """The closed-loop bench's bookkeeping (cell/closed_loop_bench.py, bench/closed_loop.py) on a few pokes of the
 simulated cell at the real cell's speeds, driven by a ground-truth oracle in place of a trained model."""
 
+import statistics
+
 import pytest
 
 from cell.bench_collect import item_file
 from cell.closed_loop_bench import GroundTruthOracle, Mode, real_speeds, run_sim_loop, sim_loop_config, summarise
+from drivers.base import ProtectiveStop
 
 pytest.importorskip("mujoco")
 
@@ -28,6 +31,18 @@ def test_an_oracle_that_puts_the_surface_too_low_overshoots_and_every_overshoot_
     # The loop's counter, the records' flags and the labels (FK at contact at or above the stand-off) agree.
     assert s["overshoots"] == s["loop_overshoots"] == s["overshoots_by_label"] == s["overshoots_fast"], s
     assert s["overshoot_speeds"] == [cfg.policy.approach.speed] and s["overshoot_above_standoff_mm_max"] > 0
+    assert not loop_run.errors  # at 0.25 m/s the arm presses ~90 N into the item: under its 150 N force limit
+
+
+def test_a_fast_contact_over_the_arms_force_limit_is_a_protective_stop_as_on_the_real_arm(tmp_path):
+    # At 0.5 m/s a control cycle and the braking press ~14 mm into the item (~280 N): a real UR protective-stops.
+    fast = {**ON_ITEMS, "safety.max_approach_speed": 0.5, "policy.approach.speed": 0.5}
+    cfg = sim_loop_config(TINY, item_file("consumer"), tmp_path / "fast", 5, guided=True, kind="above_floor",
+                          overrides=fast)
+    # Every guided poke overshoots and stops the arm; the loop recovers each time, until drive gives up on the sixth.
+    with pytest.raises(ProtectiveStop, match=r"N at the TCP, over the arm's force limit of 150 N \(a contact at 0.5 m/s"):
+        run_sim_loop(cfg, tmp_path / "fast", 40, GroundTruthOracle(bias=0.03, sigma=0.001), "oracle", lambda msg: None,
+                     "fast")
 
 
 def test_cell_seconds_per_poke_are_simulated_time_and_the_guided_approach_takes_less(tmp_path):
@@ -46,3 +61,8 @@ def test_cell_seconds_per_poke_are_simulated_time_and_the_guided_approach_takes_
     # overshoot, which the records and the labels must then agree on.)
     assert s["guided"] == 0 and g["guided"] >= 2 and g["overshoots"] == g["overshoots_by_label"] == g["loop_overshoots"], g
     assert g["median_s"] < s["median_s"], (s, g)
+    # The descent's share (the rest is travel, capture and seal wait, whatever the approach): part of every poke,
+    # and shorter guided.
+    assert all(0 < p["descent_s"] < p["cell_s"] for r in (slow, guided) for p in r.pokes), (slow.pokes, guided.pokes)
+    assert g["median_descent_s"] < s["median_descent_s"], (s, g)
+    assert s["median_rest_s"] == pytest.approx(statistics.median(p["cell_s"] - p["descent_s"] for p in slow.pokes))
