@@ -530,7 +530,7 @@ def run_emulator(data_dir: Path, pokes: int, predictor, version: str, say: Calla
                 loop.new_episode("A")
                 loop.start_motion()
 
-                def alternate(done: int) -> None:  # the approach's settings are read per poke (_plan_approach)
+                def alternate(done: int) -> None:  # the approach's settings are read per poke (plan_approach)
                     loop.cfg = cfgs["guided" if done % 2 else "slow"]
                 run = drive(loop, hw, pokes, say, "[emulator]", before_attempt=alternate)
         finally:

@@ -141,7 +141,7 @@ class SafetySection(Section):
 
 
 class ApproachSection(Section):
-    """The depth-guided approach (cell/loop.py `_plan_approach`): fast (guarded) down to a stand-off k * sigma +
+    """The depth-guided approach (cell/approach.py `plan_approach`): fast (guarded) down to a stand-off k * sigma +
     margin over the contact the promoted model predicts (or the sensor's depth with `sensor_sigma`), then the probe
     at policy.descent_speed; the slow descent from travel height wherever the prediction is not to be trusted.
     k and margin may be written negative so that `cell check-config` can say why that is unsafe."""
