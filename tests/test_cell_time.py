@@ -9,17 +9,12 @@ from types import SimpleNamespace
 
 import pytest
 
-import conftest
 from cell.cli import main as cell_main
 from cell.config import load_config
 from cell.control import request
 from cell.daemon import Daemon
 from cell.hardware import Hardware, build_hardware
-from conftest import instant_dict, sim_dict, write_config
-
-
-def wait_for(pred, timeout=60.0, what="condition"):
-    return conftest.wait_for(pred, timeout, what)
+from conftest import instant_dict, sim_dict, wait_for, write_config
 
 
 def status(d):
@@ -59,9 +54,9 @@ def paused_sim_daemon(tmp_path):
     d.loop.attempt = timed
     t.start()
     try:
-        wait_for(lambda: status(d)["picks"] >= 3, what="three sim picks")
+        wait_for(lambda: status(d)["picks"] >= 3, 60.0, "three sim picks")
         request(d.data_dir, "pause")
-        wait_for(lambda: status(d)["state"] == "paused", what="the pause")
+        wait_for(lambda: status(d)["state"] == "paused", 60.0, "the pause")
         yield d, spans
     finally:
         stop(d, t)
@@ -94,7 +89,7 @@ def test_guided_share_and_overshoots_in_status_and_cell_status(paused_sim_daemon
 
     st.guided, st.overshoots = 2, 1  # set by hand: the status reports the loop's counters
     d.model_loaded = "v3"
-    s = wait_for(lambda: (r := status(d))["guided"] == 2 and r, what="the guided count in the status")
+    s = wait_for(lambda: (r := status(d))["guided"] == 2 and r, 60.0, "the guided count in the status")
     assert s["guided_share"] == pytest.approx(2 / st.picks) and s["overshoots"] == 1 and s["model_loaded"] == "v3"
     assert cell_main(["status", "--data", str(d.data_dir)]) == 0
     line = next(l for l in capsys.readouterr().out.splitlines() if l.startswith("cell time: "))
@@ -109,9 +104,9 @@ def test_instant_cell_runs_on_the_host_clock(tmp_path):
     d, t = run_daemon(instant_dict(tmp_path / "data"), tmp_path, stream)
     t.start()
     try:
-        wait_for(lambda: status(d)["picks"] >= 3, what="instant picks")
+        wait_for(lambda: status(d)["picks"] >= 3, 60.0, "instant picks")
         request(d.data_dir, "pause")
-        s = wait_for(lambda: (r := status(d))["state"] == "paused" and r, what="the pause")
+        s = wait_for(lambda: (r := status(d))["state"] == "paused" and r, 60.0, "the pause")
     finally:
         stop(d, t)
     assert d.hw.sim is None
