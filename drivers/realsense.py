@@ -16,7 +16,7 @@ frame counter then starts again, which is handled the same way. A request the ca
 refused before streaming starts, naming what it can stream (and a USB 2 link, which carries only small
 profiles). Frames are stamped on the host's clock, with the stamp's clock in `Frame.timestamp_domain`.
 Recordings play frame by frame in non-real-time mode (every frame, at the reader's pace: see
-`_Playback`) and raise `EndOfRecording` at their end unless `loop` is set. A recording that is cut short
+`drivers.realsense_playback`) and raise `EndOfRecording` at their end unless `loop` is set. A recording that is cut short
 raises `RecordingDamaged` instead: librealsense 2.59 plays a .db3 with its last bytes missing as if it
 were whole (every frame, or fewer, then a normal stop) or fails to open it, so the file's own structure
 is checked before it is played (`check_recording_file`), and at its end the frames that arrived are
@@ -26,11 +26,7 @@ counted against those the .db3 holds.
 from __future__ import annotations
 
 import contextlib
-import re
-import sqlite3
-import threading
 import time
-from collections import deque
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -44,7 +40,6 @@ from drivers.base import (
     EndOfRecording,
     Frame,
     Intrinsics,
-    RecordingDamaged,
     RecordingError,
 )
 from drivers.realsense_device import (  # noqa: F401  (re-exported: the driver's names for them)
@@ -56,7 +51,7 @@ from drivers.realsense_device import (  # noqa: F401  (re-exported: the driver's
     sensor_roles,
     stream_profiles,
 )
-from drivers.recording_check import SQLITE_MAGIC, check_recording_file
+from drivers.realsense_playback import Playback, compose_frameset  # noqa: F401  (compose_frameset: re-exported)
 
 if TYPE_CHECKING:
     from drivers.config import RealSenseCameraSection
@@ -131,15 +126,6 @@ def extrinsics_matrix(e) -> np.ndarray:
     return T
 
 
-def compose_frameset(rs, depth, color):
-    """One frameset of a depth and a colour frame, the input rs.align and the filters expect."""
-    out = rs.frame_queue(1)
-    block = rs.processing_block(lambda f, src: src.frame_ready(src.allocate_composite_frame([depth, color])))
-    block.start(out)
-    block.invoke(depth)
-    return out.wait_for_frame(1000).as_frameset()
-
-
 def color_to_rgb(frame, rs) -> np.ndarray:
     img = np.asanyarray(frame.get_data())
     fmt = frame.get_profile().format()
@@ -212,169 +198,6 @@ class _Live:
             self.pipeline.stop()  # also closes a recording being written
 
 
-class _Playback:
-    """A recording played frame by frame. In non-real-time mode librealsense hands each frame to the
-    sensor callback and waits for it to return, so the callback blocks while our small hand-off queue
-    is full and no frame is ever dropped. (An rs.pipeline keeps only its newest frameset and drops the
-    rest whenever the reader is slower than the file.) Depth and colour are paired by timestamp."""
-
-    HANDOFF = 2  # frames waiting for read(): the playback thread waits beyond this
-
-    def __init__(self, rs, path: Path, fps: int = 30):
-        self.rs, self.path = rs, path
-        check_recording_file(path)
-        self.context = rs.context()
-        try:
-            self.device = self.context.load_device(str(path))
-        except RuntimeError as exc:
-            if "malformed" in str(exc):  # a database that SQLite itself finds damaged
-                raise RecordingDamaged(f"{path}: damaged recording: it cannot be opened ({exc})") from None
-            raise RecordingError(f"{path}: cannot be played: it is damaged or not a RealSense recording "
-                                 f"({exc})") from None
-        self.playback = self.device.as_playback()
-        self.playback.set_real_time(False)
-        streams = self._streams()
-        (self.depth_profile, dsensor), (self.color_profile, csensor) = streams["depth"], streams["color"]
-        self.tolerance_ms = 500.0 / max(1, self.color_profile.fps())
-        self._arrived: deque = deque()  # frames from the playback thread, at most HANDOFF once started
-        self._cv = threading.Condition()
-        self._bounded = False  # until every sensor runs, never block librealsense (resume() waits for it)
-        self._pending = {True: deque(), False: deque()}  # is_depth -> frames waiting for a partner
-        self._closed = False
-        self.arrived = {True: 0, False: 0}  # is_depth -> frames librealsense has played
-        self._sensors = [dsensor] if dsensor is csensor else [dsensor, csensor]
-        self.playback.pause()  # start every sensor before the first frame is read, or its frames are lost
-        if dsensor is csensor:
-            dsensor.open([self.depth_profile, self.color_profile])
-        else:
-            dsensor.open(self.depth_profile)
-            csensor.open(self.color_profile)
-        for s in self._sensors:
-            s.start(self._on_frame)
-        self.playback.resume()
-        self._bounded = True
-
-    def _streams(self) -> dict:
-        rs, found = self.rs, {}
-        sensors = list(self.device.query_sensors())
-        for index, sensor in enumerate(sensors):
-            for p in sensor.get_stream_profiles():
-                kind = p.stream_type()
-                if kind == rs.stream.depth and p.format() == rs.format.z16:
-                    found.setdefault("depth", (p.as_video_stream_profile(), index))
-                elif kind == rs.stream.color:
-                    found.setdefault("color", (p.as_video_stream_profile(), index))
-        missing = [k for k in ("depth", "color") if k not in found]
-        if missing:
-            raise RecordingError(f"{self.path}: has no {' or '.join(missing)} stream")
-        # rosbag topics of the played streams: /device_<d>/sensor_<i>/<Name>_<index>/image/data[/...]
-        self._topics = {k == "depth": re.compile(rf"/device_\d+/sensor_{i}/{re.escape(p.stream_name())}_"
-                                                  rf"{p.stream_index()}/image/data(/|$)")
-                        for k, (p, i) in found.items()}
-        # One Python object per sensor, so that "the same sensor" is an identity test.
-        return {k: (prof, sensors[i]) for k, (prof, i) in found.items()}
-
-    def _on_frame(self, frame) -> None:  # on librealsense's playback thread
-        frame.keep()
-        with self._cv:
-            self.arrived[frame.is_depth_frame()] += 1
-            while self._bounded and len(self._arrived) >= self.HANDOFF and not self._closed:
-                self._cv.wait(0.05)
-            self._arrived.append(frame)
-            self._cv.notify_all()
-
-    def _take(self, timeout: float):
-        with self._cv:
-            if not self._arrived:
-                self._cv.wait(timeout)
-            if not self._arrived:
-                return None
-            frame = self._arrived.popleft()
-            self._cv.notify_all()
-            return frame
-
-    def _match(self):
-        """The oldest depth and colour frames within half a frame period of each other (frames with no
-        partner are dropped); clocks that differ by over a second pair in arrival order."""
-        depth, color = self._pending[True], self._pending[False]
-        while depth and color:
-            dt = depth[0].get_timestamp() - color[0].get_timestamp()
-            if abs(dt) <= self.tolerance_ms or abs(dt) > 1000.0:
-                return depth.popleft(), color.popleft()
-            (depth if dt < 0 else color).popleft()
-        return None
-
-    def next(self, timeout: float):
-        deadline = time.monotonic() + timeout
-        while True:
-            pair = self._match()
-            if pair is not None:
-                return self._compose(*pair)
-            frame = self._take(max(0.0, min(0.05, deadline - time.monotonic())))
-            if frame is None:
-                if time.monotonic() >= deadline:
-                    return None
-                continue
-            self._pending[frame.is_depth_frame()].append(frame)
-
-    def _compose(self, depth, color):
-        return compose_frameset(self.rs, depth, color)
-
-    def ended(self) -> bool:
-        stopped = self.playback.current_status() == self.rs.playback_status.stopped
-        with self._cv:  # next() has already paired whatever could be paired
-            return stopped and not self._arrived
-
-    def stored_frames(self) -> dict[bool, int] | None:
-        """Frames the .db3 holds for the played depth and colour streams (is_depth -> count), read with
-        sqlite3 (read-only, immutable); None where that cannot be told (a .bag, unknown topic names).
-        Raises `RecordingDamaged` when SQLite finds the database damaged."""
-        try:
-            with self.path.open("rb") as f:
-                if f.read(len(SQLITE_MAGIC)) != SQLITE_MAGIC:
-                    return None
-            conn = sqlite3.connect(f"{self.path.resolve().as_uri()}?mode=ro&immutable=1", uri=True)
-            try:
-                rows = conn.execute("SELECT t.name, COUNT(m.id) FROM topics t JOIN messages m ON m.topic_id = t.id"
-                                    " WHERE t.name LIKE '%/image/data%' GROUP BY t.id").fetchall()
-            finally:
-                conn.close()
-        except OSError as exc:
-            raise RecordingError(f"{self.path}: cannot be read ({exc.strerror or exc})") from None
-        except sqlite3.DatabaseError as exc:
-            raise RecordingDamaged(f"{self.path}: damaged recording: its database cannot be read ({exc})") from None
-        counts = {}
-        for is_depth, pattern in self._topics.items():
-            matches = [n for name, n in rows if pattern.match(name)]
-            if len(matches) != 1:
-                return None
-            counts[is_depth] = matches[0]
-        return counts
-
-    def check_played_whole(self) -> None:
-        """At the end of playback: `RecordingDamaged` when fewer frames were played than the file holds
-        (librealsense stops quietly where it cannot read on)."""
-        stored = self.stored_frames()
-        if stored is None:
-            return
-        with self._cv:
-            arrived = dict(self.arrived)
-        short = [f"{arrived[d]} of {stored[d]} {'depth' if d else 'colour'} frames" for d in (True, False)
-                 if arrived[d] < stored[d]]
-        if short:
-            raise RecordingDamaged(f"{self.path}: damaged recording: playback stopped after {' and '.join(short)} "
-                                   "(the file is truncated or damaged)")
-
-    def close(self) -> None:
-        with self._cv:
-            self._closed = True  # unblocks the playback thread
-            self._cv.notify_all()
-        for s in self._sensors:
-            for step in (s.stop, s.close):
-                with contextlib.suppress(RuntimeError):  # already stopped or closed
-                    step()
-
-
 class RealSenseCamera(Camera):
     def __init__(self, width: int = 640, height: int = 480, fps: int = 30, serial: str | None = None,
                  recording: str | Path | None = None, record_to: str | Path | None = None,
@@ -404,7 +227,7 @@ class RealSenseCamera(Camera):
         self.sensor_options: dict[str, Any] = {}  # what the camera read back at the last (re)connect
         self.usb_type: str | None = None  # the link's USB version ("3.2"), where the camera reports it
         self._align = self._rs.align(self._rs.stream.color)
-        self._source: _Live | _Playback | None = None
+        self._source: _Live | Playback | None = None
         self._intrinsics: Intrinsics | None = None
         self.depth_intrinsics: Intrinsics | None = None
         self.T_color_depth: np.ndarray | None = None  # depth sensor frame -> colour sensor frame
@@ -479,13 +302,13 @@ class RealSenseCamera(Camera):
         check_stream_request(device, serial, self.width, self.height, self.fps, self._rs)
         return _Live(self._rs, serial, self.width, self.height, self.fps, self.record_to)
 
-    def _open_playback(self) -> _Playback:
+    def _open_playback(self) -> Playback:
         path = self.recording
         if not path.exists():
             raise RecordingError(f"{path}: no such recording")
         if not path.is_file() or path.suffix.lower() not in RECORDING_SUFFIXES:
             raise RecordingError(f"{path}: not a RealSense recording (expected a .db3 or .bag file)")
-        return _Playback(self._rs, path)
+        return Playback(self._rs, path)
 
     def _started(self, source) -> None:
         rs = self._rs

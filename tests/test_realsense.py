@@ -17,7 +17,8 @@ rs = pytest.importorskip("pyrealsense2")
 
 from cell.config import parse_config  # noqa: E402
 from drivers.base import CameraTimeout, Disconnected, DriverError, EndOfRecording, RecordingError  # noqa: E402
-from drivers.realsense import RealSenseCamera, _Playback  # noqa: E402
+from drivers.realsense import RealSenseCamera  # noqa: E402
+from drivers.realsense_playback import Playback  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -309,7 +310,7 @@ class FlakyLiveCamera(RealSenseCamera):
         if self.starts and not self.comes_back:
             raise Disconnected("no RealSense camera found")
         self.starts += 1
-        return _Playback(rs, self.source)
+        return Playback(rs, self.source)
 
     def hardware_reset(self):
         self.reset_calls += 1

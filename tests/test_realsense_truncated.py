@@ -11,7 +11,7 @@ import pytest
 rs = pytest.importorskip("pyrealsense2")
 
 import drivers.base as base  # noqa: E402
-import drivers.realsense as rsd  # noqa: E402
+import drivers.recording_check as rsd  # noqa: E402  (the recording file check's home)
 from drivers.base import EndOfRecording, RecordingError  # noqa: E402
 from drivers.realsense import RealSenseCamera  # noqa: E402
 from test_realsense import N_FRAMES, make_recording  # noqa: E402
