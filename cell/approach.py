@@ -90,7 +90,7 @@ def plan_approach(frame: Frame, grasp: Grasp, pred: Prediction | None, policy, b
     else:
         # The camera looks down, so a nearer depth is a higher point: z-hat - k sigma is as high as the contact
         # is likely to be (k sigmas), and the margin on top leaves the fast part room to brake. The cup stops
-        # on the first point its rim touches: by the sensor the nearest reading under its footprint counts, not
+        # on the first point its rim touches: the sensor's nearest reading around its footprint counts too, not
         # the pixel's alone (at an item's edge the pixel may see the floor beside it). Never above travel height,
         # nor under the floor plus the margin: nothing lies under the floor.
         near = nearest_under_cup(frame, pred, u, v, z_hat, z_hat - a.k * sigma, a, cup_diameter)
@@ -111,13 +111,22 @@ def plan_approach(frame: Frame, grasp: Grasp, pred: Prediction | None, policy, b
 
 def nearest_under_cup(frame: Frame, pred: Prediction | None, u: float, v: float, z_hat: float, at_pixel: float,
                       a, cup_diameter: float) -> float:
-    """The nearest camera depth the cup may meet when centred on (u, v), never farther than `at_pixel` (the
-    pixel's own): by the sensor, the minimum of its depth - k sensor_sigma over the cup's footprint (a disc of the
-    cup's diameter at depth z-hat, plus a pixel for rounding; holes skipped), since a pixel's reading does not
-    know the cup; by the model, whose z-hat at a pixel already is where the cup centred there stops (what the
-    labels are), the pixel's own. `a` is policy.approach."""
-    if pred is not None:
+    """The nearest camera depth the cup may meet when centred on (u, v), never farther than `at_pixel` (z-hat - k
+    sigma at the pixel): also the sensor's nearest reading over the cup's footprint widened by
+    policy.approach.footprint_margin (a disc at the nearest depth it holds, plus a pixel for rounding; holes
+    skipped), less k sensor_sigma where the sensor alone guides. The cup stops on the first point its rim touches,
+    the arm's xy is only as good as the calibration, and at an item's edge the model, like the pixel, may see the
+    floor beside it: a reading of the item bounds the stand-off wherever the sensor sees it. `a` is
+    policy.approach."""
+    fx = frame.intrinsics.fx
+
+    def disc(z: float) -> np.ndarray:
+        return footprint_values(frame.depth, u, v, cup_radius_px(fx, z, cup_diameter) + fx * a.footprint_margin / z + 1.0)
+
+    vals = disc(z_hat)
+    if vals.size:
+        vals = disc(float(vals.min()))  # a nearer surface shows larger: the disc at the nearest depth it holds
+    if not vals.size:
         return at_pixel
-    r = cup_radius_px(frame.intrinsics.fx, z_hat, cup_diameter) + 1.0
-    near = footprint_values(frame.depth, u, v, r) - a.k * a.sensor_sigma
-    return float(min(at_pixel, near.min())) if near.size else at_pixel
+    near = float(vals.min()) - (0.0 if pred is not None else a.k * a.sensor_sigma)
+    return float(min(at_pixel, near))

@@ -162,6 +162,10 @@ class ApproachSection(Section):
     # protective stop, tests/test_ur_loop.py). Until a model is promoted every poke then takes the slow descent.
     sensor_guided: bool = False
     sensor_sigma: float = Field(default=0.02, gt=0, le=1.0)  # m: the sensor's sigma while no model is promoted
+    # m around the cup's rim where the sensor's nearest reading also bounds the stand-off, the model's too: at an
+    # item's edge the model, like the pixel, may see the floor beside it (with 0, 8 of 853 guided consumer pokes met
+    # an item 1-32 mm over the stand-off; bench/closed_loop.py --mode full, 2,000-poke models).
+    footprint_margin: float = Field(default=0.02, ge=0, le=0.2)
 
 
 class PolicySection(Section):

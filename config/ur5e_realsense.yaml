@@ -111,6 +111,7 @@ policy:
     wall_distance: 0.05       # a target this close (m) to a pick-bin wall takes the slow descent
     sensor_guided: false      # no model yet: true guides by the sensor's depth (it overshot on items it misreads)
     sensor_sigma: 0.02        # sensor_guided: the sensor's depth with this sigma (m); a hole or a mirror: the slow descent
+    footprint_margin: 0.02    # m around the cup where the sensor's nearest reading also bounds the stand-off (model or sensor)
 
 retrain:                      # when the daemon retrains (in its own process, beside the pick loop)
   enabled: true

@@ -7,7 +7,6 @@ import pytest
 
 from cell.bench_collect import item_file
 from cell.closed_loop_bench import GroundTruthOracle, Mode, real_speeds, run_sim_loop, sim_loop_config, summarise
-from drivers.base import ProtectiveStop
 
 pytest.importorskip("mujoco")
 
@@ -32,17 +31,7 @@ def test_an_oracle_that_puts_the_surface_too_low_overshoots_and_every_overshoot_
     assert s["overshoots"] == s["loop_overshoots"] == s["overshoots_by_label"] == s["overshoots_fast"], s
     assert s["overshoot_speeds"] == [cfg.policy.approach.speed] and s["overshoot_above_standoff_mm_max"] > 0
     assert not loop_run.errors  # at 0.25 m/s the arm presses ~90 N into the item: under its 150 N force limit
-
-
-def test_a_fast_contact_over_the_arms_force_limit_is_a_protective_stop_as_on_the_real_arm(tmp_path):
-    # At 0.5 m/s a control cycle and the braking press ~14 mm into the item (~280 N): a real UR protective-stops.
-    fast = {**ON_ITEMS, "safety.max_approach_speed": 0.5, "policy.approach.speed": 0.5}
-    cfg = sim_loop_config(TINY, item_file("consumer"), tmp_path / "fast", 5, guided=True, kind="above_floor",
-                          overrides=fast)
-    # Every guided poke overshoots and stops the arm; the loop recovers each time, until drive gives up on the sixth.
-    with pytest.raises(ProtectiveStop, match=r"N at the TCP, over the arm's force limit of 150 N \(a contact at 0.5 m/s"):
-        run_sim_loop(cfg, tmp_path / "fast", 40, GroundTruthOracle(bias=0.03, sigma=0.001), "oracle", lambda msg: None,
-                     "fast")
+    # (Over it, at 0.5 m/s, the sim arm protective-stops: tests/test_guided_approach.py::test_the_sim_arm_...)
 
 
 def test_cell_seconds_per_poke_are_simulated_time_and_the_guided_approach_takes_less(tmp_path):

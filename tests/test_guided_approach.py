@@ -20,7 +20,7 @@ from cell.loop import PickLoop
 from cell.policy import Grasp, deproject_pixels
 from cell.safety import SafeArm, SafetyLimits, check_config
 from conftest import emulator_fixtures, sim_dict, sim_ur_dict, write_config
-from drivers.base import ContactResult, SafetyViolation, StopReason
+from drivers.base import ContactResult, ProtectiveStop, SafetyViolation, StopReason
 from kinematics import CameraModel, build_robot
 from store import Store
 
@@ -193,9 +193,10 @@ def test_a_guided_poke_is_faster_than_the_slow_descent_and_lands_the_same_label(
 
 
 def test_an_overshoot_is_counted_logged_and_stored(tmp_path):
-    """An oracle that puts the surface 5 cm too deep where the sensor sees nothing (a hole: no disagreement check
-    vetoes the model): the fast part meets the item above its stand-off. The label stands (the driver's reason,
-    FK of the contact), and the loop counts, logs and records it."""
+    """An oracle that puts the surface 5 cm too deep where the sensor sees nothing (a hole wider than the cup and
+    its footprint margin: neither the disagreement check nor the sensor's nearest reading bounds the model): the
+    fast part meets the item above its stand-off. The label stands (the driver's reason, FK of the contact), and
+    the loop counts, logs and records it."""
     lp = sim_loop(tmp_path)
     try:
         truth = Oracle(lp.cfg)
@@ -207,7 +208,7 @@ def test_an_overshoot_is_counted_logged_and_stored(tmp_path):
             assert len(uv), "no flat item top clear of the walls"
             chosen["uv"], chosen["z_cam"] = uv[0], float(truth.contact_depth(frame)[int(uv[0][1]), int(uv[0][0])])
             return uv[0]
-        lp.policy = PixelPolicy(lp, on_an_item, _hole)
+        lp.policy = PixelPolicy(lp, on_an_item, _wide_hole)
         lp.attempt()
         (rec,) = records(lp)
         a = rec.extra["approach"]
@@ -227,6 +228,10 @@ def test_an_overshoot_is_counted_logged_and_stored(tmp_path):
 # --------------------------------------------------------------------------------------------- fallbacks
 def _hole(frame, u, v):
     frame.depth[max(v - 2, 0):v + 3, max(u - 2, 0):u + 3] = np.nan  # what a transparent item leaves
+
+
+def _wide_hole(frame, u, v):
+    frame.depth[max(v - 10, 0):v + 11, max(u - 10, 0):u + 11] = np.nan  # a glass wider than the cup and its margin
 
 
 def _mirror(frame, u, v):
@@ -255,7 +260,9 @@ def test_each_fallback_takes_the_slow_path_and_is_recorded(tmp_path):
         assert a["fallback"] == "no_model" and not a["guided"] and off.state.guided == 0
     finally:
         close(off)
-    lp = sim_loop(tmp_path, **{"policy.approach.sensor_guided": True})
+    # (The sensor's footprint without its margin: in a pile the widened disc, less k sensor sigmas, mostly leaves
+    # no gain; the margin's own test is test_beside_an_item_the_sensors_nearest_reading_around_the_cup_bounds_...)
+    lp = sim_loop(tmp_path, **{"policy.approach.sensor_guided": True, "policy.approach.footprint_margin": 0.0})
     try:
         seen = spy_descents(lp)
         slow = lp.cfg.policy.descent_speed
@@ -278,7 +285,7 @@ def test_each_fallback_takes_the_slow_path_and_is_recorded(tmp_path):
         seen.clear()
         lp.attempt()
         a = records(lp)[-1].extra["approach"]
-        assert a["guided"] and a["source"] == "sensor" and a["sigma"] == lp.cfg.policy.approach.sensor_sigma
+        assert a["guided"] and a["source"] == "sensor" and a["sigma"] == lp.cfg.policy.approach.sensor_sigma, a
         assert seen[0] == ("fast", lp.cfg.policy.approach.speed) and all(s == ("slow", slow) for s in seen[1:])
         assert lp.state.guided == 1 and lp.state.overshoots == 0 and not a["overshoot"]
     finally:
@@ -352,6 +359,9 @@ def cfg_path(tmp_path_factory):
     d = sim_ur_dict(tmp_path_factory.mktemp("data"))
     d["sim"]["n_items"] = [4, 4]
     d["sim"]["early_retract_fraction"] = 0.0
+    # The cup's own footprint bounds the stand-off, not a wider disc that may hold a taller neighbour: the stand-off
+    # is then 3 sigma + 1 cm over the contact, which the test checks.
+    d.setdefault("policy", {}).setdefault("approach", {})["footprint_margin"] = 0.0
     path = tmp_path_factory.mktemp("cfg") / "ur.yaml"
     path.write_text(yaml.safe_dump(d))
     return path
@@ -430,5 +440,84 @@ def test_a_guided_poke_goes_down_where_the_ray_meets_the_predicted_surface(tmp_p
         assert apart > 0.01, f"the floor point is only {apart * 1000:.1f} mm from the item's: no test"
         assert np.allclose(a["xy"], on_ray[0, :2], atol=1e-6)
         assert np.linalg.norm(np.asarray(rec.contact[:2]) - on_ray[0, :2]) < 0.002  # went down on the ray at z-hat
+    finally:
+        close(lp)
+
+
+class PixelOracle(Oracle):
+    """A model that knows the true surface at each pixel but not the cup: z-hat is the pixel's own (at an item's
+    edge, the floor beside it), as a network that has not learnt the footprint predicts there."""
+
+    def predict(self, rgb, depth):
+        z = self.tap.frame.ground_truth["depth"].astype(np.float32) + self.cfg.gripper.compression
+        return z, np.full(z.shape, self.sigma ** 2, np.float32)
+
+
+def test_beside_an_item_the_sensors_nearest_reading_around_the_cup_bounds_the_models_stand_off(tmp_path):
+    """A pixel on the floor whose cup, centred there, lands on the item beside it: the model (sure of the floor,
+    sigma 3 mm) would send the arm fast into the item (17 such overshoots in 853 guided consumer pokes of the full
+    closed-loop bench). The sensor sees the item within the cup's footprint and its margin: the stand-off lies
+    over it, and the fast part ends in free air."""
+    lp = sim_loop(tmp_path, n_items=6)
+    try:
+        truth = Oracle(lp.cfg)
+        lp.use_model(PixelOracle(lp.cfg, lp.tap, sigma=0.003), "pixel-only")
+        chosen = {}
+
+        def beside_an_item(frame):
+            gt, b = frame.ground_truth["depth"], lp.limits.bins[lp.state.pick_bin]
+            cup = truth.contact_depth(frame)  # where the cup centred at each pixel stops
+            h, w = gt.shape
+            vv, uu = np.mgrid[0:h, 0:w]
+            uv = np.column_stack([uu.ravel(), vv.ravel()]).astype(float)
+            cam = CameraModel.from_intrinsics(frame.intrinsics)
+            pts, valid = deproject_pixels(uv, frame.depth.ravel(), cam, lp.T_base_cam, float(b.lo[2]))
+            dist = np.min(b.half_xy - np.abs(b.local_xy(pts)), axis=1)
+            with np.errstate(invalid="ignore"):
+                on_floor = valid & (pts[:, 2] - b.lo[2] < 0.005) & (np.abs(frame.depth.ravel() - gt.ravel()) < 0.005)
+                ok = on_floor & (dist >= 0.07) & ((gt.ravel() - cup.ravel()) > 0.03)  # the rim meets an item 3 cm up
+            assert ok.any(), "no floor pixel beside an item clear of the walls"
+            chosen["uv"] = uv[np.flatnonzero(ok)[0]]
+            return chosen["uv"]
+        lp.policy = PixelPolicy(lp, beside_an_item)
+        lp.attempt()
+        (rec,) = records(lp)
+        a = rec.extra["approach"]
+        assert a["source"] == "model" and not a["overshoot"] and lp.state.overshoots == 0, a
+        if a["guided"]:  # (or "no_gain": the item stands so high that the fast part would gain nothing)
+            assert rec.contact[2] < a["standoff_z"], (rec.contact, a)
+        else:
+            assert a["fallback"] == "no_gain", a
+    finally:
+        close(lp)
+
+
+@pytest.mark.parametrize("speed", [0.25, 0.5])
+def test_the_sim_arm_protective_stops_a_contact_over_its_force_limit_as_the_real_arm_does(tmp_path, speed):
+    """A guarded descent that meets an item at speed presses on for a control cycle and its braking: ~90 N at
+    0.25 m/s (under a UR's 150 N force limit: a force stop), ~280 N at 0.5 m/s (a protective stop, as the emulator
+    and the real controller give). The sim once stopped every contact gently, whatever the speed."""
+    lp = sim_loop(tmp_path, **{"safety.max_approach_speed": 0.5})
+    try:
+        frame = lp.capture()
+        u, v = candidates(lp, frame, min_height=0.03)[0]
+        cam = CameraModel.from_intrinsics(frame.intrinsics)
+        b = lp.limits.bins[lp.state.pick_bin]
+        top, _ = deproject_pixels(np.array([[u, v]], float), np.array([frame.depth[int(v), int(u)]]), cam,
+                                  lp.T_base_cam, float(b.lo[2]))
+        lp.arm.move_to(lp.travel_pose(*top[0, :2]), lp.speed, lp.accel)
+        arm = lp.hw.arm
+        travel = lp.limits.travel_z - float(b.lo[2])
+        if speed <= 0.25:
+            res = arm.descend_until_contact(speed, travel, 15.0, None)
+            assert res.reason == StopReason.FORCE and not arm.is_protective_stopped()
+        else:
+            with pytest.raises(ProtectiveStop, match=r"over the arm's force limit of 150 N \(a contact at 0.5 m/s"):
+                arm.descend_until_contact(speed, travel, 15.0, None)
+            assert arm.is_protective_stopped()
+            with pytest.raises(ProtectiveStop):  # until recovered, nothing moves
+                arm.move_to(lp.travel_pose(*top[0, :2]), lp.speed, lp.accel)
+            arm.recover()
+            assert not arm.is_protective_stopped()
     finally:
         close(lp)
