@@ -65,7 +65,7 @@ class Mode:
     model_train: dict = field(default_factory=dict)  # over config/sim.yaml's training section
     slow_pokes: int = 300  # pokes of the slow-descent run per item set
     guided_pokes: int = 1000  # the guided run goes on until this many pokes were guided ...
-    max_guided_run: int = 2000  # ... or it has made this many pokes
+    max_guided_run: int = 3000  # ... or it has made this many pokes (consumer: ~2,400 at 43 % guided)
     emulator_pokes: int = 50  # each way, alternating
     stages: tuple[int, ...] = (125, 250, 500, 1000)  # learning-curve pokes collected
     curve_train: dict = field(default_factory=dict)  # the curve's models (small, 32 px: cell.benchmark's smoke)
