@@ -119,6 +119,7 @@ class URArm(Arm):
         self._conn = connection or URConnection(host, frequency, connect_retries, control=not read_only,
                                                 tcp_offset=tcp_offset, holdoff=holdoff, payload=payload,
                                                 upper_range=upper_range, robot_model=robot_model)
+        self._last_contact: str | None = None  # how the last motion, a descent, ended on a contact (see _ready)
 
     @classmethod
     def from_config(cls, a: URArmSection, tool_offset, read_only: bool = False, robot_model: str | None = None) -> URArm:
@@ -174,10 +175,16 @@ class URArm(Arm):
         c = self._conn
         c.require(what, control=True)
         c.ensure()
+        contact, self._last_contact = self._last_contact, None
         if c.stopped():
             if c.readiness() is not None and c.safety_mode() in (6, 7):
                 c.check_ready()  # an e-stop: a person must release it, recover() cannot
-            raise ProtectiveStop(f"{what} refused: the arm is stopped ({c.describe_state()}); call recover()")
+            # RTDE does not say why it stopped (the pendant does). Stopped right after a contact, the likely
+            # cause is the cup pressed on past the controller's force limit while the host stopped it late.
+            hint = (f"; it stopped after the last descent's contact ({contact}): if the pendant names a force limit, "
+                    "the descent was stopped late (an overloaded host, or a descent_speed too fast for "
+                    "arm.frequency_hz)") if contact else ""
+            raise ProtectiveStop(f"{what} refused: the arm is stopped ({c.describe_state()}); call recover(){hint}")
         c.check_ready()  # powered off or brakes engaged (the pendant, a power failure): say so
         if not c.control.isProgramRunning():  # e.g. ended by a reconnect or a runtime error: start it again
             c.restart_script(what)  # sets our TCP and payload: the new program has the installation's
@@ -377,7 +384,8 @@ class URArm(Arm):
                 elif scaled > budget or (zero_since is not None and now - zero_since > STALLED_S):
                     reason = StopReason.TIMEOUT
                 elif c.stopped():
-                    raise ProtectiveStop(f"descend_until_contact: the arm stopped mid-descent ({c.describe_state()})")
+                    raise ProtectiveStop(f"descend_until_contact: the arm stopped mid-descent, reading {force:.0f} N "
+                                         f"after {travel * 1000:.1f} mm ({c.describe_state()})")
                 elif not ctl.isProgramRunning():
                     raise self._program_ended("descend_until_contact: the control script stopped mid-descent (its RTDE "
                                               f"watchdog stops it when this host sends nothing for {1.0 / hz:.3f} s)")
@@ -397,6 +405,8 @@ class URArm(Arm):
         if reason == StopReason.VACUUM_SEAL and latency > 0:
             q, pose, back = backdate(seen, latency)
             travel = z0 - pose[2]
+        if reason in (StopReason.FORCE, StopReason.VACUUM_SEAL):
+            self._last_contact = f"stopped on {reason.value} at {force:.0f} N, descending at {speed:g} m/s"
         return ContactResult(np.asarray(q, float), pose_to_matrix(pose), force, reason, float(travel), float(vacuum),
                              backdated_s=back)
 

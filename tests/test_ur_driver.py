@@ -189,11 +189,34 @@ def test_a_collision_over_the_force_limit_is_a_protective_stop(ur, emu):
     arm, gripper = ur
     emu.admin("set", force_limit=30.0)
     arm.move_to(above(0.30, -0.2, 0.03), 0.5, 2.0)
-    with pytest.raises(ProtectiveStop, match="stopped"):
+    with pytest.raises(ProtectiveStop, match=r"stopped mid-descent, reading \d+ N after \d+\.\d mm"):
         arm.descend_until_contact(0.05, 0.1, 60.0, gripper)  # the driver would wait for 60 N
     assert "exceeded the limit" in " ".join(emu.admin("status")["messages"])
     arm.recover()
     arm.move_to(above(0.30, -0.2, 0.1), 0.5, 2.0)
+
+
+def test_a_protective_stop_right_after_a_contact_names_the_contact(ur, emu):
+    """RTDE does not say why the arm stopped. One that stops right after a descent's contact most likely stopped
+    on the controller's force limit, pressed on by a host that stopped the descent late: the error says so,
+    with the contact, and a stop after any other motion does not."""
+    arm, gripper = ur
+    arm.move_to(above(0.30, -0.2, 0.03), 0.5, 2.0)
+    r = arm.descend_until_contact(0.05, 0.1, 15.0)
+    assert r.reason == StopReason.FORCE
+    emu.admin("protective_stop", reason="test: as if the force limit tripped while braking")
+    time.sleep(0.05)
+    with pytest.raises(ProtectiveStop, match=r"after the last descent's contact \(stopped on force at \d+ N, "
+                                             r"descending at 0.05 m/s\).*force limit"):
+        arm.move_to(above(0.30, -0.2, 0.1), 0.5, 2.0)
+    arm.recover()
+    arm.move_to(above(0.30, -0.2, 0.1), 0.5, 2.0)
+    emu.admin("protective_stop", reason="test: a person walked in")
+    time.sleep(0.05)
+    with pytest.raises(ProtectiveStop) as stop:
+        arm.move_to(above(0.30, -0.2, 0.2), 0.5, 2.0)
+    assert "contact" not in str(stop.value)
+    arm.recover()
 
 
 def test_a_dropped_connection_reconnects(ur, emu, cfg, robot):

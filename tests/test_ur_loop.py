@@ -27,10 +27,14 @@ PICKS = 20
 
 
 
-# ~35 s on 2 cores: in the default run, since it is the only test of the whole cell through ur_rtde
+# ~45-70 s on 2 cores: in the default run, since it is the only test of the whole cell through ur_rtde
 def test_cell_runs_20_picks_through_ur_rtde_and_recovers_a_protective_stop(tmp_path):
     data = tmp_path / "data"
     d = sim_ur_dict(data, protective_stop_holdoff_s=1.0)
+    # Probing at 0.05 m/s, not the config's 0.1: at three times real time a host about 20 ms late (a loaded 2-core
+    # CI box) lets the cup press 6 mm on at 0.1 m/s, past the emulator's 150 N force limit: a protective stop, as a
+    # real arm gives. At 0.05 m/s the host may be twice as late. (The real cell probes at 0.03 m/s in real time.)
+    d["policy"]["descent_speed"] = 0.05
     cfg = tmp_path / "sim_ur.yaml"
     cfg.write_text(yaml.safe_dump(d))
     # Three times real time: the loop's moves and descents take a third of the wall clock.
@@ -64,6 +68,8 @@ def test_cell_runs_20_picks_through_ur_rtde_and_recovers_a_protective_stop(tmp_p
         world = em.admin("world")
     events = [json.loads(line) for line in (data / "logs" / "cell.jsonl").read_text().splitlines()]
     assert any(e["event"] == "recover" for e in events)
+    # the controller's log names each protective stop's cause, as a real controller's log does
+    assert "PROTECTIVE STOP: test: a person walked into the cell" in (tmp_path / "emulator.log").read_text()
     db = sqlite3.connect(data / "store.sqlite")
     rows = db.execute("SELECT q, z, contact, reason, y, g_u, g_v, width, height FROM records").fetchall()
     assert len(rows) >= PICKS

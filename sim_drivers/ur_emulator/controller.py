@@ -206,6 +206,7 @@ class Controller:
         self.arm.halt()
         self.stop_program(f"protective stop ({reason})")
         self.message(f"PROTECTIVE STOP: {reason}")
+        log.warning("PROTECTIVE STOP: %s", reason)  # in the emulator's log at the default level, with its cause
 
     def fault(self, reason: str) -> None:
         """An internal error: halt and stop the program behind a protective stop (clients see it)."""
