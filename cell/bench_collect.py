@@ -164,9 +164,17 @@ def _run_daemon(preset, name, items, data_dir: Path, seed: int, picks: int, say,
             done.set()
 
 
-def _collect_job(preset, job: Collection, messages) -> None:
-    """One collection in a worker process; its messages go back through a queue."""
-    collect(preset, job.name, job.items, job.data_dir, job.seed, messages.put, job.picks, job.min_episodes, job.role)
+_messages = None  # a worker's queue back to the parent (set by _worker_init)
+
+
+def _worker_init(messages) -> None:
+    global _messages
+    _messages = messages
+
+
+def _collect_job(preset, job: Collection) -> None:
+    """One collection in a worker process; its messages go back through the queue."""
+    collect(preset, job.name, job.items, job.data_dir, job.seed, _messages.put, job.picks, job.min_episodes, job.role)
 
 
 def collect_all(preset, jobs: list[Collection], say) -> None:
@@ -179,25 +187,24 @@ def collect_all(preset, jobs: list[Collection], say) -> None:
         return
     import multiprocessing
     import threading
-    from concurrent.futures import ProcessPoolExecutor
 
-    ctx = multiprocessing.get_context("spawn")
-    with multiprocessing.Manager() as manager:
-        messages = manager.Queue()
+    from cell.worker_pool import worker_pool
 
-        def relay():  # the workers' messages, until the None put after the last collection
-            for msg in iter(messages.get, None):
-                say(msg)
-        relay_thread = threading.Thread(target=relay, daemon=True)
-        relay_thread.start()
-        try:
-            with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-                futures = [pool.submit(_collect_job, preset, j, messages) for j in sorted(jobs, key=lambda j: -j.picks)]
-                for f in futures:
-                    f.result()
-        finally:
-            messages.put(None)
-            relay_thread.join()
+    messages = multiprocessing.get_context("spawn").Queue()  # no Manager process, which a killed parent would orphan
+
+    def relay():  # the workers' messages, until the None put after the last collection
+        for msg in iter(messages.get, None):
+            say(msg)
+    relay_thread = threading.Thread(target=relay, daemon=True)
+    relay_thread.start()
+    try:
+        with worker_pool(workers, _worker_init, (messages,)) as pool:
+            futures = [pool.submit(_collect_job, preset, j) for j in sorted(jobs, key=lambda j: -j.picks)]
+            for f in futures:
+                f.result()
+    finally:
+        messages.put(None)
+        relay_thread.join()
 
 
 # ---------------------------------------------------------------------------------- learning curve

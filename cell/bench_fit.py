@@ -105,11 +105,12 @@ def run_jobs(jobs: list[Job], workers: int, on_done: Callable[[Job, dict], None]
         for j in order:
             on_done(j, run_job(j.kind, j.roots, j.cfg, j.out, None))
         return
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import as_completed
+
+    from cell.worker_pool import worker_pool
     threads = max(1, (os.cpu_count() or 1) // workers)
     say(f"training {len(jobs)} models, {workers} at a time")
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with worker_pool(workers) as pool:
         pending = {pool.submit(run_job, j.kind, j.roots, j.cfg, j.out, threads): j for j in order}
         for f in as_completed(pending):
             on_done(pending[f], f.result())
