@@ -45,6 +45,7 @@ from cell.closed_loop_runs import (  # noqa: F401  (the bench's public names: te
     run_sim_loop,
     summarise,
 )
+from cell.config import get_dotted, set_dotted
 
 REAL_CELL = ROOT / "config" / "ur5e_realsense.yaml"
 UR_EMULATOR_CONFIG = ROOT / "config" / "sim_ur.yaml"
@@ -97,35 +98,20 @@ MODES = {
 
 
 # ------------------------------------------------------------------------------------------- configs
-def _set(d: dict, dotted: str, value) -> None:
-    *parents, leaf = dotted.split(".")
-    for key in parents:
-        d = d.setdefault(key, {})
-    d[leaf] = value
-
-
-def _get(d: dict, dotted: str):
-    for key in dotted.split("."):
-        if not isinstance(d, dict) or key not in d:
-            return None
-        d = d[key]
-    return d
-
-
 def real_speeds(path: Path = REAL_CELL) -> dict[str, Any]:
     """The speeds, accelerations and seal wait config/ur5e_realsense.yaml sets (SPEED_KEYS), by dotted path."""
     d = yaml.safe_load(Path(path).read_text())
-    return {k: v for k in SPEED_KEYS if (v := _get(d, k)) is not None}
+    return {k: v for k in SPEED_KEYS if (v := get_dotted(d, k)) is not None}
 
 
 def loop_dict(d: dict, *, guided: bool, kind: str = "random", speeds: bool = True) -> dict:
     """`d` (a config as a dict) at the real cell's speeds, with the approach guided or not and the policy `kind`."""
     if speeds:
         for k, v in real_speeds().items():
-            _set(d, k, v)
-    _set(d, "policy.approach.guided", bool(guided))
-    _set(d, "policy.kind", kind)
-    _set(d, "retrain.enabled", False)
+            set_dotted(d, k, v)
+    set_dotted(d, "policy.approach.guided", bool(guided))
+    set_dotted(d, "policy.kind", kind)
+    set_dotted(d, "retrain.enabled", False)
     return d
 
 
@@ -136,7 +122,7 @@ def sim_loop_config(mode: Mode, items: Path, data_dir: Path, seed: int, *, guide
     base = sim_config(mode, items, data_dir, seed)
     d = loop_dict(base.model_dump(mode="json", exclude_unset=True), guided=guided, kind=kind, speeds=speeds)
     for k, v in (overrides or {}).items():
-        _set(d, k, v)
+        set_dotted(d, k, v)
     return parse_config(d, f"closed-loop:{items.stem}")
 
 

@@ -391,20 +391,41 @@ def parse_config(data: Any, source: str = "<config>") -> Config:
         raise ConfigError(f"{source}: invalid configuration\n  " + "\n  ".join(lines)) from None
 
 
+def set_dotted(d: dict, dotted: str, value) -> None:
+    """Set `value` at a dotted path (e.g. policy.approach.k) of a config as a dict, making missing mappings; a
+    list on the way takes an integer key. TypeError names where the path runs into anything else."""
+    *parents, leaf = dotted.split(".")
+    node = d
+    for depth, key in enumerate([*parents, leaf]):
+        if isinstance(node, list) and key.isdigit() and int(key) < len(node):
+            key = int(key)
+        elif not isinstance(node, dict):
+            where = ".".join(parents[:depth]) or "the top level"
+            raise TypeError(f"{where} must be a mapping to set {dotted}")
+        if depth == len(parents):
+            node[key] = value
+        else:
+            node = node.setdefault(key, {}) if isinstance(node, dict) else node[key]
+
+
+def get_dotted(d: dict, dotted: str):
+    """The value at a dotted path of a config as a dict, or None where the path is not there."""
+    for key in dotted.split("."):
+        if not isinstance(d, dict) or key not in d:
+            return None
+        d = d[key]
+    return d
+
+
 def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> Config:
     """Read and validate a YAML config. `overrides` maps dotted paths to values (e.g. cell.data_dir)."""
     path = Path(path)
     data = read_yaml(path)
     for dotted, value in (overrides or {}).items():
-        node = data
-        *parents, leaf = dotted.split(".")
-        for depth, key in enumerate([*parents, None]):
-            if not isinstance(node, dict):
-                where = ".".join(parents[:depth]) or "the top level"
-                raise ConfigError(f"{path}: {where} must be a mapping to set {dotted}")
-            if key is not None:
-                node = node.setdefault(key, {})
-        node[leaf] = value
+        try:
+            set_dotted(data, dotted, value)
+        except TypeError as exc:
+            raise ConfigError(f"{path}: {exc}") from None
     cfg = parse_config(data, str(path))
     return cfg.model_copy(update={"source": path})
 

@@ -3,7 +3,7 @@ import sys
 
 import pytest
 
-from cell.config import ConfigError, load_config
+from cell.config import ConfigError, get_dotted, load_config, set_dotted
 from conftest import ROOT, sim_dict, write_config
 
 
@@ -71,3 +71,14 @@ def test_pose_matrix_is_rz_ry_rx():
     Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
     Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
     assert np.allclose(T[:3, :3], Rz @ Ry @ Rx) and np.allclose(T[:3, 3], [1, 2, 3])
+
+
+def test_dotted_paths_set_nested_values_and_name_where_they_run_into_a_value():
+    d = {"a": {"b": 1}, "n": [1, 2]}
+    set_dotted(d, "a.c.d", 3)
+    set_dotted(d, "n.1", 5)
+    assert d == {"a": {"b": 1, "c": {"d": 3}}, "n": [1, 5]}
+    assert get_dotted(d, "a.c.d") == 3 and get_dotted(d, "a.x") is None and get_dotted(d, "a.b.c") is None
+    with pytest.raises(TypeError, match=r"^a\.b must be a mapping to set a\.b\.c$"):
+        set_dotted(d, "a.b.c", 0)
+    assert d["a"]["b"] == 1  # nothing was changed

@@ -20,7 +20,7 @@ import yaml
 
 import cell.config
 from cell.cli import main
-from cell.config import MAX_YAML_DEPTH, ConfigError, load_config
+from cell.config import MAX_YAML_DEPTH, ConfigError, load_config, set_dotted
 from conftest import ROOT, sim_dict, write_config
 
 
@@ -49,14 +49,7 @@ def problem_lines(err: str) -> list[str]:
 
 def set_path(d: dict, dotted: str, value) -> dict:
     d = copy.deepcopy(d)
-    *parents, leaf = dotted.split(".")
-    node = d
-    for key in parents:
-        node = node.setdefault(key, {})
-    if isinstance(node, list):
-        node[int(leaf)] = value
-    else:
-        node[leaf] = value
+    set_dotted(d, dotted, value)
     return d
 
 

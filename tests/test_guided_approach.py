@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import yaml
 
-from cell.config import load_config
+from cell.config import load_config, set_dotted
 from cell.hardware import Hardware, build_sim_cell
 from cell.loop import PickLoop
 from cell.policy import Grasp, deproject_pixels
@@ -114,11 +114,7 @@ def sim_loop(tmp_path, name: str = "sim", n_items: int = 4, **over):
     d["retrain"]["enabled"] = False
     d["sim"].update(n_items=[n_items, n_items], early_retract_fraction=0.0)
     for dotted, value in over.items():
-        node = d
-        *parents, leaf = dotted.split(".")
-        for key in parents:
-            node = node.setdefault(key, {})
-        node[leaf] = value
+        set_dotted(d, dotted, value)
     cfg = load_config(write_config(tmp_path, d, f"{name}.yaml"))
     robot = build_robot(cfg.robot)
     cell = build_sim_cell(cfg, robot=robot)
