@@ -52,7 +52,8 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.monotonic()
             s = res[name][way] = summarise(run_sim_loop(cfg, data, want, pred, f"{name}-model", say, f"[{name} {way}]", stop))
             print(f"{name} {way}: n={s['n']} median {s['median_s']:.2f} s of cell time, guided {s['guided']}, "
-                  f"overshoots {s['overshoots']} (by label {s['overshoots_by_label']}), guided-only median "
+                  f"overshoots {s['overshoots']} (by label {s['overshoots_by_label']}, by sim truth {s['overshoots_by_truth']}; "
+                  f"force faults in guided pokes {s['early_retracts_guided']}), guided-only median "
                   f"{s['median_s_guided_only']}, descent / the rest {s['median_descent_s']:.2f} / {s['median_rest_s']:.2f} s, "
                   f"fallbacks { {k: v['n'] for k, v in s['fallbacks'].items()} }, errors {len(s['errors'])} "
                   f"({time.monotonic() - t0:.0f} s)", flush=True)

@@ -425,8 +425,9 @@ def table(r: dict) -> str:
          lambda s: f"{_num(s['slow']['per_poke_with_swaps_s'], '.2f')} / {_num(s['guided']['per_poke_with_swaps_s'], '.2f')}")
     both("guided pokes (share of the guided run)", lambda s: f"{s['guided']['guided']} ({_pct(s['guided']['guided_share'])})",
          f"{r['mode']['guided_pokes']}")
-    both("overshoots at fast speed: loop / by label",
-         lambda s: f"{s['guided']['overshoots_fast']} / {s['guided']['overshoots_by_label']}", "0")
+    both("overshoots at fast speed: loop / by label / by sim truth",
+         lambda s: f"{s['guided']['overshoots_fast']} / {s['guided']['overshoots_by_label']} / "
+                   f"{_num(s['guided'].get('overshoots_by_truth'), 'd')}", "0")
     both("fallbacks (share of the guided run's pokes)",
          lambda s: ", ".join(f"{k} {_pct(v['share'])}" for k, v in s["guided"]["fallbacks"].items()) or "none")
     both("label RMSE vs sim truth, slow / guided (mm)",

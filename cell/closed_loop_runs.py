@@ -57,7 +57,9 @@ def poke_summary(poke) -> dict:
     e = poke.extra
     return {"y": int(poke.y), "reason": poke.reason, "z": float(poke.z), "z_cam": float(poke.z_cam),
             "gt_z_cam": None if poke.gt_z_cam is None else float(poke.gt_z_cam), "approach": e.get("approach"),
-            "policy": e.get("policy"), "optical_class": e.get("optical_class"), "episode": int(poke.episode)}
+            "policy": e.get("policy"), "optical_class": e.get("optical_class"), "episode": int(poke.episode),
+            # the sim's ground truth: where the rim first touches, and a force fault that stopped the probe early
+            "gt_contact_z": e.get("contact_z"), "early_retract": bool(e.get("early_retract"))}
 
 
 def drive(loop, hw, want: int, say: Callable[[str], None], label: str, stop: Callable[[list], bool] | None = None,
@@ -157,9 +159,19 @@ def label_rmse_mm(pokes: list[dict], exclude=("travel_limit", "timeout")) -> tup
 
 def overshot_by_label(p: dict) -> bool:
     """A guided poke whose label (FK at contact) lies at or above its stand-off: the cup met the surface in the
-    fast part (the probe starts at the stand-off and only goes down). Independent of the loop's own flag."""
+    fast part (the probe starts at the stand-off and only goes down). Independent of the loop's own flag. The
+    sim's injected force faults (`early_retract`) are left out: their label is where a false force reading
+    stopped the probe, at its very start when the fault comes at once, not a surface."""
     a = p.get("approach") or {}
-    return bool(a.get("guided")) and a.get("standoff_z") is not None and p["z"] >= a["standoff_z"] - STANDOFF_TOL_M
+    return (bool(a.get("guided")) and a.get("standoff_z") is not None and not p.get("early_retract")
+            and p["z"] >= a["standoff_z"] - STANDOFF_TOL_M)
+
+
+def overshot_by_truth(p: dict) -> bool:
+    """A guided poke whose true surface under the rim (the sim's ground truth) lies above its stand-off."""
+    a = p.get("approach") or {}
+    return (bool(a.get("guided")) and a.get("standoff_z") is not None and p.get("gt_contact_z") is not None
+            and p["gt_contact_z"] > a["standoff_z"])
 
 
 def summarise(run: LoopRun) -> dict:
@@ -169,6 +181,7 @@ def summarise(run: LoopRun) -> dict:
     guided = [p for p in pokes if (p.get("approach") or {}).get("guided")]
     over = [p for p in guided if p["approach"].get("overshoot")]
     by_label = [p for p in guided if overshot_by_label(p)]
+    by_truth = [p for p in guided if overshot_by_truth(p)]
     fallbacks = Counter((p.get("approach") or {}).get("fallback") or "none" for p in pokes if not
                         (p.get("approach") or {}).get("guided"))
     rmse, n_label = label_rmse_mm(pokes)
@@ -186,6 +199,8 @@ def summarise(run: LoopRun) -> dict:
         "median_rest_s": statistics.median([p["cell_s"] - p["descent_s"] for p in pokes]) if pokes else None,
         "loop_guided": run.guided, "loop_overshoots": run.overshoots,
         "overshoots": len(over), "overshoots_by_label": len(by_label),
+        "overshoots_by_truth": len(by_truth) if any(p.get("gt_contact_z") is not None for p in guided) else None,
+        "early_retracts_guided": sum(1 for p in guided if p.get("early_retract")),
         "overshoots_fast": sum(1 for p in over if p["approach"].get("contact_speed", 0) > 0),
         "overshoot_speeds": sorted({p["approach"].get("contact_speed") for p in over}),
         "overshoot_above_standoff_mm_max": max([(p["z"] - p["approach"]["standoff_z"]) * 1000 for p in by_label],

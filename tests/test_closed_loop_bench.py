@@ -6,7 +6,15 @@ import statistics
 import pytest
 
 from cell.bench_collect import item_file
-from cell.closed_loop_bench import GroundTruthOracle, Mode, real_speeds, run_sim_loop, sim_loop_config, summarise
+from cell.closed_loop_bench import (
+    GroundTruthOracle,
+    LoopRun,
+    Mode,
+    real_speeds,
+    run_sim_loop,
+    sim_loop_config,
+    summarise,
+)
 
 pytest.importorskip("mujoco")
 
@@ -29,6 +37,7 @@ def test_an_oracle_that_puts_the_surface_too_low_overshoots_and_every_overshoot_
     assert s["guided"] >= 2 and s["overshoots"] >= 1, s
     # The loop's counter, the records' flags and the labels (FK at contact at or above the stand-off) agree.
     assert s["overshoots"] == s["loop_overshoots"] == s["overshoots_by_label"] == s["overshoots_fast"], s
+    assert s["overshoots_by_truth"] == s["overshoots"], s  # the sim's true surface: above the stand-off every time
     assert s["overshoot_speeds"] == [cfg.policy.approach.speed] and s["overshoot_above_standoff_mm_max"] > 0
     assert not loop_run.errors  # at 0.25 m/s the arm presses ~90 N into the item: under its 150 N force limit
     # (Over it, at 0.5 m/s, the sim arm protective-stops: tests/test_guided_approach.py::test_the_sim_arm_...)
@@ -55,3 +64,17 @@ def test_cell_seconds_per_poke_are_simulated_time_and_the_guided_approach_takes_
     assert all(0 < p["descent_s"] < p["cell_s"] for r in (slow, guided) for p in r.pokes), (slow.pokes, guided.pokes)
     assert g["median_descent_s"] < s["median_descent_s"], (s, g)
     assert s["median_rest_s"] == pytest.approx(statistics.median(p["cell_s"] - p["descent_s"] for p in slow.pokes))
+
+
+def _guided_poke(z, true_surface, early_retract, standoff=0.18):
+    return {"cell_s": 5.0, "descent_s": 1.0, "wall_s": 1.0, "y": 0, "reason": "force", "z": z, "z_cam": 0.8,
+            "gt_z_cam": None, "gt_contact_z": true_surface, "early_retract": early_retract,
+            "approach": {"guided": True, "standoff_z": standoff, "overshoot": False, "contact_speed": 0.03}}
+
+
+def test_a_force_fault_at_the_probes_start_is_no_overshoot_and_the_sims_truth_counts_them_apart():
+    # The sim's faulty force reading (early_retract) can stop the probe at once: the label is then the stand-off
+    # itself, with the true surface 10 mm below it. Only a surface truly above the stand-off is an overshoot.
+    pokes = [_guided_poke(0.18, 0.170, True), _guided_poke(0.150, 0.1545, False), _guided_poke(0.1850, 0.1895, False)]
+    s = summarise(LoopRun(pokes, 0.0, 15.0, guided=3, overshoots=0, errors=[]))
+    assert s["overshoots_by_label"] == 1 and s["overshoots_by_truth"] == 1 and s["early_retracts_guided"] == 1, s
