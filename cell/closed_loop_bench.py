@@ -400,6 +400,13 @@ def _mm(x) -> str:
     return _num(x, ".1f")
 
 
+def _label_rmse(summary: dict) -> str:
+    """A run's label RMSE with its interval and n: 'x [lo, hi] (n=...)'."""
+    lo, hi = summary.get("label_rmse_ci_mm") or (None, None)
+    band = f" [{_mm(lo)}, {_mm(hi)}]" if lo is not None else ""
+    return f"{_mm(summary.get('label_rmse_mm'))}{band} (n={summary.get('label_n', '-')})"
+
+
 def _pct(x) -> str:
     return "-" if x is None else f"{100 * x:.0f}%"
 
@@ -431,7 +438,7 @@ def table(r: dict) -> str:
     both("fallbacks (share of the guided run's pokes)",
          lambda s: ", ".join(f"{k} {_pct(v['share'])}" for k, v in s["guided"]["fallbacks"].items()) or "none")
     both("label RMSE vs sim truth, slow / guided (mm)",
-         lambda s: f"{_mm(s['slow']['label_rmse_mm'])} / {_mm(s['guided']['label_rmse_mm'])}")
+         lambda s: f"{_label_rmse(s['slow'])} / {_label_rmse(s['guided'])}")
     rows.append(("model: random pokes it learnt from, validation RMSE (mm)",
                  *(f"{r['models'][n]['pokes']}, {_mm(r['models'][n]['val_rmse_mm'])}" for n in SETS), ""))
     if em:

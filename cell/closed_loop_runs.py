@@ -151,10 +151,17 @@ def _share(n: int, of: int) -> float | None:
     return n / of if of else None
 
 
-def label_rmse_mm(pokes: list[dict], exclude=("travel_limit", "timeout")) -> tuple[float | None, int]:
-    """RMSE (mm) of the labels' camera depth against the sim's true surface there, over the usable pokes."""
-    err = [p["z_cam"] - p["gt_z_cam"] for p in pokes if p["gt_z_cam"] is not None and p["reason"] not in exclude]
-    return (float(np.sqrt(np.mean(np.square(err))) * 1000) if err else None), len(err)
+def label_rmse_mm(pokes: list[dict], exclude=("travel_limit", "timeout"), n_boot: int = 1000) -> tuple[float | None, int, list]:
+    """RMSE (mm) of the labels' camera depth against the sim's true surface there, over the usable pokes; their
+    number; and the 95 % interval (model.stats.bootstrap_rmse: episodes, then pokes), [None, None] under two."""
+    from model.stats import bootstrap_rmse
+    use = [p for p in pokes if p["gt_z_cam"] is not None and p["reason"] not in exclude]
+    if not use:
+        return None, 0, [None, None]
+    err = np.array([p["z_cam"] - p["gt_z_cam"] for p in use]) * 1000
+    iv = bootstrap_rmse(err, np.array([p["episode"] for p in use]), n=n_boot)
+    ci = [None, None] if not np.isfinite(iv.lo) else [float(iv.lo), float(iv.hi)]
+    return float(iv.value), len(use), ci
 
 
 def overshot_by_label(p: dict) -> bool:
@@ -184,8 +191,8 @@ def summarise(run: LoopRun) -> dict:
     by_truth = [p for p in guided if overshot_by_truth(p)]
     fallbacks = Counter((p.get("approach") or {}).get("fallback") or "none" for p in pokes if not
                         (p.get("approach") or {}).get("guided"))
-    rmse, n_label = label_rmse_mm(pokes)
-    g_rmse, g_n = label_rmse_mm(guided)
+    rmse, n_label, ci = label_rmse_mm(pokes)
+    g_rmse, g_n, g_ci = label_rmse_mm(guided)
     return {
         "n": len(pokes), "median_s": statistics.median(secs) if secs else None,
         "mean_s": float(np.mean(secs)) if secs else None,
@@ -207,6 +214,7 @@ def summarise(run: LoopRun) -> dict:
                                                default=None),
         "fallbacks": {k: {"n": v, "share": v / len(pokes)} for k, v in fallbacks.most_common()},
         "sources": dict(Counter((p.get("approach") or {}).get("source") or "none" for p in pokes)),
-        "label_rmse_mm": rmse, "label_n": n_label, "label_rmse_guided_mm": g_rmse, "label_guided_n": g_n,
+        "label_rmse_mm": rmse, "label_rmse_ci_mm": ci, "label_n": n_label,
+        "label_rmse_guided_mm": g_rmse, "label_rmse_guided_ci_mm": g_ci, "label_guided_n": g_n,
         "success_rate": _share(sum(p["y"] for p in pokes), len(pokes)), "errors": run.errors,
     }
