@@ -158,6 +158,11 @@ def sim_ur_dict(data_dir: Path, **arm) -> dict:
     d["cell"]["data_dir"] = str(data_dir)
     d["retrain"]["enabled"] = False
     d["arm"].update({"frequency_hz": 250.0, "protective_stop_holdoff_s": 0.5, "connect_retries": 3, **arm})
+    # Probing at 0.05 m/s, not the file's 0.1: the tests run the emulator at 2-3 times real time, which makes a
+    # late host that much worse. At 0.1 m/s and 3x, a host ~20 ms late (a loaded 2-core CI box) lets the cup press
+    # 6 mm on, past the emulator's 150 N force limit: a protective stop, as a real arm gives. (The real cell
+    # probes at 0.03 m/s in real time.)
+    d["policy"]["descent_speed"] = 0.05
     return d
 
 

@@ -31,10 +31,6 @@ PICKS = 20
 def test_cell_runs_20_picks_through_ur_rtde_and_recovers_a_protective_stop(tmp_path):
     data = tmp_path / "data"
     d = sim_ur_dict(data, protective_stop_holdoff_s=1.0)
-    # Probing at 0.05 m/s, not the config's 0.1: at three times real time a host about 20 ms late (a loaded 2-core
-    # CI box) lets the cup press 6 mm on at 0.1 m/s, past the emulator's 150 N force limit: a protective stop, as a
-    # real arm gives. At 0.05 m/s the host may be twice as late. (The real cell probes at 0.03 m/s in real time.)
-    d["policy"]["descent_speed"] = 0.05
     cfg = tmp_path / "sim_ur.yaml"
     cfg.write_text(yaml.safe_dump(d))
     # Three times real time: the loop's moves and descents take a third of the wall clock.
