@@ -3,7 +3,9 @@
 `cell benchmark` and the closed-loop bench run simulations and trainings in spawned worker processes. A
 SIGTERM or SIGKILL to the parent alone (a `kill PID`, a scheduler's timeout) runs none of its clean-up, and
 the workers would go on for the rest of their jobs, holding the cores and writing into the run's directory.
-Each worker here watches its parent and exits once it is gone (re-parented: `os.getppid()` changes).
+Each worker here watches its parent and exits once it is gone (re-parented: `os.getppid()` changes). Not
+PR_SET_PDEATHSIG, as sim_drivers.ur_emulator.testing gives the emulator: a spawned worker can only set it from
+its initializer, too late if the parent is already gone, and it fires when the creating *thread* ends.
 """
 
 from __future__ import annotations
