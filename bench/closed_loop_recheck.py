@@ -59,6 +59,9 @@ def main(argv: list[str] | None = None) -> int:
                   f"({time.monotonic() - t0:.0f} s)", flush=True)
         res[name]["speedup"] = res[name]["slow"]["median_s"] / res[name]["guided"]["median_s"]
         print(f"{name} speed-up {res[name]['speedup']:.2f}x", flush=True)
+    from cell.closed_loop_figures import standoff_audit_figure
+    res["standoff_audit"] = standoff_audit_figure({n: args.out / f"{n}_guided" for n in SETS},
+                                                  args.out / "standoff_audit.png", f"guided pokes, sim seed {args.sim_seed}")
     (args.out / "results.json").write_text(json.dumps(res, indent=1, default=str))
     return 0
 

@@ -172,8 +172,20 @@ class ClosedLoopBench:
         results["emulator"] = self.emulator_run() if self.emulator else None
         results["learning_curve"] = self.learning_curves()
         results["false_empty"] = self.false_empty()
+        results["figures"] = self.figures(results)
         results["seconds"] = time.monotonic() - self.t0
         return _save(self.out / "results.json", results)
+
+    def figures(self, results: dict) -> dict:
+        """OUT/figures: the guided runs' stand-off audit, and the learning curves (cell/closed_loop_figures.py)."""
+        from cell.closed_loop_figures import policy_curves_figure, standoff_audit_figure
+        fig_dir = self.out / "figures"
+        audit = standoff_audit_figure({name: self.out / "loop" / f"{name}_guided" for name in SETS},
+                                      fig_dir / "standoff_audit.png", f"guided pokes, {self.mode.name} mode, seed {self.seed}")
+        curves = policy_curves_figure(results["learning_curve"], fig_dir / "learning_curves.png",
+                                      "adversarial items: random against uncertainty-led poking")
+        self.log(f"figures: {fig_dir}")
+        return {"standoff_audit": audit, "paths": [str(fig_dir / "standoff_audit.png"), str(curves)]}
 
     # ----------------------------------------------------------------------------- 1. timing in sim
     def predictor(self, name: str):

@@ -15,6 +15,7 @@ from cell.closed_loop_bench import (
     sim_loop_config,
     summarise,
 )
+from cell.closed_loop_figures import standoff_audit_figure
 
 pytest.importorskip("mujoco")
 
@@ -38,6 +39,10 @@ def test_an_oracle_that_puts_the_surface_too_low_overshoots_and_every_overshoot_
     # The loop's counter, the records' flags and the labels (FK at contact at or above the stand-off) agree.
     assert s["overshoots"] == s["loop_overshoots"] == s["overshoots_by_label"] == s["overshoots_fast"], s
     assert s["overshoots_by_truth"] == s["overshoots"], s  # the sim's true surface: above the stand-off every time
+    # The stand-off audit's picture counts the same overshoots from the store.
+    audit = standoff_audit_figure({"biased": tmp_path / "biased"}, tmp_path / "audit.png", "test")["biased"]
+    assert audit["guided"] == s["guided"] and audit["overshoots"] == s["overshoots"] and audit["min_clearance_mm"] < 0
+    assert (tmp_path / "audit.png").stat().st_size > 10_000
     assert s["overshoot_speeds"] == [cfg.policy.approach.speed] and s["overshoot_above_standoff_mm_max"] > 0
     assert not loop_run.errors  # at 0.25 m/s the arm presses ~90 N into the item: under its 150 N force limit
     # (Over it, at 0.5 m/s, the sim arm protective-stops: tests/test_guided_approach.py::test_the_sim_arm_...)
