@@ -47,20 +47,27 @@ def alive(ident: str) -> bool:
     return now is not None and (now == 0 or str(now) == start)
 
 
-def watch_parent(poll_s: float = 1.0) -> bool:
-    """Arm both guards when started by a daemon (`DBP_PARENT` set); returns whether it did."""
-    ident = os.environ.get(ENV, "")
+def watch(ident: str, poll_s: float = 1.0, pdeathsig: bool = True) -> None:
+    """SIGTERM this process once the process `ident` (`identity()`) is gone: a watcher thread, and with
+    `pdeathsig`, when that process is our direct parent, PR_SET_PDEATHSIG as well (it fires when the parent's
+    creating *thread* ends, so a pool spawned from a passing thread leaves it off)."""
     pid = ident.partition(":")[0]
-    if not pid.isdigit():
-        return False
-    if os.getppid() == int(pid):
+    if pdeathsig and pid.isdigit() and os.getppid() == int(pid):
         with contextlib.suppress(OSError, AttributeError):  # not Linux: the watcher alone
             ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
 
-    def watch() -> None:
+    def watcher() -> None:
         while alive(ident):
             threading.Event().wait(poll_s)
         os.kill(os.getpid(), signal.SIGTERM)
 
-    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+    threading.Thread(target=watcher, name="parent-watch", daemon=True).start()
+
+
+def watch_parent(poll_s: float = 1.0) -> bool:
+    """Arm both guards when started by a daemon (`DBP_PARENT` set); returns whether it did."""
+    ident = os.environ.get(ENV, "")
+    if not ident.partition(":")[0].isdigit():
+        return False
+    watch(ident, poll_s)
     return True
