@@ -16,7 +16,10 @@ def test_small_model_beats_the_raw_sensor_on_simulated_adversarial_pokes(tmp_pat
     d["camera"].update(width=64, height=64, intrinsics={"fx": 67.5, "fy": 67.5, "ppx": 31.5, "ppy": 31.5})
     d["cell"]["data_dir"] = str(tmp_path / "data")
     d["retrain"]["enabled"] = False
-    d["sim"].update(items=[str(ROOT / "config/items/adversarial.yaml")], n_items=[6, 8], auto_reset_after_swaps=1)
+    # Bins of 4-5 items: 800 pokes make 32 episodes, 3 of them validation episodes (model.data: episode % 10 == 8),
+    # so validation is carved by episode. With fewer, it is carved by a hash of the pokes' random uids, the model
+    # trains on a different set every run, and the variance check below failed on about one run in ten.
+    d["sim"].update(items=[str(ROOT / "config/items/adversarial.yaml")], n_items=[4, 5], auto_reset_after_swaps=1)
     cfg = write_config(tmp_path, d)
     subprocess.run([sys.executable, "-m", "cell.cli", "run", "--config", str(cfg), "--max-picks", "800"],
                    check=True, timeout=600, capture_output=True, cwd=ROOT)
@@ -28,9 +31,11 @@ def test_small_model_beats_the_raw_sensor_on_simulated_adversarial_pokes(tmp_pat
     print(m)
     # The sensor's RMSE here rests on a few gross errors (a glass bottle read metres deep), which come and go
     # with the collection: 380 mm before issue 12, 25.3 mm after it, 253.5 mm on 2026-12-19 (the model 26.7 mm,
-    # n = 62). Beating the cup-aware baselines is issue 14's
-    # (cell benchmark); here the model must not be worse than the sensor, and its variance must rank its errors.
+    # n = 62), 172.9 mm with bins of 4-5 items (the model 28.1 mm, n = 87). Beating the cup-aware baselines is
+    # issue 14's (cell benchmark); here the model must not be worse than the sensor, and its variance must rank
+    # its errors.
+    assert m["val_by"] == "episode", m
     assert m["test_rmse_mm"] < 1.1 * m["sensor_rmse_mm"], m
     # Its variance ranks its errors: discarding the 20 % most uncertain pokes lowers the RMSE over the validation
-    # and test pokes together (n = 188 here; on the 62 test pokes alone 26.5 against 26.7 mm is within noise).
+    # and test pokes together (67 + 87 here: 28.9 to 26.8 mm and 28.1 to 26.5 mm on 2026-12-20).
     assert m["val_rmse_mm_discard20"] + m["test_rmse_mm_discard20"] < m["val_rmse_mm"] + m["test_rmse_mm"], m
