@@ -287,16 +287,17 @@ class URArm(Arm):
                                     f"speed scaling {s:.2f}); stopped it")
             time.sleep(POLL_S)
 
-    def _program_ended(self, message: str) -> DriverError:
+    def _program_ended(self, message: str, reading: str = "") -> DriverError:
         """What to raise when the control script ended mid-motion: a protective stop ends it too, and the
         receive interface may show the stop a few packages after the control interface saw the program go,
-        so look again for STOP_SETTLE_S before calling it a program stop (which the daemon rides out)."""
+        so look again for STOP_SETTLE_S before calling it a program stop (which the daemon rides out).
+        `reading` (", reading 31 N after 4.2 mm") goes into a protective stop's message."""
         c = self._conn
         deadline = time.monotonic() + STOP_SETTLE_S
         while time.monotonic() < deadline:
             if c.stopped():
-                return ProtectiveStop(f"{message.split(':', 1)[0]}: the arm stopped mid-motion ({c.describe_state()}); "
-                                      "call recover()")
+                return ProtectiveStop(f"{message.split(':', 1)[0]}: the arm stopped mid-motion{reading} "
+                                      f"({c.describe_state()}); call recover()")
             time.sleep(POLL_S)
         return ProgramStopped(message)
 
@@ -388,7 +389,8 @@ class URArm(Arm):
                                          f"after {travel * 1000:.1f} mm ({c.describe_state()})")
                 elif not ctl.isProgramRunning():
                     raise self._program_ended("descend_until_contact: the control script stopped mid-descent (its RTDE "
-                                              f"watchdog stops it when this host sends nothing for {1.0 / hz:.3f} s)")
+                                              f"watchdog stops it when this host sends nothing for {1.0 / hz:.3f} s)",
+                                              f", reading {force:.0f} N after {travel * 1000:.1f} mm")
                 elif self._async_done(ctl, before):
                     reason = StopReason.TRAVEL_LIMIT  # the moveL ended: at the limit, within the controller's accuracy
                 else:

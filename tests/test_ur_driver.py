@@ -189,7 +189,9 @@ def test_a_collision_over_the_force_limit_is_a_protective_stop(ur, emu):
     arm, gripper = ur
     emu.admin("set", force_limit=30.0)
     arm.move_to(above(0.30, -0.2, 0.03), 0.5, 2.0)
-    with pytest.raises(ProtectiveStop, match=r"stopped mid-descent, reading \d+ N after \d+\.\d mm"):
+    # seen as the stop, or first as the program ending (the receive interface can lag a package): either way
+    # the error gives the force and the travel
+    with pytest.raises(ProtectiveStop, match=r"stopped mid-(descent|motion), reading \d+ N after \d+\.\d mm"):
         arm.descend_until_contact(0.05, 0.1, 60.0, gripper)  # the driver would wait for 60 N
     assert "exceeded the limit" in " ".join(emu.admin("status")["messages"])
     arm.recover()
