@@ -89,7 +89,7 @@ def _replay_arm(p: Parts) -> Arm:
 
 
 def _ur_gripper(p: Parts) -> Gripper:
-    from drivers.ur import URGripper
+    from drivers.ur_gripper import URGripper
     return URGripper.from_config(p.cfg.gripper, arm=p.ur_arm)  # the arm's RTDE connections
 
 

@@ -1,6 +1,7 @@
-"""Universal Robots arm and suction tool through ur_rtde (RTDE control, receive and IO interfaces plus
-the dashboard client). Safety limits are the cell's business (`cell.safety.SafeArm` checks every
-command before it gets here); this driver only refuses what cannot be a pose at all (NaN, non-rigid).
+"""Universal Robots arm through ur_rtde (RTDE control, receive and IO interfaces plus the dashboard client;
+its suction tool is drivers.ur_gripper, on the same connections). Safety limits are the cell's business
+(`cell.safety.SafeArm` checks every command before it gets here); this driver only refuses what cannot be a
+pose at all (NaN, non-rigid).
 
 `descend_until_contact` runs an asynchronous moveL to the travel limit and watches the vacuum input, the
 TCP force and the travel at the control frequency, stopping with stopJ; the joint angles it reports are
@@ -59,6 +60,7 @@ from drivers.base import (
     StopReason,
 )
 from drivers.ur_connection import POWER_STEP_S, SAFETY_MODES, ArmNotReady, URConnection, matrix_to_pose, pose_to_matrix
+from drivers.ur_gripper import URGripper
 
 if TYPE_CHECKING:
     from drivers.config import URArmSection, URGripperSection
@@ -498,105 +500,6 @@ class URArm(Arm):
         c.ensure()
         if c.control.isProgramRunning():
             c.call("endTeachMode", c.control.endTeachMode)
-
-
-class URGripper(Gripper):
-    """A vacuum generator wired to the controller: a valve on a (tool or standard) digital output, the
-    seal from a digital input (a vacuum switch) or an analog vacuum sensor compared with a threshold, and
-    optionally a blow-off valve on another output of the same bank."""
-
-    def __init__(self, connection: URConnection, valve_output: int = 0, tool_output: bool = True,
-                 vacuum_input: int = 0, tool_input: bool = True, analog_input: int | None = None,
-                 analog_full_scale: float = 10.0, seal_threshold: float = 0.6, blowoff_output: int | None = None):
-        if tool_output and valve_output > 1:
-            raise ValueError(f"gripper.valve_output: the tool has digital outputs 0 and 1, got {valve_output}")
-        if blowoff_output is not None and (blowoff_output == valve_output or (tool_output and blowoff_output > 1)):
-            raise ValueError(f"gripper.blowoff_output: {blowoff_output} must be another output of the valve's bank "
-                             f"({'tool outputs 0 and 1' if tool_output else 'standard outputs 0..7'})")
-        if tool_input and vacuum_input > 1 and analog_input is None:
-            raise ValueError(f"gripper.vacuum_input: the tool has digital inputs 0 and 1, got {vacuum_input}")
-        self._conn = connection
-        self.valve_output, self.tool_output = valve_output, tool_output
-        self._out_bit = valve_output + (16 if tool_output else 0)  # bit in actual_digital_output_bits
-        self.blowoff_output = blowoff_output
-        self._in_bit = vacuum_input + (16 if tool_input else 0)
-        self.analog_input, self.full_scale, self.threshold = analog_input, analog_full_scale, seal_threshold
-
-    @classmethod
-    def from_config(cls, g: URGripperSection, arm: URArm) -> URGripper:
-        """The suction tool of its config section (`gripper.kind: ur`, drivers.config), on `arm`'s
-        connections to the controller (the tool IO is the arm's)."""
-        conn = arm.connection
-        grip = cls(conn, g.valve_output, g.tool_output, g.vacuum_input, g.tool_input, g.vacuum_analog_input,
-                   g.vacuum_analog_full_scale, g.seal_threshold, g.blowoff_output)
-        grip.seal_latency_s = float(g.seal_latency_s)
-        return grip
-
-    def connect(self) -> None:
-        self._conn.open()
-
-    def close(self) -> None:
-        self._conn.close()
-
-    def _set_output(self, output: int, on: bool, what: str) -> None:
-        """Switch a digital output of the valve's bank and see the controller report it switched."""
-        c = self._conn
-        c.require(what, control=True)
-        c.ensure()
-        name = "setToolDigitalOut" if self.tool_output else "setStandardDigitalOut"
-        bit = output + (16 if self.tool_output else 0)
-        for _attempt in (0, 1):
-            c.call(name, getattr(c.io, name), output, on)
-            deadline = time.monotonic() + 0.25
-            while time.monotonic() < deadline:
-                if c.receive.getDigitalOutState(bit) == on:
-                    return
-                time.sleep(0.004)
-            # RTDEIOInterface only notices a dropped connection on the write after the one that was lost.
-            c.resync()
-        valve = "blow-off" if what == "blow_off" else "valve"
-        raise DriverError(f"the {valve} output did not switch {'on' if on else 'off'} (digital output bit {bit})")
-
-    def _set_valve(self, on: bool) -> None:
-        self._set_output(self.valve_output, on, "vacuum_on" if on else "vacuum_off")
-
-    def vacuum_on(self) -> None:
-        self._set_valve(True)
-
-    def vacuum_off(self) -> None:
-        self._set_valve(False)
-
-    def blow_off(self, seconds: float) -> None:
-        """Open the blow-off valve for `seconds` (the suction valve must be closed: both open would only blow
-        through the ejector); nothing without one. It is closed again whatever happens meanwhile."""
-        if self.blowoff_output is None:
-            return
-        if self.valve_open():
-            raise DriverError("blow_off: the suction valve is still open; call vacuum_off first")
-        self._set_output(self.blowoff_output, True, "blow_off")
-        try:
-            time.sleep(max(float(seconds), 0.0))
-        finally:
-            self._set_output(self.blowoff_output, False, "blow_off")
-
-    def vacuum_level(self) -> float:
-        c = self._conn
-        c.require("vacuum_level")
-        if self.analog_input is None:
-            return 1.0 if c.receive.getDigitalInState(self._in_bit) else 0.0
-        volts = c.receive.getStandardAnalogInput0() if self.analog_input == 0 else c.receive.getStandardAnalogInput1()
-        return float(np.clip(volts / self.full_scale, 0.0, 1.0))
-
-    def has_seal(self) -> bool:
-        if self.analog_input is None:
-            self._conn.require("has_seal")
-            return bool(self._conn.receive.getDigitalInState(self._in_bit))
-        return self.vacuum_level() >= self.threshold
-
-    def valve_open(self) -> bool:
-        """The valve output as the controller reports it (on: the vacuum generator is blowing)."""
-        self._conn.require("valve_open")
-        return bool(self._conn.receive.getDigitalOutState(self._out_bit))
 
 
 def build_ur(arm: URArmSection, gripper: URGripperSection, tool_offset,

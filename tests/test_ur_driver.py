@@ -13,7 +13,8 @@ pytest.importorskip("rtde_control")
 
 from conftest import connected_ur, emulator_fixtures, sim_ur_dict  # noqa: E402
 from drivers.base import Disconnected, ProtectiveStop, SafetyViolation, StopReason  # noqa: E402
-from drivers.ur import URArm, URGripper  # noqa: E402
+from drivers.ur import URArm  # noqa: E402
+from drivers.ur_gripper import URGripper  # noqa: E402
 from kinematics import load_robot, pose_from_xyz_rpy  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -25,8 +25,9 @@ def _arm_check(args) -> int:
     if cfg.arm.kind != "ur":
         raise UserError(f"{args.config}: arm.kind is {cfg.arm.kind!r}; `cell arm check` talks to a real arm (kind ur)")
     from drivers.base import DriverError
-    from drivers.ur import URArm, URGripper
+    from drivers.ur import URArm
     from drivers.ur_connection import matrix_to_pose
+    from drivers.ur_gripper import URGripper
     from kinematics import build_robot
 
     # dashboard + receive only: nothing moves (the installation TCP check below starts the control script
