@@ -44,7 +44,12 @@ def main(argv: list[str] | None = None) -> int:
 
     def say(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
-    results = ClosedLoopBench(mode, out, args.seed, say, emulator=not args.no_emulator).run()
+    try:
+        bench = ClosedLoopBench(mode, out, args.seed, say, emulator=not args.no_emulator)
+    except FileExistsError as exc:
+        say(f"closed_loop: {exc}")
+        return 2
+    results = bench.run()
     print(table(results))
     say(f"results: {out / 'results.json'} ({results['seconds'] / 60:.1f} min)")
     return 0

@@ -21,7 +21,7 @@ sys.path.insert(0, str(ROOT))
 # One thread for torch: the loop predicts per frame, and more threads than cores beside a trainer slow it 6-fold.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from cell.bench_collect import fresh_dir, item_file  # noqa: E402
+from cell.bench_collect import bench_out, fresh_dir, item_file  # noqa: E402
 from cell.closed_loop_bench import MODES, SETS, guided_count, run_sim_loop, sim_loop_config, summarise  # noqa: E402
 
 
@@ -33,6 +33,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mode", choices=sorted(MODES), default="full")
     args = ap.parse_args(argv)
     from model.inference import Predictor
+    try:
+        bench_out(args.out)
+    except FileExistsError as exc:
+        print(f"closed_loop_recheck: {exc}", file=sys.stderr)
+        return 2
     m, res = MODES[args.mode], {"sim_seed": args.sim_seed, "mode": args.mode, "models": str(args.models)}
 
     def say(msg: str) -> None:

@@ -50,6 +50,20 @@ def fresh_dir(d: Path) -> Path:
     return d
 
 
+def bench_out(d: Path) -> Path:
+    """`d` as a resumable benchmark run's output directory: made and marked when absent or empty, reused when a
+    benchmark made it. A directory holding anything else is refused untouched: the run writes results.json,
+    report.md and figures into it, over whatever files of those names it holds."""
+    d = Path(d)
+    if not made_here(d).is_file():
+        if d.exists() and (not d.is_dir() or any(d.iterdir())):
+            raise FileExistsError(f"{d} exists and no benchmark made it (no {made_here(d).name} beside it): move it "
+                                  "away or choose another --out")
+        d.mkdir(parents=True, exist_ok=True)
+        made_here(d).write_text("made by a benchmark, which may empty the directory on a rerun\n")
+    return d
+
+
 def item_file(name: str) -> Path:
     return ROOT / "config" / "items" / f"{name}.yaml"
 

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from cell.bench_collect import ROOT, collect, item_file, sim_config  # noqa: F401 (the benchmark's public names)
+from cell.bench_collect import ROOT, bench_out, collect, item_file, sim_config  # noqa: F401 (the benchmark's public names)
 
 
 @dataclass(frozen=True)
@@ -161,7 +161,7 @@ class _Benchmark:
         import torch
 
         from model.config import TrainConfig
-        self.preset, self.name, self.out, self.seed, self.sets, self.say = preset, name, out, seed, sets, say
+        self.preset, self.name, self.out, self.seed, self.sets, self.say = preset, name, bench_out(out), seed, sets, say
         self.base = TrainConfig.from_dict({**preset.train, "device": "auto", "seed": seed})
         self.methods = dbp_methods(preset)
         self.device = torch.device("cuda" if torch.cuda.is_available() else "cpu")

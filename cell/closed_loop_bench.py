@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from cell.bench_collect import ROOT, TEST_SEED_OFFSET, fresh_dir, item_file, sim_config
+from cell.bench_collect import ROOT, TEST_SEED_OFFSET, bench_out, fresh_dir, item_file, sim_config
 from cell.closed_loop_runs import (  # noqa: F401  (the bench's public names: tests and bench/ import them here)
     GroundTruthOracle,
     LoopRun,
@@ -153,7 +153,7 @@ def _save(path: Path, data: dict) -> dict:
 class ClosedLoopBench:
     def __init__(self, mode: Mode, out: Path, seed: int = 0, say: Callable[[str], None] = print,
                  emulator: bool = True):
-        self.mode, self.out, self.seed, self.say, self.emulator = mode, Path(out), seed, say, emulator
+        self.mode, self.out, self.seed, self.say, self.emulator = mode, bench_out(Path(out)), seed, say, emulator
         self.t0 = time.monotonic()
         self.models: dict[str, dict] = {}
         self.timings: dict[str, dict] = {}

@@ -35,3 +35,19 @@ def test_a_learning_curve_copy_does_not_delete_a_store_it_did_not_make(tmp_path)
         prefix_stores([src], 2, out, exclude_reasons=())
     with Store.open(foreign, readonly=True) as s:
         assert len(s) == 1
+
+
+def test_a_resumable_run_directory_is_claimed_when_new_reused_when_its_own_and_a_foreign_one_refused(tmp_path):
+    from cell.bench_collect import bench_out
+    new = bench_out(tmp_path / "new")
+    (new / "results.json").write_text("{}")
+    assert bench_out(new) == new and (new / "results.json").read_text() == "{}"  # a rerun reuses it
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert bench_out(empty) == empty  # an empty directory holds nothing to overwrite
+    theirs = tmp_path / "theirs"
+    theirs.mkdir()
+    (theirs / "results.json").write_text("someone's own")
+    with pytest.raises(FileExistsError, match="no benchmark made it"):
+        bench_out(theirs)
+    assert (theirs / "results.json").read_text() == "someone's own" and not (tmp_path / ".theirs.made-by-benchmark").exists()

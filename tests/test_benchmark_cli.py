@@ -30,3 +30,13 @@ def test_set_overrides_reach_every_model_and_bad_ones_are_refused(tmp_path, monk
         assert cell_main(["benchmark", "--preset", "smoke", "--out", str(tmp_path / "o"), *args]) == 2
         assert message in capsys.readouterr().err
     assert not (tmp_path / "o").exists()  # refused before anything was written
+
+
+def test_an_out_directory_no_benchmark_made_is_refused_in_one_line_and_left_alone(tmp_path, capsys):
+    theirs = tmp_path / "theirs"
+    theirs.mkdir()
+    (theirs / "report.md").write_text("my notes")
+    assert cell_main(["benchmark", "--preset", "smoke", "--out", str(theirs)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "no benchmark made it" in err and len(err.splitlines()) == 1
+    assert [p.name for p in theirs.iterdir()] == ["report.md"] and (theirs / "report.md").read_text() == "my notes"

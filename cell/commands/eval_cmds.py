@@ -30,7 +30,7 @@ def _benchmark(args) -> int:
     try:
         results = run_benchmark(args.preset, Path(args.out), args.seed, Path(args.items) if args.items else None, _say,
                                 training=_training_overrides(args.set))
-    except (ValueError, FileNotFoundError) as exc:
+    except (ValueError, FileNotFoundError, FileExistsError) as exc:
         raise UserError(str(exc), 2)
     from model.report import table_markdown
     print(table_markdown(results))
