@@ -254,13 +254,16 @@ def test_the_force_reading_is_noisy_and_drifts_until_zeroed(ur, emu):
         time.sleep(0.004)
     fz = np.asarray(fz)
     assert 0.2 < fz.std() < 1.0, fz.std()  # 0.5 N per sample
-    emu.admin("set", force_noise_n=0.0, force_drift_n=3.0)  # a fast drift, to see it in seconds
+    # The bias frozen while zeroing: a fast drift running meanwhile walks on between the zeroing and the read, by
+    # over 1.5 N when a loaded host's 20 ms sleep takes 100 (a CI failure).
+    emu.admin("set", force_noise_n=0.0, force_drift_n=0.0)
     try:
         def zeroed() -> float:
             arm.connection.call("zeroFtSensor", arm.connection.control.zeroFtSensor)
             time.sleep(0.02)  # the receive stream runs a package or two behind the control interface
             return float(np.linalg.norm(arm.tcp_force()[:3]))
         assert zeroed() < 1.5
+        emu.admin("set", force_drift_n=3.0)  # a fast drift, to see it in seconds
         time.sleep(2.0)  # 4 s of controller time: ~6 N per axis
         emu.admin("set", force_drift_n=0.0)  # freeze the bias where it drifted to
         time.sleep(0.02)
