@@ -191,7 +191,7 @@ def load_frame(record: dict) -> tuple[np.ndarray, np.ndarray]:
     try:
         arrays = read_frame(record["root"], record["frame_file"], keys=("rgb", "depth"))
         return arrays["rgb"], arrays["depth"]
-    except (OSError, KeyError, ValueError) as exc:
+    except (OSError, KeyError, ValueError, StoreError) as exc:  # StoreError: not a regular file in the store
         raise DataError(f"record {record['uid']} of {record['root']}: cannot read frame {path} ({exc})") from None
 
 

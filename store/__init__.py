@@ -2,7 +2,9 @@
 
     store/record.py        Poke, the `records` columns, FORMAT_VERSION, split_for_episode
     store/layout.py        the names inside a store directory
-    store/files.py         atomic writes and fsync (also used by model/ for models and checkpoints)
+    store/files.py         atomic writes and fsync (also used by model/ for models and checkpoints), `inside`:
+                           the one check of a path read from a file, reading only regular files
+    store/frame_io.py      reading frame files safely, checking the row a frame carries
     store/errors.py        StoreError and its kinds
     store/lock.py          WriterLock: one writer at a time
     store/checkpoint.py    Checkpoint: the count of committed records, outside the database
@@ -19,8 +21,8 @@ It depends on the standard library and numpy only, and imports nothing else of o
 from store.async_writer import AsyncWriter
 from store.checkpoint import Checkpoint
 from store.errors import DiskFull, FrameMismatch, FrameMissing, StoreError, StoreLocked, is_disk_full
-from store.files import atomic_write_bytes, atomic_write_json, fsync_dir, sha256_bytes, sha256_file
-from store.layout import CHECKPOINT_NAME, DB_NAME, FRAME_META, FRAMES, LOCK_NAME, QUARANTINE
+from store.files import atomic_write_bytes, atomic_write_json, fsync_dir, inside, open_regular, sha256_bytes, sha256_file
+from store.layout import CHECKPOINT_NAME, DB_NAME, FRAME_META, FRAMES, LOCK_NAME, QUARANTINE, RECOVERING_NAME
 from store.lock import WriterLock
 from store.reader import Record, StoreReader, connect_readonly, read_frame
 from store.record import COLUMNS, FORMAT_VERSION, JSON_COLUMNS, Poke, split_for_episode
@@ -30,8 +32,8 @@ from store.writer import Store
 
 __all__ = [
     "AsyncWriter", "CHECKPOINT_NAME", "COLUMNS", "Checkpoint", "DB_NAME", "DiskFull", "FORMAT_VERSION",
-    "FRAMES", "FRAME_META", "FrameMismatch", "FrameMissing", "JSON_COLUMNS", "LOCK_NAME", "Poke", "QUARANTINE",
+    "FRAMES", "FRAME_META", "FrameMismatch", "FrameMissing", "JSON_COLUMNS", "LOCK_NAME", "Poke", "QUARANTINE", "RECOVERING_NAME",
     "Record", "Store", "StoreError", "StoreLocked", "StoreReader", "WriterLock", "atomic_write_bytes",
-    "atomic_write_json", "connect_readonly", "fsync_dir", "is_disk_full", "read_frame", "recover",
+    "atomic_write_json", "connect_readonly", "fsync_dir", "inside", "is_disk_full", "open_regular", "read_frame", "recover",
     "sha256_bytes", "sha256_file", "split_for_episode", "unreferenced_files", "verify",
 ]

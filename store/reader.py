@@ -21,8 +21,9 @@ import numpy as np
 
 from store.checkpoint import Checkpoint
 from store.errors import FrameMismatch, FrameMissing, StoreError
-from store.files import sha256_bytes
-from store.layout import DB_NAME, FRAME_META, frame_files
+from store.files import read_regular, sha256_bytes
+from store.frame_io import frame_path, open_frame
+from store.layout import DB_NAME, FRAME_META, MAX_FRAME_BYTES, frame_files
 from store.record import COLUMNS, FORMAT_VERSION, Poke, decode_row
 from store.verify import unreferenced_files, verify
 
@@ -74,20 +75,30 @@ def read_frame(root: str | Path, frame_file: str, sha256: str | None = None,
     """A frame file's arrays: rgb, depth and, for sim stores, gt_depth and gt_seg (or only `keys`: a
     KeyError names one the file lacks). With `sha256`, the file is checked first: FrameMissing when it is
     not there, FrameMismatch when its content is not the one its row names. Without, a missing or
-    unreadable file raises what numpy raises (OSError, ValueError)."""
-    path = Path(root) / frame_file
-    if sha256 is None:
-        source = path
-    else:
-        try:
-            data = path.read_bytes()
-        except FileNotFoundError:
+    unreadable file raises what numpy raises (OSError, ValueError). Either way only a regular file under
+    DIR/frames is read, no bigger than a frame can be: FrameMissing names any other."""
+    path = frame_path(Path(root), frame_file)
+    if path is None:
+        raise FrameMissing(f"frame file {str(frame_file)[:200]} is outside the store's frames/ folder (or a symlink out of it): not read")
+    try:
+        if sha256 is None:  # lazily: only the arrays asked for are read
+            with open_frame(path) as f, np.load(f) as npz:
+                return _arrays(npz, keys)
+        data = read_regular(path, MAX_FRAME_BYTES)
+    except OSError as exc:
+        if sha256 is None:
+            raise
+        if isinstance(exc, FileNotFoundError):
             raise FrameMissing(f"frame file {frame_file} is missing") from None
-        if sha256_bytes(data) != sha256:
-            raise FrameMismatch(f"frame file {frame_file} does not match its hash")
-        source = io.BytesIO(data)
-    with np.load(source) as npz:
-        return {k: npz[k] for k in (keys if keys is not None else npz.files) if k != FRAME_META}
+        raise FrameMissing(f"frame file {frame_file} cannot be read ({exc.strerror or exc})") from None
+    if sha256_bytes(data) != sha256:
+        raise FrameMismatch(f"frame file {frame_file} does not match its hash")
+    with np.load(io.BytesIO(data)) as npz:
+        return _arrays(npz, keys)
+
+
+def _arrays(npz, keys: Sequence[str] | None) -> dict[str, np.ndarray]:
+    return {k: npz[k] for k in (keys if keys is not None else npz.files) if k != FRAME_META}
 
 
 @dataclass
@@ -160,6 +171,20 @@ class StoreReader:
 
     def last_id(self) -> int:
         return self._db.execute("SELECT COALESCE(MAX(id), 0) FROM records").fetchone()[0]
+
+    def ids_given_out(self) -> int:
+        """The highest record id ever given out: ids are never reused (AUTOINCREMENT), so a frame carrying
+        a lower one and no row is a committed record the database has lost (see `store.frame_io.lost_frames`)."""
+        try:
+            seq = self._db.execute("SELECT seq FROM sqlite_sequence WHERE name = 'records'").fetchone()
+        except sqlite3.OperationalError:  # no AUTOINCREMENT table yet
+            seq = None
+        return max(self.last_id(), seq[0] if seq else 0)
+
+    def committed(self) -> tuple[set[str], int]:
+        """Every record's uid, and the highest id given out (what `store.frame_io.lost_frames` checks)."""
+        with self.lock:
+            return {r[0] for r in self._db.execute("SELECT uid FROM records")}, self.ids_given_out()
 
     def rows(self, columns: Sequence[str] | None = None, *, split: str | None = None, after_id: int = 0,
              max_id: int | None = None, labelled: bool = False, exclude_reasons: Sequence[str] = (),

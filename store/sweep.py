@@ -7,7 +7,20 @@ from pathlib import Path
 
 from store.checkpoint import Checkpoint
 from store.errors import StoreError
-from store.layout import DB_NAME, LAYOUT, OWN_TMP, QUARANTINE, frame_files
+from store.layout import DB_NAME, LAYOUT, OWN_TMP, QUARANTINE, RECOVERING_NAME, frame_files
+
+
+def check_not_recovering(root: Path) -> None:
+    """Refuse a store whose `cell data recover` was cut off: its database may be behind its frames."""
+    if (root / RECOVERING_NAME).exists():
+        raise StoreError(f"{root}: a `cell data recover` was cut off before it finished, so the database may lack "
+                         f"records its frames hold; nothing was written: run `cell data recover {root}` again")
+
+
+def foreign_names(root: Path) -> list[str]:
+    """The names at the top of `root` that no store has (a store's own, a set-aside database, temporaries)."""
+    return sorted(p.name for p in root.iterdir() if p.name not in LAYOUT and not p.name.startswith(".control.sock.")
+                  and not p.name.startswith(f"{DB_NAME}.damaged-"))
 
 
 def check_new_store_dir(root: Path) -> None:
@@ -27,7 +40,7 @@ def check_new_store_dir(root: Path) -> None:
     if (Checkpoint(root).read() or (0, 0))[0] > 0:
         raise StoreError(f"{root}: its checkpoint counts committed records but it has {what}: "
                          f"refusing to write to a damaged store")
-    foreign = sorted(p.name for p in root.iterdir() if p.name not in LAYOUT and not p.name.startswith(".control.sock."))
+    foreign = foreign_names(root)
     if foreign:
         raise StoreError(f"{root}: not a dataset store and not empty (it holds {', '.join(foreign[:3])}"
                          f"{', ...' if len(foreign) > 3 else ''}): give a new or empty directory")

@@ -24,11 +24,12 @@ import numpy as np
 
 from store.errors import DiskFull, StoreError, is_disk_full
 from store.files import atomic_write_bytes, sha256_bytes
-from store.layout import DB_NAME, FRAMES, frame_file
+from store.frame_io import lost_frames
+from store.layout import DB_NAME, FRAMES, MAX_FRAME_PIXELS, frame_file
 from store.lock import WriterLock
 from store.reader import StoreReader, check_format, connect_readonly
 from store.record import COLUMNS, FORMAT_VERSION, REQUIRED_META, Poke, encode_row, jsonable, split_for_episode
-from store.sweep import check_new_store_dir, sweep_orphans
+from store.sweep import check_new_store_dir, check_not_recovering, sweep_orphans
 
 
 class Store(StoreReader):
@@ -42,6 +43,7 @@ class Store(StoreReader):
         self.cell_id, self.writable = cell_id, writable
         self._writer_lock = lock
         self._next_id = self._count = self._last = 0
+        self._checkpointing = True  # off while `recover` rebuilds: the old checkpoint stands until it is done
         self.swept: dict[str, int] = {"deleted_tmp": 0, "quarantined": 0}
 
     # ------------------------------------------------------------------------------------ opening
@@ -57,6 +59,7 @@ class Store(StoreReader):
     @classmethod
     def _open_writable(cls, root: Path, cell_id: str | None) -> Store:
         db_path = root / DB_NAME
+        check_not_recovering(root)
         fresh = not db_path.is_file() or db_path.stat().st_size == 0
         if fresh:
             check_new_store_dir(root)
@@ -74,6 +77,7 @@ class Store(StoreReader):
                 conn.execute("PRAGMA synchronous=FULL")
                 store._create_schema()
                 store._check_checkpoint()
+                store._check_not_behind_frames()
                 store._start_writing()
             except (OSError, sqlite3.DatabaseError) as exc:
                 conn.close()
@@ -109,13 +113,23 @@ class Store(StoreReader):
             "COALESCE((SELECT seq FROM sqlite_sequence WHERE name = 'records'), 0) FROM records").fetchone()
         self._next_id = max(last, seq) + 1
         self._count, self._last = count, last
-        self._checkpoint.write(count, last)
+        if self._checkpointing:
+            self._checkpoint.write(count, last)
 
     def _check_checkpoint(self) -> None:
         missing = self.missing_committed()
         if missing is not None:
             raise StoreError(f"{self.root}: {missing[0]} committed records are missing from the database "
                              f"({missing[1]}); nothing was written: rebuild them with `cell data recover {self.root}`")
+
+    def _check_not_behind_frames(self) -> None:
+        """Refuse a database that lacks committed records its frames hold, before the sweep would move
+        their frames to quarantine/ without a word (a database restored from a copy, say)."""
+        lost = lost_frames(self.root, self.committed)
+        if lost:
+            raise StoreError(f"{self.root}: the database is behind its frames ({len(lost)} frame files such as "
+                             f"{lost[0]} hold committed records it lacks); nothing was written: rebuild them "
+                             f"with `cell data recover {self.root}`")
 
     def close(self) -> None:
         with self.lock:
@@ -147,7 +161,8 @@ class Store(StoreReader):
         unknown = set(meta) - set(COLUMNS)
         if missing or unknown:
             raise StoreError(f"record meta: missing {missing}, unknown {sorted(unknown)}")
-        if rgb is None or depth is None or rgb.dtype != np.uint8 or rgb.ndim != 3 or depth.shape != rgb.shape[:2]:
+        if rgb is None or depth is None or rgb.dtype != np.uint8 or rgb.ndim != 3 or depth.shape != rgb.shape[:2] \
+                or depth.size > MAX_FRAME_PIXELS:  # what readers take a frame file to be at most
             raise StoreError(f"record images: rgb {getattr(rgb, 'shape', None)} {getattr(rgb, 'dtype', None)}, "
                              f"depth {getattr(depth, 'shape', None)}")
         uid = meta.get("uid") or uuid.uuid4().hex
@@ -175,7 +190,8 @@ class Store(StoreReader):
             self._next_id = max(self._next_id, row["id"]) + 1
             self._count += 1
             self._last = max(self._last, row["id"])
-            self._checkpoint.write(self._count, self._last)  # counted here: COUNT(*) is a scan
+            if self._checkpointing:
+                self._checkpoint.write(self._count, self._last)  # counted here: COUNT(*) is a scan
 
     def _write_frame(self, rel: Path, **arrays: np.ndarray | None) -> str:
         buf = io.BytesIO()

@@ -77,9 +77,17 @@ def _recover(args) -> int:
         print(f"the damaged database was set aside as {counts['damaged_database']} (not deleted)")
     print(f"{args.dir}: {counts['recovered']} records rebuilt from their frame files, {counts['present']} "
           f"already present, {counts['records']} records now")
-    if counts["no_metadata"] or counts["unreadable"]:
+    if counts["no_metadata"] or counts["unreadable"] or counts["refused"]:
         print(f"  not recoverable: {counts['no_metadata']} frame files without metadata (written before it "
-              f"was stored in them), {counts['unreadable']} unreadable or in the way")
+              f"was stored in them), {counts['unreadable']} unreadable or in the way, {counts['refused']} whose "
+              f"metadata is not a record of this store (left where they are):")
+        for problem in counts["problems"][:20]:
+            print(f"  {problem}")
+        if len(counts["problems"]) > 20:
+            print(f"  ... and {len(counts['problems']) - 20} more")
+    if counts["not_rebuilt"]:
+        print(f"  {counts['not_rebuilt']} records the old checkpoint counted have no frame file left to rebuild "
+              f"them from; the new checkpoint counts what is here")
     return 0
 
 
