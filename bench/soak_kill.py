@@ -7,7 +7,16 @@ reader sees committed, and kills the daemon with SIGKILL. Then it checks what a 
 - stale trainers: a trainer still alive 5 s after its daemon died;
 - verify failures: `cell data verify` not exiting 0.
 Prints those counts; all but kills must be 0 (the exit code says so).
-Run: python3 bench/soak_kill.py [--kills 100] [--seed 0] [--data DIR]
+
+With --recover-kills N it then damages the store's database N times (deleted, emptied or overwritten),
+starts `cell data recover`, kills it with SIGKILL at a random instant of its rebuild, and checks what that
+must never cost:
+- recover_disagreements: `verify` passing while a committed record is missing or the recover unfinished,
+  or failing when the store is whole (verify must agree with the checkpoint after every kill);
+- recover_hidden: a `cell run` after the kill that moved a committed record's frame to quarantine/;
+- recover_failures: the recover run again to its end not exiting 0, or `verify` failing after it;
+- records lost, as above, over both kinds of round.
+Run: python3 bench/soak_kill.py [--kills 100] [--recover-kills 0] [--seed 0] [--data DIR]
 """
 
 from __future__ import annotations
@@ -31,7 +40,7 @@ sys.path.insert(0, str(ROOT))
 
 from cell.control import ControlError, request  # noqa: E402
 from model.parent_watch import alive  # noqa: E402
-from store import StoreError, StoreReader  # noqa: E402
+from store import DB_NAME, QUARANTINE, RECOVERING_NAME, StoreError, StoreReader  # noqa: E402
 
 
 def soak_config(data: Path, retrain_every: int) -> dict:
@@ -80,12 +89,98 @@ def wait(pred, timeout: float) -> bool:
     return False
 
 
+RECOVER_MUST_BE_ZERO = ("recover_disagreements", "recover_hidden", "recover_failures")
+
+
+def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "cell.cli", *args], capture_output=True, text=True, cwd=ROOT,
+                          timeout=timeout)
+
+
+def quarantined_uids(data: Path) -> set[str]:
+    return {p.stem for p in (data / QUARANTINE).rglob("*.npz")} if (data / QUARANTINE).is_dir() else set()
+
+
+def damage_database(data: Path, how: str) -> None:
+    """What the rounds do to the database: every frame file stays."""
+    db = data / DB_NAME
+    for suffix in ("-wal", "-shm"):
+        Path(f"{db}{suffix}").unlink(missing_ok=True)
+    if how == "deleted":
+        db.unlink(missing_ok=True)
+    elif how == "emptied":
+        db.write_bytes(b"")
+    else:  # overwritten: garbage where SQLite's header and first pages were
+        with open(db, "r+b") as f:
+            f.write(b"\xa5" * 8192)
+
+
+def start_recover(data: Path) -> subprocess.Popen:
+    """`cell data recover`, returned once its rebuild has begun (store.recovering is there) or it ended."""
+    p = subprocess.Popen([sys.executable, "-m", "cell.cli", "data", "recover", str(data)], cwd=ROOT,
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    wait(lambda: (data / RECOVERING_NAME).exists() or p.poll() is not None, 60)
+    return p
+
+
+def timed_rebuild(data: Path) -> float:
+    """Seconds a whole rebuild of the store takes (its database deleted), from store.recovering appearing."""
+    damage_database(data, "deleted")
+    p = start_recover(data)
+    t = time.monotonic()
+    p.communicate(timeout=600)
+    if p.returncode != 0:
+        raise SystemExit(f"{data}: `cell data recover` exit {p.returncode}")
+    return max(0.05, time.monotonic() - t)
+
+
+def recover_kill_rounds(n: int, data: Path, cfg: Path, rng: random.Random, seen: set[str]) -> dict[str, int]:
+    """`cell data recover` killed at random instants of its rebuild (see the module's docstring); `seen`
+    gains every uid committed before a round, for the records-lost count."""
+    counts = {"recover_kills": 0, "recover_kills_mid_rebuild": 0, **dict.fromkeys(RECOVER_MUST_BE_ZERO, 0)}
+    if len(committed_uids(data)) < 50:  # something to rebuild
+        cli("run", "--config", str(cfg), "--data", str(data), "--max-picks", "80")
+    seen |= committed_uids(data)
+    rebuild_s = timed_rebuild(data)  # the kills come at uniform instants of a whole rebuild
+    for i in range(n):
+        seen |= committed_uids(data)
+        damage_database(data, rng.choice(["deleted", "emptied", "overwritten"]))
+        p = start_recover(data)
+        time.sleep(rng.uniform(0.0, rebuild_s))
+        counts["recover_kills_mid_rebuild"] += p.poll() is None
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+        counts["recover_kills"] += 1
+        # verify must pass exactly when nothing committed is missing and the rebuild finished
+        whole = seen <= committed_uids(data) and not (data / RECOVERING_NAME).exists()
+        v = cli("data", "verify", str(data))
+        if (v.returncode == 0) != whole:
+            counts["recover_disagreements"] += 1
+            print(f"\nrecover round {i}: verify exit {v.returncode} on a store {'whole' if whole else 'missing records'}"
+                  f":\n{v.stdout}{v.stderr}", file=sys.stderr)
+        held = quarantined_uids(data)
+        cli("run", "--config", str(cfg), "--data", str(data), "--max-picks", "2")  # refused unless whole
+        hidden = (quarantined_uids(data) - held) & seen
+        if hidden:
+            counts["recover_hidden"] += 1
+            print(f"\nrecover round {i}: `cell run` moved {len(hidden)} committed frames to {QUARANTINE}/",
+                  file=sys.stderr)
+        r = cli("data", "recover", str(data))  # again, to its end
+        if r.returncode != 0 or cli("data", "verify", str(data)).returncode != 0:
+            counts["recover_failures"] += 1
+            print(f"\nrecover round {i}: recover exit {r.returncode}: {r.stdout}{r.stderr}", file=sys.stderr)
+        print(f"\rrecover kill {i + 1}/{n}: {counts['recover_kills_mid_rebuild']} mid-rebuild", end="",
+              file=sys.stderr, flush=True)
+    return counts
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--kills", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--retrain-every", type=int, default=200)
     ap.add_argument("--during-retrain", type=float, default=0.4, help="share of kills aimed at a running retrain")
+    ap.add_argument("--recover-kills", type=int, default=0, help="then kill `cell data recover` this many times")
     ap.add_argument("--data", help="store directory (default: a new temporary one)")
     args = ap.parse_args(argv)
     rng = random.Random(args.seed)
@@ -139,12 +234,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\rkill {i + 1}/{args.kills}: {len(after)} records, {counts['kills_during_retrain']} during retrains, "
               f"{time.monotonic() - t0:.0f} s", end="", file=sys.stderr, flush=True)
     print(file=sys.stderr)
+    if args.recover_kills:
+        counts.update(recover_kill_rounds(args.recover_kills, data, configs[False], rng, seen))
+        print(file=sys.stderr)
     final = committed_uids(data)
     counts["records_lost"] = len(lost | (seen - final))
     counts["records"] = len(final)
     for k, v in counts.items():
         print(f"{k}: {v}")
-    ok = all(counts[k] == 0 for k in ("records_lost", "stale_trainers", "verify_failures", "start_failures"))
+    ok = all(counts.get(k, 0) == 0 for k in ("records_lost", "stale_trainers", "verify_failures", "start_failures",
+                                             *RECOVER_MUST_BE_ZERO))
     return 0 if ok else 1
 
 

@@ -175,7 +175,10 @@ def _set_aside_if_damaged(root: Path) -> str | None:
             ok = False
     if ok:
         return None
-    aside = f"{db}.damaged-{int(time.time())}"
+    stamp = aside = f"{db}.damaged-{int(time.time())}"
+    n = 1
+    while any(os.path.lexists(aside + suffix) for suffix in ("", "-wal", "-shm")):  # one set aside this second
+        aside, n = f"{stamp}-{n}", n + 1
     for suffix in ("-wal", "-shm", ""):
         if Path(str(db) + suffix).exists():
             os.replace(str(db) + suffix, aside + suffix)

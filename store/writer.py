@@ -66,6 +66,7 @@ class Store(StoreReader):
         root.mkdir(parents=True, exist_ok=True)
         lock = WriterLock(root)
         try:
+            check_not_recovering(root)  # again: a recover may have been cut off while we waited
             if fresh:
                 check_new_store_dir(root)  # again, now that no other writer can be adding to it
             (root / FRAMES).mkdir(exist_ok=True)

@@ -17,3 +17,14 @@ def test_kill_soak_loses_nothing():
     for key in ("records_lost", "stale_trainers", "verify_failures", "start_failures"):
         assert counts[key] == "0", out.stdout + out.stderr
     assert out.returncode == 0
+
+
+@pytest.mark.slow
+def test_recover_kill_soak_hides_nothing():
+    out = subprocess.run([sys.executable, str(ROOT / "bench" / "soak_kill.py"), "--kills", "0", "--recover-kills", "5",
+                          "--seed", "4"], capture_output=True, text=True, cwd=ROOT, timeout=900)
+    counts = dict(line.split(": ") for line in out.stdout.splitlines() if ": " in line)
+    assert int(counts["recover_kills"]) == 5 and int(counts["records"]) >= 50, out.stdout + out.stderr
+    for key in ("records_lost", "recover_disagreements", "recover_hidden", "recover_failures"):
+        assert counts[key] == "0", out.stdout + out.stderr
+    assert out.returncode == 0
