@@ -48,7 +48,7 @@ def check_recoverable(root: Path) -> None:
     """StoreError, touching nothing, unless `root` is recognisably a store: a database of ours, a recover
     under way, or (in a directory holding nothing that is not a store's) a frame file carrying a record."""
     if not root.is_dir():
-        raise StoreError(f"{root}: not a directory")
+        raise StoreError(f"{root}: {'not a directory' if root.exists() else 'no such directory'}")
     if not (root / FRAMES).is_dir():
         raise StoreError(f"{root}: not a dataset store (no {FRAMES}/ folder)")
     if (root / RECOVERING_NAME).exists():

@@ -121,6 +121,16 @@ def test_a_database_behind_its_frames_is_never_written(tmp_path):
     assert recover(data)["recovered"] == 4 and snapshot(data) == want
 
 
+def test_recover_says_what_the_old_checkpoint_counted_that_no_frame_holds(tmp_path):
+    make_store(tmp_path, 4)
+    frames_of(tmp_path)[0].unlink()
+    (tmp_path / DB_NAME).unlink()
+    out = cli("data", "recover", tmp_path)
+    assert out.returncode == 0 and "3 records rebuilt" in out.stdout, out.stdout + out.stderr
+    assert "1 record(s) the old checkpoint counted have no frame file left" in out.stdout
+    assert cli("data", "verify", tmp_path).returncode == 0
+
+
 # ------------------------------------------------------------ 8. paths from metadata and from rows
 @pytest.mark.parametrize("escape", ["../escaped/pwn.npz", "frames/00000/../../../escaped/pwn.npz", "absolute"])
 def test_recover_never_moves_a_frame_outside_the_store(tmp_path, escape):

@@ -86,7 +86,7 @@ def _recover(args) -> int:
         if len(counts["problems"]) > 20:
             print(f"  ... and {len(counts['problems']) - 20} more")
     if counts["not_rebuilt"]:
-        print(f"  {counts['not_rebuilt']} records the old checkpoint counted have no frame file left to rebuild "
+        print(f"  {counts['not_rebuilt']} record(s) the old checkpoint counted have no frame file left to rebuild "
               f"them from; the new checkpoint counts what is here")
     return 0
 
