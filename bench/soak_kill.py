@@ -148,7 +148,7 @@ def recover_kill_rounds(n: int, data: Path, cfg: Path, rng: random.Random, seen:
         p = start_recover(data)
         time.sleep(rng.uniform(0.0, rebuild_s))
         counts["recover_kills_mid_rebuild"] += p.poll() is None
-        os.kill(p.pid, signal.SIGKILL)
+        p.kill()  # SIGKILL, unless it has already ended (and been reaped)
         p.wait()
         counts["recover_kills"] += 1
         # verify must pass exactly when nothing committed is missing and the rebuild finished
