@@ -7,6 +7,10 @@ each connection gets `REQUEST_DEADLINE` seconds to send one line of at most `MAX
 `MAX_CONNECTIONS` are open together (a new one closes the oldest). A request that is not a JSON object, not
 UTF-8, too large, too slow, or that makes the handler raise gets `{"ok": false, "error": "bad request: ..."}`
 and the server goes on serving, so `cell stop` always gets through.
+
+A client that gives up on a command must be able to say it was not carried out: `request` sends a `deadline`
+(Unix time; client and daemon share the host's clock) a margin before it stops waiting, and the server never
+hands the handler a request it reads past that deadline (a frozen daemon, thawed, drops what it missed).
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ import json
 import os
 import selectors
 import socket
+import stat
 import struct
 import threading
 import time
@@ -31,6 +36,14 @@ MAX_CONNECTIONS = 64     # open at once; one more closes the oldest
 ACCEPT_BATCH = 16        # accepts per turn, fewer than MAX_CONNECTIONS: a flood never evicts a connection
                          # before its first read
 
+# AF_UNIX paths (sun_path) hold 108 bytes on Linux, the terminating NUL included. The socket is bound under the
+# temporary name `.control.sock.PID` first, longer than `control.sock` by up to 9 bytes (PIDs have at most 7
+# digits: pid_max is at most 2**22), so that name bounds how long the data directory's path may be.
+MAX_SOCKET_PATH = 107
+PID_DIGITS = 7
+MAX_DATA_DIR = MAX_SOCKET_PATH - len(f"/.{SOCKET_NAME}.") - PID_DIGITS
+REPLY_MARGIN = 1.0       # seconds a client keeps waiting for the reply after its request's deadline
+
 _DENIED = b'{"ok": false, "error": "permission denied: not the cell owner"}\n'
 _JSON_KINDS = {list: "an array", str: "a string", int: "a number", float: "a number", bool: "a boolean",
                type(None): "null"}
@@ -42,6 +55,63 @@ class ControlError(RuntimeError):
 
 def socket_path(data_dir: Path) -> Path:
     return Path(data_dir) / SOCKET_NAME
+
+
+def _temporary_path(path: Path) -> Path:
+    return path.with_name(f".{path.name}.{os.getpid()}")
+
+
+def data_dir_problem(data_dir: Path | str, field: str = "cell.data_dir") -> str | None:
+    """Why `data_dir` cannot hold the control socket (its path too long for AF_UNIX), named by `field`; or None."""
+    n = len(os.fsencode(str(data_dir)))
+    if n <= MAX_DATA_DIR:
+        return None
+    return (f"{field}: {data_dir} is {n} bytes long, too long for the cell's control socket in it: a Unix socket's "
+            f"path holds at most {MAX_SOCKET_PATH} bytes, so the data directory's may have at most {MAX_DATA_DIR}; "
+            f"give a shorter path")
+
+
+def _socket_or_nothing(path: Path) -> bool:
+    """Whether a socket of this user's is at `path` (False: nothing is). ControlError, touching nothing, for
+    anything else there: only a socket a daemon made may be removed, never a file somebody put there."""
+    try:
+        st = path.lstat()
+    except FileNotFoundError:
+        return False
+    if stat.S_ISSOCK(st.st_mode) and st.st_uid == os.getuid():
+        return True
+    kind = ("a socket of another user" if stat.S_ISSOCK(st.st_mode) else "a symbolic link" if stat.S_ISLNK(st.st_mode)
+            else "a directory" if stat.S_ISDIR(st.st_mode) else "a regular file" if stat.S_ISREG(st.st_mode)
+            else "a special file")
+    raise ControlError(f"{path} is {kind}, not a control socket this cell made: left untouched; move it out of "
+                       f"{path.parent}, then start the cell again")
+
+
+def _stale_socket(path: Path) -> bool:
+    """Whether `path` is a socket a killed daemon left (nobody listens), which may be removed."""
+    if not _socket_or_nothing(path):
+        return False
+    if _alive(path):
+        raise ControlError(f"another daemon is already running on {path.parent}")
+    return True
+
+
+def check_control_path(data_dir: Path) -> None:
+    """ControlError, touching nothing, when the daemon could not make its socket in `data_dir`: a path too long
+    for AF_UNIX, or something other than a socket where it goes."""
+    problem = data_dir_problem(data_dir, "the data directory")
+    if problem:
+        raise ControlError(problem)
+    _socket_or_nothing(socket_path(data_dir))
+
+
+def late_by(req: dict[str, Any], now: float | None = None) -> float | None:
+    """Seconds past the request's `deadline` (a number, Unix time), or None when it has none or it is not past."""
+    deadline = req.get("deadline")
+    if isinstance(deadline, bool) or not isinstance(deadline, int | float):
+        return None
+    late = (time.time() if now is None else now) - deadline
+    return late if late > 0 else None
 
 
 def _peer_uid(conn: socket.socket) -> int:
@@ -63,23 +133,27 @@ class _Conn:
 class ControlServer:
     """Serves requests on one thread. `handler(request) -> reply` is called on that thread, one request at a
     time, with a dict; it must be quick (it holds up every other client). Whatever it raises becomes an
-    error reply."""
+    error reply. A request read past its `deadline` is answered by the server itself and reported to
+    `on_withdrawn(request, seconds_late)`, never handed to the handler."""
 
     def __init__(self, data_dir: Path, handler: Callable[[dict[str, Any]], dict[str, Any]], *,
                  max_request: int = MAX_REQUEST, deadline: float = REQUEST_DEADLINE,
-                 max_connections: int = MAX_CONNECTIONS):
+                 max_connections: int = MAX_CONNECTIONS,
+                 on_withdrawn: Callable[[dict[str, Any], float], None] | None = None):
         self.path = socket_path(data_dir)
-        self.handler = handler
+        self.handler, self.on_withdrawn = handler, on_withdrawn
         self.max_request, self.deadline, self.max_connections = max_request, deadline, max_connections
-        if self.path.exists():
-            if _alive(self.path):
-                raise ControlError(f"another daemon is already running on {self.path.parent}")
+        problem = data_dir_problem(data_dir, "the data directory")
+        if problem:
+            raise ControlError(problem)
+        if _stale_socket(self.path):
             self.path.unlink()  # left by a daemon that was killed
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         # Bound under a temporary name and renamed into place once listening, so a client never finds a
         # socket that refuses it (between bind and listen, connect gets ECONNREFUSED).
-        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}")
-        tmp.unlink(missing_ok=True)
+        tmp = _temporary_path(self.path)
+        if _stale_socket(tmp):
+            tmp.unlink()  # this PID's, from an earlier boot
         old = os.umask(0o177)  # created 0600: never a moment when others could connect
         try:
             self.sock.bind(str(tmp))
@@ -203,6 +277,13 @@ class ControlServer:
         if not isinstance(req, dict):
             kind = _JSON_KINDS.get(type(req), type(req).__name__)
             return _bad(f'expected a JSON object such as {{"cmd": "status"}}, got {kind}')
+        late = late_by(req)
+        if late is not None:  # its client has given up on it, saying it was not carried out
+            if self.on_withdrawn is not None:
+                with contextlib.suppress(Exception):
+                    self.on_withdrawn(req, late)
+            return (json.dumps({"ok": False, "error": f"withdrawn: read {late:.1f} s after its deadline"}) +
+                    "\n").encode()
         try:
             reply = self.handler(req)
             if not isinstance(reply, dict):
@@ -303,7 +384,7 @@ def _connect(path: Path, data_dir: Path, timeout: float, deadline: float) -> soc
             raise ControlError(f"permission denied on {path}: only the cell's owner may control it") from None
         except TimeoutError:
             s.close()
-            raise ControlError(f"the cell on {data_dir} did not answer within {timeout:g} s") from None
+            raise ControlError(f"the cell on {data_dir} did not answer within {timeout:g} s (nothing was sent)") from None
         except OSError as exc:
             s.close()
             raise ControlError(f"cannot reach the cell on {path}: {exc.strerror or exc}") from None
@@ -314,14 +395,18 @@ def request(data_dir: Path, cmd: str, timeout: float = 5.0, **args: Any) -> dict
     for a person, when no daemon answers within `timeout` seconds or it refuses."""
     path = socket_path(data_dir)
     deadline = time.monotonic() + timeout
+    # The daemon must read the request by then; the margin after it is the reply's time to come back.
+    withdraw_at = time.time() + max(timeout - REPLY_MARGIN, timeout / 2)
+    late = (f"the cell on {data_dir} did not answer within {timeout:g} s: {cmd!r} was not carried out "
+            f"(a cell that reads it later drops it)")
     s = _connect(path, data_dir, timeout, deadline)
     with s:
         try:
             with contextlib.suppress(BrokenPipeError, ConnectionResetError):  # refused mid-send (too large,
-                s.sendall((json.dumps({"cmd": cmd, **args}) + "\n").encode())  # say): its reply says why
+                s.sendall((json.dumps({"cmd": cmd, **args, "deadline": withdraw_at}) + "\n").encode())  # say)
             raw = _read_reply(s, deadline, MAX_REPLY)
         except TimeoutError:
-            raise ControlError(f"the cell on {data_dir} did not answer within {timeout:g} s") from None
+            raise ControlError(late) from None
         except ControlError as exc:
             raise ControlError(f"the cell on {data_dir} sent a bad reply: {exc}") from None
         except OSError as exc:

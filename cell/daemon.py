@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from cell.config import Config
-from cell.control import ControlServer
+from cell.control import ControlServer, check_control_path
 from cell.hardware import Hardware, build_hardware
 from cell.loop import CameraFault, PickLoop
 from cell.retrain import RetrainScheduler
@@ -33,6 +33,7 @@ from store import Store, StoreError, is_disk_full
 MIN_FREE_BYTES = 4 << 20  # room for a few frames before a disk-full pause ends
 MAX_PROGRAM_STOPS = 3  # attempts in a row the controller's watchdog may end before the cell pauses
 MAX_SWAPS_IN_A_ROW = 4  # bin swaps without a poke between them (each bin found empty twice): wait for a person
+AWAITING_KEY = "awaiting_reset"  # store meta: the pending bin reset ({"reason", "since"}), None once confirmed
 
 
 class UnsafeConfig(ValueError):
@@ -86,9 +87,12 @@ class JsonLog:
     def __init__(self, path: Path):
         path.parent.mkdir(parents=True, exist_ok=True)
         self.f = open(path, "a", buffering=1)
+        self._lock = threading.Lock()  # the main, control and model-load threads all log
 
     def __call__(self, event: str, **fields: Any) -> None:
-        self.f.write(json.dumps({"t": round(time.time(), 3), "event": event, **fields}, default=str) + "\n")
+        line = json.dumps({"t": round(time.time(), 3), "event": event, **fields}, default=str) + "\n"
+        with self._lock:
+            self.f.write(line)
 
     def close(self) -> None:
         self.f.close()
@@ -110,6 +114,11 @@ class StatusLine:
             self.stream.flush()
             self.last = now
 
+    def say(self, text: str) -> None:
+        """A line that stays (the live line, on a terminal, goes on below it)."""
+        self.stream.write(("\r\033[K" if self.tty else "") + text + "\n")
+        self.stream.flush()
+
     def end(self) -> None:
         if self.tty:
             self.stream.write("\n")
@@ -124,6 +133,7 @@ class Daemon:
         problems = check_config(cfg, robot)
         if problems:
             raise UnsafeConfig("unsafe configuration, refusing to start:\n  " + "\n  ".join(problems))
+        check_control_path(self.data_dir)  # a stray where the socket goes: refused before anything is written
         # The store first: its writer lock refuses a running daemon's directory, and it refuses a damaged
         # or foreign one, before anything here writes (the log, the mode, a sweep).
         self.store = Store.open(self.data_dir, cell_id=cfg.cell.id)
@@ -139,6 +149,8 @@ class Daemon:
             self.store.close()
             raise
         self.retrain.on_model = self._hot_load
+        # A bin reset pending when the last daemon ended (killed, say): a person may have hands in the bin.
+        self._awaiting_at_start: dict[str, Any] | None = self.store.get_meta_json(AWAITING_KEY)
         self.predictor, self.model_loaded = None, None
         self.commands: queue.Queue = queue.Queue()
         self.state: DaemonState = DaemonState.STARTING
@@ -146,6 +158,8 @@ class Daemon:
         self.started, self.session_picks, self.session_successes = time.time(), 0, 0
         self.cell_seconds = 0.0  # time the cell spent in attempts this session, on its own clock (Hardware.clock)
         self._stop_requested = False
+        self._interrupted = False  # SIGINT: `run` returns 130
+        self._said_stop_waits = False  # the stop that waits for room to write the held records, said once
         self._pending_cmds: list[str] = []  # accepted by `handle`, not yet applied by `_apply`
         self._disk_full: str | None = None
         self._paused_for_disk = False
@@ -185,7 +199,7 @@ class Daemon:
         if self._stop_requested or state == DaemonState.STOPPED:
             state = DaemonState.STOPPING
         elif state == DaemonState.STARTING:  # commands wait for the start-up to finish
-            state = DaemonState.RUNNING
+            state = DaemonState.AWAITING_RESET if self._awaiting_at_start else DaemonState.RUNNING
         for q in queued:
             state = after(state, q)
 
@@ -200,7 +214,13 @@ class Daemon:
             if cmd == "stop":
                 return noop("the cell is already stopping")
             return refuse(f"cannot {cmd}: the cell is stopping")
-        if cmd == "pause":
+        if cmd == "stop":
+            held = self._records_held()
+            if held:
+                return refuse(f"cannot stop: the disk is full and {held} records are held in memory, not yet "
+                              f"written to {self.data_dir}; free space on its disk (the cell writes them and "
+                              f"resumes by itself), then `cell stop`")
+        elif cmd == "pause":
             if state == DaemonState.PAUSED and self.state != DaemonState.PAUSED:
                 return noop("the cell is already pausing, after the attempt in progress")
             if state == DaemonState.PAUSED:
@@ -239,18 +259,41 @@ class Daemon:
             elif cmd == "resume":
                 self._resume()
             elif cmd == "reset-bins":
-                self._park()
-                self._set_state(leads_to, "bins being reset: refill the pick bin (A), then confirm "
-                                          "with `cell reset-bins --confirm`")
+                self._await_reset("bins being reset: refill the pick bin (A), then confirm "
+                                  "with `cell reset-bins --confirm`")
             elif cmd == "confirm-reset":
                 if self.hw.reset_bins is not None:
                     self.loop.simulated_reset()
                 else:
                     self.loop.new_episode("A")
+                self._persist_awaiting(None)  # after the new episode: a kill before this awaits again
                 self._set_state(leads_to, None)
         finally:  # after the state change, never before: see `handle`
             with contextlib.suppress(ValueError):  # queued by someone other than `handle`
                 self._pending_cmds.remove(cmd)
+
+    def _await_reset(self, reason: str) -> None:
+        """Park and await the operator's confirm, persisted first: a daemon killed meanwhile awaits it again."""
+        self._persist_awaiting({"reason": reason, "since": time.time()})
+        self._park()
+        self._set_state(DaemonState.AWAITING_RESET, reason)
+
+    def _persist_awaiting(self, value: dict[str, Any] | None) -> None:
+        try:
+            self.store.set_meta(AWAITING_KEY, value)
+        except (OSError, sqlite3.OperationalError) as exc:  # a full disk: the cell still awaits, in memory
+            if not is_disk_full(exc):
+                raise
+            self.log("awaiting_not_persisted", awaiting=value is not None, error=str(exc))
+
+    def _records_held(self) -> int:
+        """Records the full disk keeps in memory (0 once it has written them): a stop would lose them."""
+        w = self.loop.writer
+        return w.pending if w.disk_full is not None else 0
+
+    def _withdrawn(self, req: dict[str, Any], late: float) -> None:
+        """The control server dropped a request read past its deadline (its client said: not carried out)."""
+        self.log("request_withdrawn", cmd=req.get("cmd"), late_s=round(late, 3))
 
     def _hot_load(self, entry: dict[str, Any]) -> None:
         """Load a newly promoted model on a thread, so the loop never waits for torch."""
@@ -333,44 +376,67 @@ class Daemon:
 
     # -------------------------------------------------------------------------------------- run
     def run(self) -> int:
-        server = ControlServer(self.data_dir, self.handle).start()
+        """The loop until a stop, a signal or --max-picks; 130 after SIGINT, else 0."""
         main = threading.current_thread() is threading.main_thread()  # tests run daemons on threads
+        # The handlers first: from here on a signal is a graceful stop, whenever it comes.
         previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGTERM, signal.SIGINT)} if main else {}
         try:
-            self.hw.connect()
-            self.log("start", config=str(self.cfg.source), records=len(self.store), pid=os.getpid())
-            if self.retrain.model is not None:
-                self._hot_load(self.retrain.model)
-            if self.hw.reset_bins is not None:
-                self.loop.simulated_reset()  # a fresh simulated world is a fresh bin fill
-            self._park()
-            self._set_state(DaemonState.RUNNING, None)
-            self._main()
+            server = ControlServer(self.data_dir, self.handle, on_withdrawn=self._withdrawn).start()
+            try:
+                self.hw.connect()
+                self.log("start", config=str(self.cfg.source), records=len(self.store), pid=os.getpid())
+                if self.retrain.model is not None:
+                    self._hot_load(self.retrain.model)
+                awaiting = self._awaiting_at_start
+                if awaiting:  # never poke before the operator confirms the reset they were asked for
+                    self.log("awaiting_reset_resumed", since=awaiting.get("since"))
+                    self._park()
+                    self._set_state(DaemonState.AWAITING_RESET,
+                                    f"restarted while awaiting a bin reset: {awaiting.get('reason')}")
+                else:
+                    if self.hw.reset_bins is not None:
+                        self.loop.simulated_reset()  # a fresh simulated world is a fresh bin fill
+                    self._park()
+                    self._set_state(DaemonState.RUNNING, None)
+                self._main()
+            finally:
+                self._shutdown(server)
         finally:
-            self._shutdown(server)
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
-        return 0
+        return 130 if self._interrupted else 0
 
     def _on_signal(self, signum, frame) -> None:
         self._stop_requested = True
+        self._interrupted = self._interrupted or signum == signal.SIGINT
 
     def _main(self) -> None:
-        while not self._stop_requested:
+        while True:
             while not self.commands.empty():
                 self._apply(self.commands.get())
-            if self._stop_requested:
+            if self._stop_requested and not self._stop_waits_for_room():
                 break
             self._watch_disk()
-            if self.state == DaemonState.RUNNING:
+            if self.state == DaemonState.RUNNING and not self._stop_requested:
                 self._attempt()
                 if self.max_picks is not None and self.session_picks >= self.max_picks:
                     self.log("max_picks", picks=self.session_picks)
-                    break
+                    self._stop_requested = True
             else:
                 time.sleep(0.05)
             self.retrain.poll()
             self._publish()
+
+    def _stop_waits_for_room(self) -> bool:
+        """A stop (a signal, --max-picks, one accepted before the disk filled) waits while the full disk holds
+        records in memory: stopping then would lose them. Said once, on stderr and in the log."""
+        held = self._records_held()
+        if held and not self._said_stop_waits:
+            self._said_stop_waits = True
+            self.log("stop_waits_for_room", records=held)
+            self.status_line.say(f"[{self.state}] stopping once the {held} records held in memory are written: the "
+                                 f"disk of {self.data_dir} is full; free space on it (a kill -9 would lose them)")
+        return bool(held)
 
     def _watch_disk(self) -> None:
         """Pause while the store's disk is full (the writer keeps the record that hit it and retries);
@@ -448,12 +514,10 @@ class Daemon:
         self._swaps_in_a_row += 1
         if self._swaps_in_a_row >= MAX_SWAPS_IN_A_ROW:  # both bins look empty: swapping on would spin for ever
             self._swaps_in_a_row = 0
-            self._park()
-            self._set_state(DaemonState.AWAITING_RESET,
-                            f"both bins look empty ({MAX_SWAPS_IN_A_ROW} bin swaps in a row without a poke, "
-                            f"policy.empty_detection {self.cfg.policy.empty_detection}, empty_source "
-                            f"{self.cfg.policy.empty_source}): refill the pick bin (A), then confirm with "
-                            "`cell reset-bins --confirm`")
+            self._await_reset(f"both bins look empty ({MAX_SWAPS_IN_A_ROW} bin swaps in a row without a poke, "
+                              f"policy.empty_detection {self.cfg.policy.empty_detection}, empty_source "
+                              f"{self.cfg.policy.empty_source}): refill the pick bin (A), then confirm with "
+                              "`cell reset-bins --confirm`")
 
     def _shutdown(self, server: ControlServer) -> None:
         self.log("stopping", picks=self.session_picks)

@@ -453,6 +453,10 @@ def preflight(cfg: Config) -> tuple[list[str], list[str]]:
     d = Path(cfg.cell.data_dir).expanduser()
     if d.exists() and not d.is_dir():
         problems.append(f"cell.data_dir: {d} exists and is not a directory")
+    from cell.control import data_dir_problem
+    problem = data_dir_problem(cfg.cell.data_dir)  # as `cell run` binds its socket: the path as given
+    if problem:
+        problems.append(problem)
     c = cfg.camera
     replay = "replay" in (c.kind, cfg.arm.kind, cfg.gripper.kind)
     recording = getattr(c, "recording", None)  # realsense and replay cameras

@@ -26,23 +26,32 @@ def data_dir_of(args) -> Path:
 
 def _run(args) -> int:
     from cell.control import ControlError as CErr
+    from cell.control import data_dir_problem
     from cell.daemon import Daemon, UnsafeConfig
     from store import StoreError
+    if args.max_picks is not None and args.max_picks < 1:
+        raise _user_error(f"--max-picks {args.max_picks}: give 1 or more (or leave it out to run until stopped)", 2)
     cfg = load_config(args.config)
+    problem = data_dir_problem(args.data, "--data") if args.data else data_dir_problem(cfg.cell.data_dir)
+    if problem:
+        raise _user_error(f"{args.config}: {problem}" if not args.data else problem, 2)
     try:
         daemon = Daemon(cfg, data_dir=args.data, max_picks=args.max_picks)
     except UnsafeConfig as exc:
         raise _user_error(str(exc), 2)
-    except StoreError as exc:  # a running daemon's store, a damaged or foreign directory: nothing touched
-        raise _user_error(str(exc))
+    except (StoreError, CErr) as exc:  # a running daemon's store, a damaged or foreign directory, a stray where
+        raise _user_error(str(exc))    # the socket goes: nothing touched
     except Exception as exc:  # a robot model or driver the config names cannot be built: what check-config says
         from cell.safety import preflight
         problems = preflight(cfg)[0] or [f"{type(exc).__name__}: {exc}"]
         raise _user_error(f"{args.config}: `cell run` refuses this configuration:\n  " + "\n  ".join(problems), 2)
     try:
-        return daemon.run()
+        code = daemon.run()
     except (CErr, StoreError) as exc:
         raise _user_error(str(exc))
+    if code == 130:  # SIGINT: stopped gracefully, as a stop would
+        raise KeyboardInterrupt
+    return code
 
 
 def _send(cmd: str):

@@ -1,0 +1,348 @@
+"""The daemon under an unlucky or hostile operator (issue 22): a stop on a full disk, a restart mid-reset, a
+command that timed out, bad --max-picks, strays and long paths at the control socket, SIGINT at any instant."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from cell.config import load_config
+from cell.control import ControlError, request
+from cell.daemon import Daemon
+from conftest import ROOT, instant_dict, sim_dict, wait_for, write_config
+from store import Store
+
+
+def start(cfg_path, data, *extra):
+    return subprocess.Popen([sys.executable, "-m", "cell.cli", "run", "--config", str(cfg_path), "--data", str(data),
+                             *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT)
+
+
+def cli(*args, timeout=90):
+    return subprocess.run([sys.executable, "-m", "cell.cli", *map(str, args)], capture_output=True, text=True,
+                          cwd=ROOT, timeout=timeout)
+
+
+def status(data):
+    return request(data, "status")
+
+
+def events(data: Path) -> list[dict]:
+    log = data / "logs" / "cell.jsonl"
+    return [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
+
+
+def one_error_line(stderr: str) -> str:
+    """The single `cell: ...` line of a command's stderr (a daemon's status lines aside), no traceback."""
+    assert "Traceback" not in stderr, stderr
+    lines = [line for line in stderr.splitlines() if line.startswith("cell:")]
+    assert len(lines) == 1, stderr
+    return lines[0]
+
+
+def stop_and_wait(p, data):
+    try:
+        request(data, "stop")
+    except ControlError:
+        pass
+    try:
+        p.wait(30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+
+
+# --------------------------------------------------------------------------- point 7: --max-picks
+@pytest.mark.parametrize("n", ["0", "-5"])
+def test_max_picks_below_one_is_refused_before_any_poke(tmp_path, n):
+    cfg = write_config(tmp_path, instant_dict(tmp_path / "data"))
+    out = cli("run", "--config", cfg, "--data", tmp_path / "data", "--max-picks", n)
+    assert out.returncode == 2, out.stderr
+    assert "--max-picks" in one_error_line(out.stderr) and n in out.stderr
+    assert not (tmp_path / "data").exists()  # refused before the store was opened: no poke, nothing written
+
+
+# ------------------------------------------------------------------- point 2: stop on a full disk
+def test_stop_on_a_full_disk_is_refused_while_records_wait_in_memory(tmp_path, monkeypatch):
+    """`cell stop` while the full disk holds records in memory is refused (exit 1, one line saying why);
+    the cell keeps waiting for room, writes them, resumes, and a stop then loses nothing."""
+    cfg = load_config(write_config(tmp_path, instant_dict(tmp_path / "data")))
+    d = Daemon(cfg, status_stream=open(os.devnull, "w"))
+    d.loop.writer.retry_s = 0.05
+    full = threading.Event()
+    real = Store._write_frame
+
+    def write_frame(self, rel, **arrays):
+        if full.is_set():
+            raise OSError(28, "No space left on device")
+        return real(self, rel, **arrays)
+
+    monkeypatch.setattr(Store, "_write_frame", write_frame)
+    outcome = {}
+
+    def run():
+        try:
+            outcome["rc"] = d.run()
+        except BaseException as exc:  # what the test reports
+            outcome["error"] = exc
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    try:
+        wait_for(lambda: status(d.data_dir)["picks"] >= 3, what="picks")
+        full.set()
+        wait_for(lambda: (s := status(d.data_dir))["state"] == "paused" and s["queued"] >= 1, what="paused, records held")
+        out = cli("stop", "--data", d.data_dir)
+        assert out.returncode == 1 and out.stdout == ""
+        line = one_error_line(out.stderr)
+        assert "disk" in line and "full" in line and "records" in line and "free space" in line, line
+        time.sleep(0.3)  # nothing was queued behind the refusal
+        assert t.is_alive() and status(d.data_dir)["state"] == "paused"
+        full.clear()
+        wait_for(lambda: status(d.data_dir)["state"] == "running", what="resumed by itself")
+        out = cli("stop", "--data", d.data_dir)
+        assert out.returncode == 0, out.stderr
+        t.join(30)
+    finally:
+        full.clear()
+        if t.is_alive():
+            request(d.data_dir, "stop")
+            t.join(30)
+    assert outcome == {"rc": 0}
+    with Store.open(d.data_dir, readonly=True) as s:
+        assert len(s) == d.session_picks and s.verify() == []
+
+
+@pytest.fixture
+def tmpfs(tmp_path):
+    """A small real filesystem of our own, as in test_store_damage.py; skipped where we may not mount."""
+    mnt = tmp_path / "mnt"
+    mnt.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=8m", "tmpfs", str(mnt)],
+                      capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a tmpfs here")
+    yield mnt
+    subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
+
+def fill(path: Path) -> None:
+    with open(path, "wb") as f:
+        try:
+            while True:
+                f.write(b"\0" * 65536)
+                f.flush()
+        except OSError:
+            pass
+
+
+def test_sigterm_on_a_real_full_disk_waits_for_room_and_loses_nothing(tmp_path, tmpfs):
+    """A real disk fills; SIGTERM then makes the daemon wait (saying why, once) until there is room, write
+    what it holds, and exit 0 with every pick stored."""
+    data = tmpfs / "data"
+    cfg = write_config(tmp_path, instant_dict(data))
+    p = start(cfg, data)
+    try:
+        wait_for(lambda: status(data)["picks"] >= 2, what="picks")
+        fill(tmpfs / "filler")
+        wait_for(lambda: (s := status(data))["state"] == "paused" and s["queued"] >= 1, timeout=60,
+                 what="paused with records held")
+        p.send_signal(signal.SIGTERM)
+        wait_for(lambda: any(e["event"] == "stop_waits_for_room" for e in events(data)), what="the wait said")
+        time.sleep(0.5)
+        assert p.poll() is None  # holding them
+        held = status(data)
+        (tmpfs / "filler").unlink()
+        assert p.wait(60) == 0, p.stderr.read().decode()
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    with Store.open(data, readonly=True) as s:
+        assert len(s) == held["records"] + held["queued"] and s.verify() == []
+    assert "disk" in p.stderr.read().decode()
+
+
+# ------------------------------------------------------------------- point 5: restart mid-reset
+def test_a_daemon_killed_while_awaiting_a_reset_awaits_it_again(tmp_path):
+    cfg = write_config(tmp_path, instant_dict(tmp_path / "data"))
+    data = tmp_path / "data"
+    p = start(cfg, data)
+    try:
+        wait_for(lambda: status(data)["picks"] >= 2, what="picks")
+        request(data, "reset-bins")
+        wait_for(lambda: status(data)["state"] == "awaiting_reset", what="awaiting reset")
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+        with Store.open(data, readonly=True) as s:
+            n = len(s)
+        p = start(cfg, data)
+        s = wait_for(lambda: (s := status(data))["state"] != "starting" and s, what="started")
+        assert s["state"] == "awaiting_reset" and "bin reset" in s["reason"], s
+        for _ in range(10):  # it stays parked: no poke before the operator confirms
+            time.sleep(0.05)
+            assert status(data)["state"] == "awaiting_reset" and status(data)["picks"] == 0
+        with Store.open(data, readonly=True) as st:
+            assert len(st) == n
+        assert "attempt" not in {e["event"] for e in events(data)[-20:]}
+        ep = status(data)["episode"]
+        request(data, "confirm-reset")
+        wait_for(lambda: status(data)["picks"] >= 1, what="picking after the confirm")
+        assert status(data)["episode"] >= ep + 1
+    finally:
+        stop_and_wait(p, data)
+    # Confirmed: the next start pokes at once.
+    p = start(cfg, data, "--max-picks", "2")
+    assert p.wait(60) == 0, p.stderr.read().decode()
+
+
+# ------------------------------------------------------------- point 6: a command that timed out
+def stopped(pid: int) -> bool:
+    return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "T"
+
+
+@pytest.mark.parametrize("cmd", ["pause", "stop"])
+def test_a_command_that_timed_out_is_withdrawn(tmp_path, cmd):
+    """A frozen daemon (SIGSTOP) gets a command; the client gives up, saying it was not carried out; the
+    daemon, thawed, reads it past its deadline and drops it (its log says so): the cell goes on running."""
+    cfg = write_config(tmp_path, instant_dict(tmp_path / "data"))
+    data = tmp_path / "data"
+    p = start(cfg, data)
+    try:
+        wait_for(lambda: status(data)["picks"] >= 2, what="picks")
+        os.kill(p.pid, signal.SIGSTOP)
+        wait_for(lambda: stopped(p.pid), what="frozen")
+        with pytest.raises(ControlError, match="did not answer within 1 s.*not carried out"):
+            request(data, cmd, timeout=1.0)
+        os.kill(p.pid, signal.SIGCONT)
+        e = wait_for(lambda: [e for e in events(data) if e["event"] == "request_withdrawn"], what="withdrawn")
+        assert e[0]["cmd"] == cmd and e[0]["late_s"] > 0
+        n = status(data)["picks"]
+        wait_for(lambda: status(data)["picks"] > n + 2, what="still picking")
+        assert status(data)["state"] == "running" and p.poll() is None
+        assert not [e for e in events(data) if e["event"] == "command" and e["cmd"] == cmd]
+    finally:
+        os.kill(p.pid, signal.SIGCONT)
+        stop_and_wait(p, data)
+
+
+# ---------------------------------------------------- points 11 and 14: what lies at the socket's path
+@pytest.mark.parametrize("kind", ["file", "directory", "symlink"])
+def test_something_not_a_socket_at_control_sock_is_kept_and_named(tmp_path, kind):
+    cfg = write_config(tmp_path, instant_dict(tmp_path / "data"))
+    data = tmp_path / "data"
+    assert start(cfg, data, "--max-picks", "1").wait(60) == 0
+    sock = data / "control.sock"
+    if kind == "file":
+        sock.write_text("the operator's notes\n")
+    elif kind == "directory":
+        sock.mkdir()
+        (sock / "inside").write_text("kept")
+    else:
+        (tmp_path / "target").write_text("kept")
+        sock.symlink_to(tmp_path / "target")
+    p = start(cfg, data, "--max-picks", "1")
+    assert p.wait(60) == 1
+    line = one_error_line(p.stderr.read().decode())
+    assert str(sock) in line and "not" in line and "socket" in line, line
+    if kind == "file":
+        assert sock.read_text() == "the operator's notes\n"
+    elif kind == "directory":
+        assert (sock / "inside").read_text() == "kept"
+    else:
+        assert sock.is_symlink() and (tmp_path / "target").read_text() == "kept"
+
+
+def padded_dir(tmp_path: Path, length: int) -> Path:
+    """A directory path of exactly `length` bytes under tmp_path."""
+    pad = length - len(str(tmp_path)) - 1
+    assert 0 < pad < 250
+    return tmp_path / ("d" * pad)
+
+
+def test_a_data_dir_too_long_for_the_socket_is_refused_in_one_line(tmp_path):
+    from cell.control import MAX_DATA_DIR
+    # 92 bytes: control.sock's own path (105) is under the kernel's 107, the temporary name is not.
+    for length in (92, MAX_DATA_DIR + 1):
+        data = padded_dir(tmp_path, length)
+        cfg = write_config(tmp_path, instant_dict(data))
+        out = cli("check-config", cfg)
+        assert out.returncode == 2, out.stdout
+        one_error_line(out.stderr)  # its problems listed below it (one line each), as for any config
+        assert f"cell.data_dir: {data} is {length} bytes" in out.stderr and str(MAX_DATA_DIR) in out.stderr
+        out = cli("run", "--config", cfg, "--max-picks", "1")
+        assert out.returncode == 2
+        line = one_error_line(out.stderr)
+        assert "cell.data_dir" in line and str(MAX_DATA_DIR) in line, line
+        assert not data.exists()
+    data = padded_dir(tmp_path, MAX_DATA_DIR)  # the longest that fits runs
+    cfg = write_config(tmp_path, instant_dict(data))
+    assert cli("check-config", cfg).returncode == 0
+    out = cli("run", "--config", cfg, "--max-picks", "1")
+    assert out.returncode == 0, out.stderr
+    out = cli("run", "--config", cfg, "--data", padded_dir(tmp_path, MAX_DATA_DIR + 5), "--max-picks", "1")
+    assert out.returncode == 2 and "--data" in one_error_line(out.stderr)
+
+
+# ------------------------------------------------------------------- point 16: SIGINT at any instant
+def sigint_at(tmp_path: Path, name: str, ready) -> subprocess.CompletedProcess:
+    """`cell run` on the sim config, SIGINT once `ready(pid, data)` holds (polled), and what it did."""
+    d = sim_dict()
+    data = tmp_path / name
+    d["cell"]["data_dir"] = str(data)
+    d["retrain"]["enabled"] = False
+    cfg = write_config(tmp_path, d, f"{name}.yaml")
+    p = start(cfg, data)
+    try:
+        end = time.monotonic() + 120
+        while not ready(p.pid, data):
+            assert p.poll() is None, p.stderr.read().decode()
+            assert time.monotonic() < end, f"never reached {name}"
+            time.sleep(0.002)
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    return subprocess.CompletedProcess(p.args, p.returncode, out.decode(), err.decode())
+
+
+def mapped(fragment: str):
+    def ready(pid, data):
+        try:
+            return fragment in Path(f"/proc/{pid}/maps").read_text()
+        except OSError:
+            return False
+    return ready
+
+
+def running(pid, data):
+    try:
+        return status(data)["state"] == "running"
+    except ControlError:
+        return False
+
+
+INSTANTS = {  # the phases of a start, each recognised by what the process has done by then
+    "pydantic": mapped("pydantic_core"),
+    "numpy": mapped("numpy"),
+    "mujoco": mapped("mujoco"),
+    "store_opened": lambda pid, data: (data / "logs" / "cell.jsonl").exists(),
+    "running": running,
+}
+
+
+@pytest.mark.parametrize("instant", list(INSTANTS))
+def test_sigint_at_any_instant_exits_130_in_one_line(tmp_path, instant):
+    out = sigint_at(tmp_path, instant, INSTANTS[instant])
+    assert out.returncode == 130, out.stderr
+    assert one_error_line(out.stderr) == "cell: interrupted"
+    if instant == "running":  # a graceful stop: parked, store closed
+        assert [e["event"] for e in events(tmp_path / instant)][-2:] == ["stopping", "stopped"]
