@@ -7,7 +7,11 @@ reader sees committed, and kills the daemon with SIGKILL. Then it checks what a 
 - stale trainers: a trainer still alive 5 s after its daemon died;
 - verify failures: `cell data verify` not exiting 0.
 Prints those counts; all but kills must be 0 (the exit code says so).
-Run: python3 bench/soak_kill.py [--kills 100] [--seed 0] [--data DIR]
+
+`--reset-kills N` adds N rounds killed while a bin reset awaits the operator: `cell reset-bins` over the control
+socket, SIGKILL once the daemon awaits it, a restart, then checks that the restarted daemon awaits it again and
+pokes nothing until `confirm-reset` (resets_forgotten, pokes_before_confirm), and that it picks after the confirm.
+Run: python3 bench/soak_kill.py [--kills 100] [--reset-kills 0] [--seed 0] [--data DIR]
 """
 
 from __future__ import annotations
@@ -80,6 +84,65 @@ def wait(pred, timeout: float) -> bool:
     return False
 
 
+def start_daemon(cfg: Path, data: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "cell.cli", "run", "--config", str(cfg), "--data", str(data)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
+
+
+def verify_passes(data: Path, what: str) -> bool:
+    v = subprocess.run([sys.executable, "-m", "cell.cli", "data", "verify", str(data)], capture_output=True,
+                       text=True, cwd=ROOT)
+    if v.returncode != 0:
+        print(f"{what}: verify failed:\n{v.stdout}{v.stderr}", file=sys.stderr)
+    return v.returncode == 0
+
+
+def in_state(data: Path, state: str):
+    return lambda: (status(data) or {}).get("state") == state
+
+
+def reset_kill_round(i: int, cfg: Path, data: Path, rng: random.Random, seen: set[str], counts: dict) -> None:
+    """One daemon brought into awaiting a bin reset, killed there, restarted: it must await the reset again and
+    poke nothing until it is confirmed."""
+    p = start_daemon(cfg, data)
+    try:
+        if not wait(in_state(data, "running"), 60):
+            counts["start_failures"] += 1
+            return
+        time.sleep(rng.uniform(0.0, 0.5))  # some picks first, or none
+        request(data, "reset-bins")
+        if not wait(in_state(data, "awaiting_reset"), 30):
+            counts["start_failures"] += 1
+            return
+        time.sleep(rng.uniform(0.0, 0.5))
+        before = committed_uids(data)
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+        counts["reset_kills"] += 1
+        seen |= before
+        counts["verify_failures"] += not verify_passes(data, f"reset round {i}")
+        p = start_daemon(cfg, data)
+        if not wait(lambda: (status(data) or {}).get("state") not in (None, "starting"), 60):
+            counts["start_failures"] += 1
+            return
+        counts["resets_forgotten"] += status(data)["state"] != "awaiting_reset"
+        restarted = committed_uids(data)  # the killed daemon's writes are over
+        time.sleep(rng.uniform(0.2, 1.0))  # a person at the bin, the cell waiting
+        s = status(data) or {}
+        counts["pokes_before_confirm"] += max(len(committed_uids(data) - restarted), s.get("picks", 0))
+        request(data, "confirm-reset")
+        counts["no_picks_after_confirm"] += not wait(lambda: (status(data) or {}).get("picks", 0) >= 1, 30)
+        request(data, "stop")
+        p.wait(60)
+    except ControlError as exc:
+        counts["start_failures"] += 1
+        print(f"reset round {i}: {exc}", file=sys.stderr)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--kills", type=int, default=100)
@@ -87,6 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--retrain-every", type=int, default=200)
     ap.add_argument("--during-retrain", type=float, default=0.4, help="share of kills aimed at a running retrain")
     ap.add_argument("--data", help="store directory (default: a new temporary one)")
+    ap.add_argument("--reset-kills", type=int, default=0, help="rounds killed while a bin reset awaits the operator")
     args = ap.parse_args(argv)
     rng = random.Random(args.seed)
     tmp = tempfile.TemporaryDirectory(prefix="soak-")
@@ -139,12 +203,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\rkill {i + 1}/{args.kills}: {len(after)} records, {counts['kills_during_retrain']} during retrains, "
               f"{time.monotonic() - t0:.0f} s", end="", file=sys.stderr, flush=True)
     print(file=sys.stderr)
+    if args.reset_kills:
+        counts.update(reset_kills=0, resets_forgotten=0, pokes_before_confirm=0, no_picks_after_confirm=0)
+        for i in range(args.reset_kills):
+            reset_kill_round(i, configs[False], data, rng, seen, counts)
+            print(f"\rreset kill {i + 1}/{args.reset_kills}: {counts['resets_forgotten']} forgotten, "
+                  f"{counts['pokes_before_confirm']} pokes before a confirm", end="", file=sys.stderr, flush=True)
+        print(file=sys.stderr)
     final = committed_uids(data)
     counts["records_lost"] = len(lost | (seen - final))
     counts["records"] = len(final)
     for k, v in counts.items():
         print(f"{k}: {v}")
     ok = all(counts[k] == 0 for k in ("records_lost", "stale_trainers", "verify_failures", "start_failures"))
+    ok = ok and all(counts.get(k, 0) == 0 for k in ("resets_forgotten", "pokes_before_confirm", "no_picks_after_confirm"))
     return 0 if ok else 1
 
 
