@@ -17,3 +17,15 @@ def test_kill_soak_loses_nothing():
     for key in ("records_lost", "stale_trainers", "verify_failures", "start_failures"):
         assert counts[key] == "0", out.stdout + out.stderr
     assert out.returncode == 0
+
+
+@pytest.mark.slow
+def test_kills_while_a_reset_awaits_never_poke_before_the_confirm():
+    out = subprocess.run([sys.executable, str(ROOT / "bench" / "soak_kill.py"), "--kills", "0", "--reset-kills", "3",
+                          "--seed", "3"], capture_output=True, text=True, cwd=ROOT, timeout=900)
+    counts = dict(line.split(": ") for line in out.stdout.splitlines() if ": " in line)
+    assert int(counts["reset_kills"]) == 3, out.stdout + out.stderr
+    for key in ("records_lost", "verify_failures", "start_failures", "resets_forgotten", "pokes_before_confirm",
+                "no_picks_after_confirm"):
+        assert counts[key] == "0", out.stdout + out.stderr
+    assert out.returncode == 0
