@@ -388,9 +388,9 @@ class Daemon:
                 if self.retrain.model is not None:
                     self._hot_load(self.retrain.model)
                 awaiting = self._awaiting_at_start
-                if awaiting:  # never poke before the operator confirms the reset they were asked for
+                if awaiting:  # a person may be at the bins: no motion at all until they confirm (the last daemon
+                    # parked before it awaited; the first attempt after the confirm moves home first, as after a start)
                     self.log("awaiting_reset_resumed", since=awaiting.get("since"))
-                    self._park()
                     self._set_state(DaemonState.AWAITING_RESET,
                                     f"restarted while awaiting a bin reset: {awaiting.get('reason')}")
                 else:

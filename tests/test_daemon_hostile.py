@@ -190,7 +190,9 @@ def test_a_daemon_killed_while_awaiting_a_reset_awaits_it_again(tmp_path):
             assert status(data)["state"] == "awaiting_reset" and status(data)["picks"] == 0
         with Store.open(data, readonly=True) as st:
             assert len(st) == n
-        assert "attempt" not in {e["event"] for e in events(data)[-20:]}
+        log = events(data)
+        restarted = max(i for i, e in enumerate(log) if e["event"] == "start")
+        assert not [e for e in log[restarted:] if e["event"] in ("pick", "home")]  # not even a move home
         ep = status(data)["episode"]
         request(data, "confirm-reset")
         wait_for(lambda: status(data)["picks"] >= 1, what="picking after the confirm")
