@@ -150,7 +150,7 @@ class Daemon:
             raise
         self.retrain.on_model = self._hot_load
         # A bin reset pending when the last daemon ended (killed, say): a person may have hands in the bin.
-        self._awaiting_at_start: dict[str, Any] | None = self.store.get_meta_json(AWAITING_KEY)
+        self._awaiting_at_start = self._pending_reset()
         self.predictor, self.model_loaded = None, None
         self.commands: queue.Queue = queue.Queue()
         self.state: DaemonState = DaemonState.STARTING
@@ -277,6 +277,18 @@ class Daemon:
         self._persist_awaiting({"reason": reason, "since": time.time()})
         self._park()
         self._set_state(DaemonState.AWAITING_RESET, reason)
+
+    def _pending_reset(self) -> dict[str, Any] | None:
+        """The bin reset the store says is pending, or None. A record of it that cannot be read is taken as
+        pending: in doubt, a person confirms before the arm moves."""
+        try:
+            value = self.store.get_meta_json(AWAITING_KEY)
+        except ValueError:
+            value = "unreadable"
+        if value is None or isinstance(value, dict):
+            return value
+        return {"reason": f"the store's {AWAITING_KEY!r} is unreadable ({str(value)[:40]!r}): confirm the bins with "
+                          "`cell reset-bins --confirm`"}
 
     def _persist_awaiting(self, value: dict[str, Any] | None) -> None:
         try:

@@ -204,6 +204,22 @@ def test_a_daemon_killed_while_awaiting_a_reset_awaits_it_again(tmp_path):
     assert p.wait(60) == 0, p.stderr.read().decode()
 
 
+def test_an_unreadable_record_of_a_pending_reset_is_taken_as_pending(tmp_path):
+    """In doubt, a person confirms before the arm moves."""
+    cfg = load_config(write_config(tmp_path, instant_dict(tmp_path / "data")))
+    with Store.open(tmp_path / "data", cell_id=cfg.cell.id) as s:
+        s.set_meta("awaiting_reset", [1, 2])
+    d = Daemon(cfg, status_stream=open(os.devnull, "w"))
+    t = threading.Thread(target=d.run, daemon=True)
+    t.start()
+    try:
+        s = wait_for(lambda: (s := status(d.data_dir))["state"] != "starting" and s, what="started")
+        assert s["state"] == "awaiting_reset" and "unreadable" in s["reason"] and s["picks"] == 0
+    finally:
+        request(d.data_dir, "stop")
+        t.join(20)
+
+
 # ------------------------------------------------------------- point 6: a command that timed out
 def stopped(pid: int) -> bool:
     return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "T"
