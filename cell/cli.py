@@ -15,6 +15,7 @@ from cell.errors import UserError
 COMMAND_MODULES = [
     "cell.commands.basic",
     "cell.commands.run_cmds",
+    "cell.commands.web_cmd",
     "cell.commands.data_cmds",
     "cell.commands.arm_cmds",
     "cell.commands.camera_cmds",

@@ -307,6 +307,7 @@ class Daemon:
         status = {
             "state": self.state, "reason": self.fault, "cell_id": self.cfg.cell.id, "pid": os.getpid(),
             "data_dir": str(self.data_dir), "picks": self.session_picks,
+            "config": str(Path(self.cfg.source).resolve()) if self.cfg.source else None,  # `cell web` draws its bins
             "records": len(self.store), "queued": self.loop.writer.pending,
             "success_rate": self.session_successes / self.session_picks if self.session_picks else 0.0,
             "picks_per_hour": self.session_picks / hours, "pick_bin": s.pick_bin, "place_bin": s.place_bin,

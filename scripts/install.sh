@@ -4,7 +4,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-APT_PACKAGES=(libusb-1.0-0 libegl1 libegl-mesa0 libgl1-mesa-dri)  # pyrealsense2; MuJoCo's EGL renderer
+APT_PACKAGES=(libusb-1.0-0 libegl1 libegl-mesa0 libgl1-mesa-dri chromium)  # pyrealsense2; MuJoCo's EGL renderer; the web page's browser tests
 missing=()
 for p in "${APT_PACKAGES[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
 if [ ${#missing[@]} -gt 0 ]; then
@@ -39,6 +39,6 @@ fi
 PY=.venv/bin/python
 # torch and torchvision first, pinned, so pip takes the wheels that match each other.
 $PY -m pip install -q --disable-pip-version-check "torch==2.14.1" "torchvision==0.29.1" 2>&1 | grep -vi "running pip as the 'root'" || true
-$PY -m pip install -q --disable-pip-version-check -e '.[all,test]' 2>&1 | grep -vi "running pip as the 'root'" || true
-$PY -c "import cell, drivers, kinematics, model, sim_drivers, store, torch, mujoco, pinocchio" \
+$PY -m pip install -q --disable-pip-version-check -e '.[all,web,test]' 2>&1 | grep -vi "running pip as the 'root'" || true
+$PY -c "import cell, drivers, kinematics, model, sim_drivers, store, torch, mujoco, pinocchio, fastapi, uvicorn" \
   || { echo "install.sh: the install did not complete (see pip's messages above)" >&2; exit 1; }
