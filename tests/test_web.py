@@ -102,6 +102,16 @@ def test_the_state_shows_the_daemon_the_last_pokes_and_the_frame_with_them(cell)
     assert c.get("/api/frame.png?id=999999999").status_code == 404
 
 
+def test_with_only_the_data_directory_the_bins_come_from_the_config_the_daemon_runs(cell):
+    d, hw, cfg = cell
+    c = client(d.data_dir, cfg=None)  # `cell web --data DIR`
+    snap = state(c)
+    assert snap["status"]["config"] == str(cfg.source.resolve())
+    img = cv2.imdecode(np.frombuffer(c.get(f"/api/frame.png?id={snap['frame_id']}").content, np.uint8), cv2.IMREAD_COLOR)
+    from cell.camera_view import RIM
+    assert RIM["A"] in {tuple(c) for c in img[:, :, ::-1].reshape(-1, 3)}
+
+
 def test_a_protective_stop_shows_as_such_with_its_reason_and_an_alert(cell):
     d, hw, cfg = cell
     c = client(d.data_dir)
