@@ -66,7 +66,7 @@ def served(tmp_path_factory):
     finally:
         _stop(web)
         _stop(daemon)
-    assert web.returncode == 0, web.returncode  # Ctrl-C is how a server ends: done
+    assert web.returncode == 130, web.returncode  # Ctrl-C: interrupted, as every command
 
 
 @pytest.fixture(scope="module")
@@ -112,6 +112,14 @@ def test_the_real_server_refuses_every_request_without_the_token(served):
             lines = events.iter_lines()
             assert next(lines) == "event: snapshot"
             assert json.loads(next(lines).removeprefix("data: "))["status"]["state"] == "running"
+        assert c.get("/api/state", headers={**bearer, "host": "evil.example"}).status_code == 400  # rebinding
+    with httpx.Client(base_url=url, timeout=10) as c:  # logged in: a command still needs its CSRF token and Origin
+        origin = {"origin": url.rstrip("/")}
+        assert c.post("/login", data={"token": TOKEN}, headers=origin).status_code == 303  # on to the page
+        csrf = re.search(r'name="csrf-token" content="([^"]+)"', c.get("/").text).group(1)
+        assert c.get("/api/command/pause").status_code == 405
+        assert c.post("/api/command/pause", headers=origin).status_code == 403
+        assert c.post("/api/command/pause", headers={"x-csrf-token": csrf, "origin": "http://evil.example"}).status_code == 403
     assert request(served[1], "status")["state"] == "running"  # none of it reached the cell
 
 
@@ -160,3 +168,22 @@ def test_a_screenshot_of_the_page_is_kept(page, tmp_path_factory):
     print(f"screenshot: {shot}")
     if os.environ.get("DBP_WEB_SCREENSHOT"):
         shutil.copyfile(shot, os.environ["DBP_WEB_SCREENSHOT"])
+
+
+def test_a_bin_reset_from_the_page_then_its_refill_confirmed(page, served):
+    _, data = served
+    confirm(page, "reset-bins")
+    page.wait_for_function("document.getElementById('state').textContent === 'AWAITING RESET'")
+    assert "refill the pick bin" in page.inner_text("#reason")
+    episode = request(data, "status")["episode"]
+    confirm(page, "confirm-reset")
+    page.wait_for_function("document.getElementById('state').textContent === 'RUNNING'")
+    assert "accepted" in page.inner_text("#result") and request(data, "status")["episode"] == episode + 1
+
+
+def test_stop_from_the_page_ends_the_daemon_and_the_page_says_so(page, served):
+    _, data = served
+    confirm(page, "stop")
+    page.wait_for_function("document.getElementById('state').textContent === 'NO CELL' && "
+                           "document.getElementById('reason').textContent.includes('no cell is running')", timeout=30_000)
+    wait_for(lambda: not (data / "control.sock").exists(), timeout=30, what="the daemon gone")
