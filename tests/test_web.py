@@ -69,6 +69,9 @@ def test_the_page_and_its_assets_are_served_locally_with_a_strict_session_cookie
     cookie = r.headers["set-cookie"]
     assert cookie.startswith(f"{security.COOKIE}=") and "HttpOnly" in cookie and "SameSite=strict" in cookie
     assert len(csrf_of(r.text)) >= 32
+    # Scripts only from here, and no page elsewhere may frame the buttons (clickjacking).
+    assert "frame-ancestors 'none'" in r.headers["content-security-policy"] and r.headers["x-frame-options"] == "DENY"
+    assert "script-src" not in r.headers["content-security-policy"] and "default-src 'self'" in r.headers["content-security-policy"]
     for asset in ("/static/app.js", "/static/style.css"):
         assert c.get(asset).status_code == 200
     # Works with no internet: nothing the page loads names another host.

@@ -77,6 +77,9 @@ def page(served):
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
         pg = browser.new_page(viewport={"width": 1280, "height": 900})
         pg.set_default_timeout(20_000)
+        pg.errors = []  # the page's script errors and CSP violations, which the console reports
+        pg.on("console", lambda m: pg.errors.append(m.text) if m.type == "error" else None)
+        pg.on("pageerror", lambda e: pg.errors.append(str(e)))
         pg.goto(url)
         assert pg.is_visible("input#token")  # the login first
         pg.fill("input#token", TOKEN)
@@ -124,12 +127,12 @@ def test_the_real_server_refuses_every_request_without_the_token(served):
 
 
 def test_after_the_login_the_pages_numbers_change_live_as_pokes_land(page):
-    page.wait_for_function("document.getElementById('state').textContent === 'RUNNING'")
+    page.wait_for_function("() => document.getElementById('state').textContent === 'RUNNING'")
     page.evaluate("window.loadedOnce = true")  # a full reload would forget it
     first = number(page, "#picks")
-    page.wait_for_function(f"Number(document.getElementById('picks').textContent.replace(/,/g, '')) > {first}")
-    page.wait_for_function("document.getElementById('frame').naturalWidth > 0")
-    assert page.evaluate("window.loadedOnce") is True
+    page.wait_for_function(f"() => Number(document.getElementById('picks').textContent.replace(/,/g, '')) > {first}")
+    page.wait_for_function("() => document.getElementById('frame').naturalWidth > 0")
+    assert page.evaluate("window.loadedOnce") is True and page.errors == []
     assert page.locator("#pokes tbody tr").count() >= 1 and page.inner_text("#link-text") == "live"
     assert re.fullmatch(r"\d+ %", page.inner_text("#success"))
 
@@ -139,15 +142,15 @@ def test_pause_and_resume_from_the_page_each_confirmed_first(page, served):
     confirm(page, "pause", yes=False)  # cancelled: nothing sent
     assert page.inner_text("#state") == "RUNNING" and request(data, "status")["state"] == "running"
     confirm(page, "pause")
-    page.wait_for_function("document.getElementById('state').textContent === 'PAUSED'")
+    page.wait_for_function("() => document.getElementById('state').textContent === 'PAUSED'")
     assert "accepted" in page.inner_text("#result") and request(data, "status")["state"] == "paused"
     assert "paused by the operator" in page.inner_text("#reason")
     held = number(page, "#picks")
     time.sleep(1.5)
     assert number(page, "#picks") == held
     confirm(page, "resume")
-    page.wait_for_function("document.getElementById('state').textContent === 'RUNNING'")
-    page.wait_for_function(f"Number(document.getElementById('picks').textContent.replace(/,/g, '')) > {held}")
+    page.wait_for_function("() => document.getElementById('state').textContent === 'RUNNING'")
+    page.wait_for_function(f"() => Number(document.getElementById('picks').textContent.replace(/,/g, '')) > {held}")
 
 
 def test_a_refused_command_shows_the_daemons_reason(page, served):
@@ -161,7 +164,7 @@ def test_a_refused_command_shows_the_daemons_reason(page, served):
 
 
 def test_a_screenshot_of_the_page_is_kept(page, tmp_path_factory):
-    page.wait_for_function("document.getElementById('frame').naturalWidth > 0")
+    page.wait_for_function("() => document.getElementById('frame').naturalWidth > 0")
     shot = tmp_path_factory.mktemp("artefacts") / "web.png"
     page.screenshot(path=str(shot), full_page=True)
     assert shot.stat().st_size > 20_000 and shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -173,17 +176,17 @@ def test_a_screenshot_of_the_page_is_kept(page, tmp_path_factory):
 def test_a_bin_reset_from_the_page_then_its_refill_confirmed(page, served):
     _, data = served
     confirm(page, "reset-bins")
-    page.wait_for_function("document.getElementById('state').textContent === 'AWAITING RESET'")
+    page.wait_for_function("() => document.getElementById('state').textContent === 'AWAITING RESET'")
     assert "refill the pick bin" in page.inner_text("#reason")
     episode = request(data, "status")["episode"]
     confirm(page, "confirm-reset")
-    page.wait_for_function("document.getElementById('state').textContent === 'RUNNING'")
+    page.wait_for_function("() => document.getElementById('state').textContent === 'RUNNING'")
     assert "accepted" in page.inner_text("#result") and request(data, "status")["episode"] == episode + 1
 
 
 def test_stop_from_the_page_ends_the_daemon_and_the_page_says_so(page, served):
     _, data = served
     confirm(page, "stop")
-    page.wait_for_function("document.getElementById('state').textContent === 'NO CELL' && "
+    page.wait_for_function("() => document.getElementById('state').textContent === 'NO CELL' && "
                            "document.getElementById('reason').textContent.includes('no cell is running')", timeout=30_000)
     wait_for(lambda: not (data / "control.sock").exists(), timeout=30, what="the daemon gone")

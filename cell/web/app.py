@@ -36,6 +36,10 @@ from cell.web.snapshot import Snapshots
 STATIC = Path(__file__).with_name("static")
 COMMANDS = ("pause", "resume", "stop", "reset-bins", "confirm-reset")  # what the page's buttons send
 MAX_LOGIN_BODY = 4096
+# Every page and reply: scripts only from here, and no framing (a page elsewhere cannot overlay the buttons).
+HARDENING = {"content-security-policy": "default-src 'self'; img-src 'self' data:; style-src 'self' 'unsafe-inline'; "
+                                        "frame-ancestors 'none'; form-action 'self'; base-uri 'none'",
+             "x-frame-options": "DENY", "x-content-type-options": "nosniff", "referrer-policy": "same-origin"}
 
 
 @dataclass
@@ -102,14 +106,18 @@ def create_app(settings: WebSettings) -> FastAPI:
         session = sessions.get(req.cookies.get(security.COOKIE))
         req.state.session = session
         if req.url.path == "/login":
-            return await call_next(req)
+            response = await call_next(req)
+            response.headers.update(HARDENING)
+            return response
         authed = token is None or session is not None or security.token_matches(security.bearer(
             req.headers.get("authorization")), token)
         if not authed:
             if req.method == "GET" and req.url.path == "/":
                 return RedirectResponse("/login", status_code=303)
             return _refuse(401, "not logged in: log in at /login, or send the token as `Authorization: Bearer`")
-        return await call_next(req)
+        response = await call_next(req)
+        response.headers.update(HARDENING)
+        return response
 
     # ---------------------------------------------------------------------------------- the page
     @app.get("/", response_class=HTMLResponse)
@@ -171,7 +179,7 @@ def create_app(settings: WebSettings) -> FastAPI:
                                  headers={"cache-control": "no-store", "x-accel-buffering": "no"})
 
     @app.get("/api/frame.png")
-    async def frame(id: int):  # noqa: A002 (the query's name)
+    async def frame(id: int):
         snap = await snapshot()
         png = await run_in_threadpool(frames.get, id, snap["pokes"])
         if png is None:

@@ -157,6 +157,7 @@ class Snapshots:
     def __init__(self, data_dir: Path, min_interval: float = 0.5):
         self.data_dir, self.min_interval = Path(data_dir), min_interval
         self.table = PokeTable(self.data_dir)
+        self._files: dict[str, tuple[Any, Any]] = {}  # what -> (the files' stamp, what was read from them)
         self._lock = threading.Lock()
         self._last: tuple[float, dict[str, Any]] | None = None
 
@@ -178,10 +179,24 @@ class Snapshots:
         except (StoreError, sqlite3.Error) as exc:
             return [], f"cannot read the store: {exc}"
 
+    def _unless_unchanged(self, what: str, path: Path, read):
+        """read(data_dir), again only once `path` has changed (its size and time): the log and the registry are
+        read once per change, not once per push."""
+        try:
+            st = path.stat()
+            stamp = (st.st_mtime_ns, st.st_size)
+        except OSError:
+            stamp = None
+        cached = self._files.get(what)
+        if cached is None or cached[0] != stamp or stamp is None:
+            cached = self._files[what] = (stamp, read(self.data_dir))
+        return cached[1]
+
     def build(self) -> dict[str, Any]:
         pokes, store_error = self.pokes()
         return {"t": time.time(), "status": self.status(), "pokes": pokes, "store_error": store_error,
-                "models": model_history(self.data_dir), "alerts": alerts(self.data_dir),
+                "models": self._unless_unchanged("models", self.data_dir / "registry", model_history),
+                "alerts": self._unless_unchanged("alerts", self.data_dir / "logs" / "cell.jsonl", alerts),
                 "frame_id": pokes[0]["id"] if pokes else None}
 
     def get(self) -> dict[str, Any]:
