@@ -49,9 +49,12 @@ def _web(args) -> int:
         cfg = load_config(args.config or DEFAULT_CONFIG)
     data_dir = Path(args.data) if args.data else Path(cfg.cell.data_dir)
 
-    import uvicorn
+    try:
+        import uvicorn
 
-    from cell.web.app import WebSettings, create_app
+        from cell.web.app import WebSettings, create_app
+    except ImportError as exc:  # installed without the web extra
+        raise UserError(f"cell web needs FastAPI and uvicorn ({exc}): run scripts/install.sh, or pip install -e '.[web]'")
     app = create_app(WebSettings(data_dir=data_dir, host=args.host, token=token, cfg=cfg))
     sock = _listen(args.host, args.port)
     host, port = sock.getsockname()[:2]
