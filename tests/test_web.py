@@ -246,3 +246,14 @@ def test_the_model_history_lists_each_retrain_with_n_rmse_interval_and_promotion
     wide, narrow = rmse_interval(20.0, 10), rmse_interval(20.0, 1000)
     assert wide[1] - wide[0] > 3 * (narrow[1] - narrow[0])
     assert rmse_interval(20.0, 1) is None and rmse_interval(None, 50) is None
+
+
+def test_a_port_in_use_is_one_line_exit_1(tmp_path, capsys):
+    import socket
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen(1)
+        port = taken.getsockname()[1]
+        assert main(["web", "--data", str(tmp_path), "--port", str(port)]) == 1
+    err = capsys.readouterr().err
+    assert f"cannot listen on 127.0.0.1:{port}" in err and len(err.strip().splitlines()) == 1
