@@ -21,7 +21,9 @@ from conftest import ROOT, instant_dict, wait_for, write_config
 
 CHROMIUM = "/usr/bin/chromium"
 TOKEN = "browser-test-token-0123456789abcdef"
-pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="no /usr/bin/chromium (scripts/install.sh installs it)")
+# Skipped on a machine without the browser, but never in CI, where scripts/install.sh must have installed it.
+pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists() and not os.environ.get("CI"),
+                                reason="no /usr/bin/chromium (scripts/install.sh installs it)")
 
 
 def _stop(p: subprocess.Popen) -> None:
