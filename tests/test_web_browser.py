@@ -171,6 +171,14 @@ def test_a_screenshot_of_the_page_is_kept(page, tmp_path_factory):
     page.screenshot(path=str(shot), full_page=True)
     assert shot.stat().st_size > 20_000 and shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     print(f"screenshot: {shot}")
+    page.set_viewport_size({"width": 768, "height": 1024})  # a tablet held upright: one column, big buttons
+    try:
+        boxes = [b.bounding_box() for b in page.locator("button.cmd[data-cmd]").all()]
+        assert len(boxes) == 5 and all(b["height"] >= 48 and b["width"] >= 120 for b in boxes)
+        assert all(b["x"] + b["width"] <= 768 for b in boxes)  # nothing off the screen's side
+        page.screenshot(path=str(shot.with_name("web-portrait.png")), full_page=True)
+    finally:
+        page.set_viewport_size({"width": 1280, "height": 900})
     if os.environ.get("DBP_WEB_SCREENSHOT"):
         shutil.copyfile(shot, os.environ["DBP_WEB_SCREENSHOT"])
 
