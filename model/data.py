@@ -45,9 +45,13 @@ def connect_ro(root: Path) -> sqlite3.Connection:
 
 
 def open_store(root: str | Path) -> StoreReader:
+    """A store, or an export of one (`model.export`: LeRobot or plain Parquet), read-only; both give the
+    same rows, so training on either is the same."""
+    from model.export import ExportError, ExportReader, export_format
+
     try:
-        return StoreReader.open(root)
-    except StoreError as exc:
+        return ExportReader.open(root) if export_format(root) else StoreReader.open(root)
+    except (StoreError, ExportError) as exc:
         raise DataError(str(exc)) from None
 
 
@@ -187,11 +191,17 @@ def sensor_at(depth: np.ndarray, u: float, v: float, max_radius: int = 8) -> flo
 
 
 def load_frame(record: dict) -> tuple[np.ndarray, np.ndarray]:
+    from model.export import ExportError, is_frame_locator
+    from model.export import read_frame as read_export_frame
+
     path = Path(record["root"]) / record["frame_file"]
     try:
-        arrays = read_frame(record["root"], record["frame_file"], keys=("rgb", "depth"))
+        if is_frame_locator(record["frame_file"]):  # a row of an export's data file
+            arrays = read_export_frame(record["root"], record["frame_file"])
+        else:
+            arrays = read_frame(record["root"], record["frame_file"], keys=("rgb", "depth"))
         return arrays["rgb"], arrays["depth"]
-    except (OSError, KeyError, ValueError) as exc:
+    except (OSError, KeyError, ValueError, ExportError) as exc:
         raise DataError(f"record {record['uid']} of {record['root']}: cannot read frame {path} ({exc})") from None
 
 
