@@ -30,9 +30,10 @@ COLLECTION_SEED_STRIDE = 100_003  # sim seed of training collection k: seed + k 
 TEST_SEED_OFFSET = 7_000_001  # sim seed of the test collection: seed + offset
 
 
-def made_here(d: Path) -> Path:
-    """The marker beside directory `d` saying a benchmark made it (beside, not in: a store refuses foreign files)."""
-    return d.parent / f".{d.name}.made-by-benchmark"
+def made_here(d: Path, by: str = "benchmark") -> Path:
+    """The marker beside directory `d` saying a benchmark (or `by`: an export) made it (beside, not in: a store
+    refuses foreign files)."""
+    return d.parent / f".{d.name}.made-by-{by}"
 
 
 def fresh_dir(d: Path) -> Path:
@@ -50,17 +51,17 @@ def fresh_dir(d: Path) -> Path:
     return d
 
 
-def bench_out(d: Path) -> Path:
-    """`d` as a resumable benchmark run's output directory: made and marked when absent or empty, reused when a
-    benchmark made it. A directory holding anything else is refused untouched: the run writes results.json,
-    report.md and figures into it, over whatever files of those names it holds."""
+def bench_out(d: Path, by: str = "benchmark") -> Path:
+    """`d` as a resumable benchmark run's output directory (or `by`'s: an export's): made and marked when absent or
+    empty, reused when a benchmark made it. A directory holding anything else is refused untouched: the run writes
+    results.json, report.md and figures into it, over whatever files of those names it holds."""
     d = Path(d)
-    if not made_here(d).is_file():
+    if not made_here(d, by).is_file():
         if d.exists() and (not d.is_dir() or any(d.iterdir())):
-            raise FileExistsError(f"{d} exists and no benchmark made it (no {made_here(d).name} beside it): move it "
+            raise FileExistsError(f"{d} exists and no {by} made it (no {made_here(d, by).name} beside it): move it "
                                   "away or choose another --out")
         d.mkdir(parents=True, exist_ok=True)
-        made_here(d).write_text("made by a benchmark, which may empty the directory on a rerun\n")
+        made_here(d, by).write_text(f"made by a {by}, which may empty the directory on a rerun\n")
     return d
 
 

@@ -1,4 +1,4 @@
-"""`cell data info` and `cell data verify`."""
+"""`cell data info`, `verify` and `recover` (`export` and `view` are in export_cmds.py)."""
 
 from __future__ import annotations
 
@@ -97,3 +97,6 @@ def register(sub) -> None:
                                         "(a damaged or lost database); the cell must be stopped")
     q.add_argument("dir", help="the store directory")
     q.set_defaults(func=_recover)
+    from cell.commands.export_cmds import register_data
+
+    register_data(dsub)

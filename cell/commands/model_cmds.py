@@ -36,12 +36,14 @@ def _mm(x) -> str:
 
 def _train(args) -> int:
     from model.data import DataError
+    from model.export import export_format
     from model.train import EXIT_CONFIG, EXIT_DATA, run
     from model.train_args import command_line
 
-    for d in args.data:
-        if not (Path(d) / "store.sqlite").is_file():
-            raise UserError(f"{d}: not a dataset store (no store.sqlite)", status=EXIT_DATA)
+    for d in args.data:  # a store, or an export of one (`cell data export`): training reads both alike
+        if not (Path(d) / "store.sqlite").is_file() and not export_format(d):
+            raise UserError(f"{d}: not a dataset store (no store.sqlite) nor an export of one (no export.json)",
+                            status=EXIT_DATA)
     cfg = _train_config(args)
     if args.nproc > 1:  # one process per device (or CPU share) under torchrun, DistributedDataParallel
         cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={args.nproc}",
@@ -155,7 +157,7 @@ def _predict(args) -> int:
 def register(sub) -> None:
     from model.train_args import add_arguments  # `cell train` is model.train's command line, plus --nproc
 
-    p = sub.add_parser("train", help="train the DbP model on a store (or several) and register it")
+    p = sub.add_parser("train", help="train the DbP model on a store (or several, or exports of them) and register it")
     add_arguments(p, config_help="cell config whose training: section to use, validated whole "
                                  "(default: built-in defaults)")
     p.add_argument("--nproc", type=int, default=1, help="processes (DistributedDataParallel via torchrun)")

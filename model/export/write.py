@@ -58,6 +58,7 @@ CHUNK_FILES = 1000  # LeRobot's DEFAULT_CHUNK_SIZE: files per chunk directory
 PARTIAL_MARK = ".export-partial"
 EXPORT_META = "export.json"
 PLAIN_TABLE = "pokes.parquet"
+OWN_NAMES = {"data", "meta", "frames", "README.md", EXPORT_META, PLAIN_TABLE}  # what an export folder holds
 
 
 def partial_dir(out: Path) -> Path:
@@ -225,6 +226,9 @@ def export(source: str | Path, out: str | Path, fmt: str = "lerobot",
         raise ExportError(f"format {fmt!r}: must be one of {', '.join(FORMATS)}")
     source, out = Path(source), Path(out)
     t0 = time.monotonic()
+    foreign = sorted(p.name for p in out.iterdir() if p.name not in OWN_NAMES) if out.is_dir() else []
+    if foreign:  # a re-export replaces the folder whole: never what someone put beside the data
+        raise ExportError(f"{out} holds files no export wrote ({', '.join(foreign[:5])}): move them away first")
     tmp = partial_dir(out)
     if tmp.exists():
         if not (tmp / PARTIAL_MARK).is_file():
