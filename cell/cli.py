@@ -16,6 +16,7 @@ COMMAND_MODULES = [
     "cell.commands.basic",
     "cell.commands.run_cmds",
     "cell.commands.data_cmds",
+    "cell.commands.view_cmd",
     "cell.commands.arm_cmds",
     "cell.commands.camera_cmds",
     "cell.commands.model_cmds",

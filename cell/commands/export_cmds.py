@@ -67,7 +67,7 @@ def _view(args) -> int:
         raise UserError("cell data view: give --rerun (the only viewer so far)", 2)
     n = _count(Path(args.dir))
     with progress_bar(n, "replay") as bar:
-        logged = replay(Path(args.dir), save=args.save, progress=bar.update)
+        logged = replay(Path(args.dir), save=args.save, model=args.model, progress=bar.update)
     print(f"{args.dir}: {logged} pokes logged" + (f" to {args.save}" if args.save else " to the Rerun viewer"))
     return 0
 
@@ -86,4 +86,5 @@ def register_data(dsub) -> None:
     q.add_argument("dir", help="a store or an export")
     q.add_argument("--rerun", action="store_true", help="log to Rerun (spawns its viewer unless --save)")
     q.add_argument("--save", metavar="FILE.rrd", help="write the recording to FILE.rrd instead of showing it")
+    q.add_argument("--model", help="also log this model's depth and sigma (a model file, registry or data directory)")
     q.set_defaults(func=_view)
