@@ -104,11 +104,13 @@ def arrow_schema(features: dict[str, dict]):
 
 # -------------------------------------------------------------------------------------- conversions
 def png_bytes(rgb: np.ndarray) -> bytes:
-    import PIL.Image
+    """Lossless PNG at zlib level 1 (LeRobot's default); OpenCV's encoder, a few times faster than PIL's."""
+    import cv2
 
-    buf = io.BytesIO()
-    PIL.Image.fromarray(np.ascontiguousarray(rgb)).save(buf, format="PNG", compress_level=1)  # LeRobot's level
-    return buf.getvalue()
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise ExportError(f"cannot encode a {rgb.shape} image as PNG")
+    return buf.tobytes()
 
 
 def tiff_bytes(depth: np.ndarray) -> bytes:

@@ -15,16 +15,29 @@ class RunningStats:
     def __init__(self):
         self.n = self.sum = self.sumsq = self.min = self.max = None
 
-    def add(self, x: np.ndarray, axis=None) -> None:
-        """`x`: one value (any shape); for images (H, W, C) give axis=(0, 1) to reduce to channels."""
+    def add(self, x) -> None:
+        """One value of a numeric feature (a scalar or an array), per element; NaN left out."""
         x = np.asarray(x, np.float64)
         ok = np.isfinite(x)
-        if axis is not None:
-            n, s, ss = ok.sum(axis), np.where(ok, x, 0).sum(axis), np.where(ok, x * x, 0).sum(axis)
-            lo, hi = np.where(ok, x, np.inf).min(axis), np.where(ok, x, -np.inf).max(axis)
-        else:
-            n, s, ss = ok.astype(np.int64), np.where(ok, x, 0), np.where(ok, x * x, 0)
-            lo, hi = np.where(ok, x, np.inf), np.where(ok, x, -np.inf)
+        self._merge(ok.astype(np.int64), np.where(ok, x, 0), np.where(ok, x * x, 0), np.where(ok, x, np.inf),
+                    np.where(ok, x, -np.inf))
+
+    def add_rgb(self, rgb: np.ndarray) -> None:
+        """An H x W x 3 uint8 image, per channel, exactly, from each channel's histogram (fast at 640 x 480)."""
+        levels = np.arange(256, dtype=np.float64)
+        hists = [np.bincount(rgb[..., c].ravel(), minlength=256) for c in range(3)]
+        nz = [np.flatnonzero(h) for h in hists]
+        self._merge(np.array([h.sum() for h in hists]), np.array([h @ levels for h in hists]),
+                    np.array([h @ (levels * levels) for h in hists]), np.array([z[0] for z in nz], float),
+                    np.array([z[-1] for z in nz], float))
+
+    def add_depth(self, depth: np.ndarray) -> None:
+        """An H x W depth map, as one channel; holes (NaN, 0) left out."""
+        d = depth[np.isfinite(depth) & (depth > 0)].astype(np.float64)
+        if d.size:
+            self._merge(np.array([d.size]), np.array([d.sum()]), np.array([d @ d]), np.array([d.min()]), np.array([d.max()]))
+
+    def _merge(self, n, s, ss, lo, hi) -> None:
         if self.n is None:
             self.n, self.sum, self.sumsq, self.min, self.max = n, s, ss, lo, hi
             return

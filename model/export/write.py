@@ -89,11 +89,14 @@ class _Table:
     """A Parquet file written in row groups of about GROUP_BYTES."""
 
     def __init__(self, path: Path, schema):
+        import pyarrow as pa
         import pyarrow.parquet as pq
 
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path, self.schema = path, schema
-        self.writer = pq.ParquetWriter(path, schema, compression="snappy")
+        # No dictionary for the images: no two are alike, and looking for repeats costs time.
+        plain = [f.name for f in schema if not pa.types.is_struct(f.type)]
+        self.writer = pq.ParquetWriter(path, schema, compression="snappy", use_dictionary=plain)
         self.rows: list[dict] = []
         self.nbytes = 0
 
@@ -155,9 +158,9 @@ class LeRobotWriter:
         self.table.add(values, len(values[RGB]["bytes"]) + len(values[DEPTH]["bytes"]))
         for k, acc in self.stats.items():
             if k == RGB:
-                acc.add(rgb.reshape(-1, 3), axis=0)
+                acc.add_rgb(rgb)
             elif k == DEPTH:
-                acc.add(depth.reshape(-1, 1), axis=0)
+                acc.add_depth(depth)
             elif values.get(k) is not None:
                 acc.add(values[k])
         ep["length"] += 1
