@@ -56,7 +56,7 @@ def _check_record_columns(got: dict, row: dict):
         elif isinstance(row[name], float):
             assert value == row[name] and isinstance(value, float), name  # float64: bit for bit
         else:
-            assert np.array_equal(np.asarray(value), np.asarray(row[name])), name
+            assert np.array_equal(np.ravel(value), np.ravel(row[name])), name  # T_base_cam: 16, row-major
 
 
 def test_lerobot_export_loads_with_datasets_every_feature_as_in_the_store(store, lerobot, tmp_path):
@@ -75,7 +75,7 @@ def test_lerobot_export_loads_with_datasets_every_feature_as_in_the_store(store,
         assert depth.dtype == np.float32 and depth.shape == (H, W)
         assert np.array_equal(depth, fr["depth"], equal_nan=True) and np.isnan(depth).any()  # lossless, holes kept
         _check_record_columns(got, row)
-        assert np.asarray(got["T_base_cam"]).shape == (4, 4) and len(got["q"]) == 6 and len(got["contact"] or [0] * 3) == 3
+        assert len(got["T_base_cam"]) == 16 and len(got["q"]) == 6 and len(got["contact"] or [0] * 3) == 3
         ep = episodes.setdefault(row["episode"], len(episodes))
         assert (got["index"], got["episode_index"], got["task_index"]) == (i, ep, 0)
         assert got["frame_index"] == sum(r["episode"] == row["episode"] for r in rows[:i])
@@ -98,7 +98,7 @@ def test_lerobot_metadata_has_the_keys_and_structure_lerobot_reads(store, lerobo
         assert feats[k]["dtype"] == dtype and feats[k]["shape"] == [1]
     assert feats[RGB] == {"dtype": "image", "shape": [H, W, 3], "names": ["height", "width", "channels"]}
     assert feats[DEPTH]["dtype"] == "image" and feats[DEPTH]["info"] == {"is_depth_map": True, "depth_unit": "m"}
-    assert feats["T_base_cam"]["shape"] == [4, 4] and feats["q"]["shape"] == [6] and feats["split"]["dtype"] == "string"
+    assert feats["T_base_cam"]["shape"] == [16] and feats["q"]["shape"] == [6] and feats["split"]["dtype"] == "string"
     for name, f in feats.items():  # every feature has what LeRobot's get_hf_features_from_features reads
         assert {"dtype", "shape", "names"} <= set(f), name
     schema = pq.read_schema(lerobot / "data/chunk-000/file-000.parquet")
@@ -189,3 +189,17 @@ def test_cell_train_on_an_export_gives_the_same_metrics_as_on_the_store(store, l
     assert cell_main(["train", "--data", str(lerobot), "--out", str(tmp_path / "c"), "--no-registry", *sets]) == 0
     m = a["metrics"]
     assert f"val: RMSE {m['val_rmse_mm']:.1f} mm, MAE {m['val_mae_mm']:.1f} mm over {m['val_n']} picks" in capsys.readouterr().out
+
+
+def test_rerun_reads_the_export_as_a_lerobot_v3_dataset(lerobot):
+    """A second, independent reader of LeRobot's format: Rerun's (rerun.experimental.LeRobotReader)."""
+    from rerun.experimental import LeRobotReader
+
+    reader = LeRobotReader(lerobot)
+    assert reader.version == "v3" and reader.episodes() == list(range(21))
+    lengths = [e["length"] for e in pq.read_table(lerobot / "meta/episodes/chunk-000/file-000.parquet").to_pylist()]
+    for episode in (0, 20):
+        rows = {}
+        for chunk in reader.stream(episode).to_chunks():
+            rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+        assert rows[f"/{RGB}"] == rows[f"/{DEPTH}"] == rows["/z_cam"] == lengths[episode], episode

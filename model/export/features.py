@@ -28,7 +28,10 @@ TASK = "pick an item from the bin with the suction tool (one poke per frame)"
 RGB, DEPTH = "observation.images.rgb", "observation.images.depth"
 STORE_ID = "store_id"
 NOT_EXPORTED = ("frame_file", "frame_sha256")  # the store's bookkeeping: the export carries the images
-ARRAY_SHAPES = {"T_base_cam": (4, 4), "contact": (3,), "q": None}  # JSON arrays -> float64 lists (q: per joint)
+# JSON arrays -> fixed-size float64 lists (q: one per joint). T_base_cam is flattened row-major to 16, as LeRobot's
+# features are vectors (Rerun's LeRobot reader, for one, reads no nested lists); `store_row` gives it back 4 x 4.
+ARRAY_SHAPES = {"T_base_cam": (16,), "contact": (3,), "q": None}
+ARRAY_NAMES = {"T_base_cam": [f"r{r}c{c}" for r in range(4) for c in range(4)], "contact": ["x", "y", "z"]}
 LEROBOT_INDEX = {"timestamp": "float32", "frame_index": "int64", "episode_index": "int64", "index": "int64",
                  "task_index": "int64"}
 _SQL_DTYPE = {"REAL": "float64", "INTEGER": "int64", "TEXT": "string"}
@@ -48,7 +51,7 @@ def record_features(q_joints: int | None) -> dict[str, dict]:
             shape = ARRAY_SHAPES[name] or (q_joints or 0,)
             if name == "q" and not q_joints:
                 continue  # no record has joint angles
-            names = [f"joint_{i}" for i in range(shape[0])] if name == "q" else (["x", "y", "z"] if name == "contact" else None)
+            names = [f"joint_{i}" for i in range(shape[0])] if name == "q" else ARRAY_NAMES[name]
             feats[name] = {"dtype": "float64", "shape": list(shape), "names": names}
         else:
             feats[name] = {"dtype": _SQL_DTYPE[sql.split()[0]], "shape": [1], "names": None}
@@ -136,7 +139,7 @@ def record_values(row: dict[str, Any], features: dict[str, dict]) -> dict[str, A
             continue
         value = row.get(name)
         if name in ARRAY_SHAPES and value is not None:
-            arr = np.asarray(value, np.float64)
+            arr = np.asarray(value, np.float64).reshape(-1)
             if list(arr.shape) != features[name]["shape"]:
                 raise ExportError(f"record {row['uid']}: {name} has shape {list(arr.shape)}, the export's is "
                                   f"{features[name]['shape']} (one export holds one robot's records)")
@@ -158,6 +161,6 @@ def store_row(values: dict[str, Any]) -> dict[str, Any]:
         if name in JSON_COLUMNS and isinstance(value, str):
             value = json.loads(value)
         elif name in ARRAY_SHAPES and value is not None:
-            value = np.asarray(value, np.float64).tolist()
+            value = np.asarray(value, np.float64).reshape((4, 4) if name == "T_base_cam" else -1).tolist()
         row[name] = value
     return row

@@ -27,15 +27,16 @@ class RunningStats:
         levels = np.arange(256, dtype=np.float64)
         hists = [np.bincount(rgb[..., c].ravel(), minlength=256) for c in range(3)]
         nz = [np.flatnonzero(h) for h in hists]
-        self._merge(np.array([h.sum() for h in hists]), np.array([h @ levels for h in hists]),
-                    np.array([h @ (levels * levels) for h in hists]), np.array([z[0] for z in nz], float),
+        # Sums of products, not `@`: BLAS's threads cost milliseconds per call on a busy host.
+        self._merge(np.array([h.sum() for h in hists]), np.array([(h * levels).sum() for h in hists]),
+                    np.array([(h * levels * levels).sum() for h in hists]), np.array([z[0] for z in nz], float),
                     np.array([z[-1] for z in nz], float))
 
     def add_depth(self, depth: np.ndarray) -> None:
         """An H x W depth map, as one channel; holes (NaN, 0) left out."""
         d = depth[np.isfinite(depth) & (depth > 0)].astype(np.float64)
         if d.size:
-            self._merge(np.array([d.size]), np.array([d.sum()]), np.array([d @ d]), np.array([d.min()]), np.array([d.max()]))
+            self._merge(np.array([d.size]), np.array([d.sum()]), np.array([(d * d).sum()]), np.array([d.min()]), np.array([d.max()]))
 
     def _merge(self, n, s, ss, lo, hi) -> None:
         if self.n is None:

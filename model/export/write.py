@@ -22,7 +22,6 @@ Plain layout:
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import time
@@ -74,15 +73,18 @@ def _rows(store: StoreReader):
 
 def _first_shape(store: StoreReader) -> tuple[int, int, int | None]:
     """(height, width, joints) of the store's records; one export holds one camera and one robot."""
-    first = store.rows(["height", "width"], limit=1)
-    if not first:
+    sizes, joints, after = set(), None, 0
+    while rows := store.rows(("id", "height", "width", "q"), after_id=after, limit=PAGE * 16):
+        sizes |= {(r["height"], r["width"]) for r in rows}
+        joints = joints or next((len(r["q"]) for r in rows if r["q"] is not None), None)
+        after = rows[-1]["id"]
+    if not sizes:
         raise ExportError(f"{store.root}: the store holds no records")
-    sizes = store._db.execute("SELECT DISTINCT height, width FROM records").fetchall()
     if len(sizes) > 1:
-        raise ExportError(f"{store.root}: records of {len(sizes)} image sizes ({', '.join(f'{w}x{h}' for h, w in sizes)}): "
-                          "an export holds one camera's")
-    q = store._db.execute("SELECT q FROM records WHERE q IS NOT NULL LIMIT 1").fetchone()
-    return first[0]["height"], first[0]["width"], len(json.loads(q[0])) if q else None
+        raise ExportError(f"{store.root}: records of {len(sizes)} image sizes "
+                          f"({', '.join(f'{w}x{h}' for h, w in sorted(sizes))}): an export holds one camera's")
+    (h, w), = sizes
+    return h, w, joints
 
 
 class _Table:
