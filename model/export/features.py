@@ -117,11 +117,13 @@ def png_bytes(rgb: np.ndarray) -> bytes:
 
 
 def tiff_bytes(depth: np.ndarray) -> bytes:
-    import PIL.Image
+    """A 32-bit float TIFF, uncompressed (as LeRobot writes raw depth maps); OpenCV's encoder, far faster than PIL's."""
+    import cv2
 
-    buf = io.BytesIO()
-    PIL.Image.fromarray(np.ascontiguousarray(depth, dtype=np.float32)).save(buf, format="TIFF", compression="raw")
-    return buf.getvalue()
+    ok, buf = cv2.imencode(".tiff", np.ascontiguousarray(depth, dtype=np.float32), [cv2.IMWRITE_TIFF_COMPRESSION, 1])
+    if not ok:
+        raise ExportError(f"cannot encode a {depth.shape} depth map as TIFF")
+    return buf.tobytes()
 
 
 def decode_image(data: bytes) -> np.ndarray:

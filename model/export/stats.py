@@ -12,15 +12,26 @@ import numpy as np
 class RunningStats:
     """Exact min / max / mean / std over everything `add`ed, per element (or per channel for images)."""
 
+    BATCH = 1024  # values of a numeric feature reduced at once (per-value numpy calls cost more than the sums)
+
     def __init__(self):
         self.n = self.sum = self.sumsq = self.min = self.max = None
+        self._pending: list = []
 
     def add(self, x) -> None:
         """One value of a numeric feature (a scalar or an array), per element; NaN left out."""
-        x = np.asarray(x, np.float64)
+        self._pending.append(x)
+        if len(self._pending) >= self.BATCH:
+            self.reduce()
+
+    def reduce(self) -> None:
+        if not self._pending:
+            return
+        x = np.asarray(self._pending, np.float64)
+        self._pending = []
         ok = np.isfinite(x)
-        self._merge(ok.astype(np.int64), np.where(ok, x, 0), np.where(ok, x * x, 0), np.where(ok, x, np.inf),
-                    np.where(ok, x, -np.inf))
+        self._merge(ok.sum(0), np.where(ok, x, 0).sum(0), np.where(ok, x * x, 0).sum(0),
+                    np.where(ok, x, np.inf).min(0), np.where(ok, x, -np.inf).max(0))
 
     def add_rgb(self, rgb: np.ndarray) -> None:
         """An H x W x 3 uint8 image, per channel, exactly, from each channel's histogram (fast at 640 x 480)."""
@@ -46,6 +57,7 @@ class RunningStats:
         self.min, self.max = np.minimum(self.min, lo), np.maximum(self.max, hi)
 
     def to_dict(self, scale: float = 1.0, image: bool = False) -> dict:
+        self.reduce()
         n = np.maximum(self.n, 1)
         mean = self.sum / n
         std = np.sqrt(np.maximum(self.sumsq / n - mean * mean, 0))

@@ -25,6 +25,7 @@ from __future__ import annotations
 import os
 import shutil
 import time
+import zipfile
 from collections.abc import Callable
 from pathlib import Path
 
@@ -181,6 +182,7 @@ class LeRobotWriter:
         pd.DataFrame({"task_index": [0]}, index=pd.Index([TASK], name="task")).to_parquet(meta / "tasks.parquet")
         stats = {}
         for k, acc in self.stats.items():
+            acc.reduce()
             if acc.n is not None and np.max(acc.n) > 0:
                 image = self.features[k]["dtype"] == "image"
                 stats[k] = acc.to_dict(scale=255.0 if k == RGB else 1.0, image=image)
@@ -193,6 +195,15 @@ class LeRobotWriter:
                 "features": self.features}
         atomic_write_json(meta / "info.json", info)
         return info
+
+
+def write_npz(path: Path, **arrays: np.ndarray) -> None:
+    """What `np.savez_compressed` writes (np.load reads it), at zlib level 1: its default level 6 took 4x as long at
+    640 x 480 for 0.4 % less."""
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as z:
+        for name, a in arrays.items():
+            with z.open(f"{name}.npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(a), allow_pickle=False)
 
 
 class PlainWriter:
@@ -210,7 +221,7 @@ class PlainWriter:
         stem = f"frames/{int(row['episode']):05d}/{row['uid']}"
         (self.root / stem).parent.mkdir(parents=True, exist_ok=True)
         (self.root / f"{stem}.png").write_bytes(png_bytes(rgb))
-        np.savez_compressed(self.root / f"{stem}.depth.npz", depth=depth.astype(np.float32, copy=False))
+        write_npz(self.root / f"{stem}.depth.npz", depth=depth.astype(np.float32, copy=False))
         self.table.add({**record_values(row, self.features), "rgb_file": f"{stem}.png", "depth_file": f"{stem}.depth.npz"})
         self.frames += 1
         self.episodes.add(row["episode"])
