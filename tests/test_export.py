@@ -12,7 +12,7 @@ from cell.cli import main as cell_main
 from model.export import ExportError, ExportReader, export
 from model.export.card import column_meanings
 from model.export.features import DEPTH, NOT_EXPORTED, RGB, STORE_ID
-from model.synthetic import write_synthetic_store
+from model.synthetic import synthetic_records, write_synthetic_store
 from store import COLUMNS, JSON_COLUMNS, Store, read_frame
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
@@ -24,7 +24,7 @@ def store(tmp_path_factory):
     d = tmp_path_factory.mktemp("pokes") / "store"
     with Store.open(d, cell_id="synthetic") as s:
         write_synthetic_store(s, 100, width=W, height=H, pokes_per_episode=5)  # 20 episodes, test: 9 and 19
-        meta, rgb, depth, *_ = next(__import__("model.synthetic", fromlist=["x"]).synthetic_records(1, width=W, height=H, seed=9))
+        meta, rgb, depth, *_ = next(synthetic_records(1, width=W, height=H, seed=9))
         s.append({**meta, "uid": "f" * 32, "episode": 20, "g_u": None, "g_v": None, "z": None, "z_cam": None,
                   "contact": None, "gt_z_cam": None, "reason": "travel_limit", "y": 0}, rgb, depth)  # nulls
     return d
@@ -133,6 +133,7 @@ def test_plain_parquet_export_reads_with_pyarrow_and_numpy(store, tmp_path):
     rows, frames = _store_rows(store)
     assert len(table) == len(rows)
     import PIL.Image
+
     for got, row, fr in zip(table, rows, frames):
         _check_record_columns(got, row)
         assert np.array_equal(np.array(PIL.Image.open(out / got["rgb_file"])), fr["rgb"])
@@ -160,8 +161,9 @@ def test_export_refuses_a_folder_it_did_not_make_and_replaces_its_own(store, tmp
 
 def test_a_failed_export_leaves_out_untouched(store, tmp_path):
     """A frame that does not match its hash stops the export; OUT is as it was, no partial folder is left."""
-    copy = tmp_path / "copy"
     import shutil
+
+    copy = tmp_path / "copy"
     shutil.copytree(store, copy)
     rows, _ = _store_rows(copy)
     (copy / rows[50]["frame_file"]).write_bytes(b"damaged")
