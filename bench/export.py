@@ -7,6 +7,7 @@ then `--big` pokes at 32 x 32 and a tenth of them, each exported in a fresh proc
 memory that stays flat while the store grows tenfold is what streaming means here.
 """
 import argparse
+import importlib
 import json
 import resource
 import shutil
@@ -58,13 +59,15 @@ def export_in_process(src: Path, out: Path, fmt: str) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pokes", type=int, default=300, help="pokes per store for the rates (default 300)")
-    ap.add_argument("--big", type=int, default=20000, help="pokes of the memory test's large store (default 20000)")
+    ap.add_argument("--big", type=int, default=20000, help="pokes of the memory test's large store (default 20000; 0: none)")
     ap.add_argument("--work", help="scratch folder (default: a temporary one on /dev/shm where there is one)")
     ap.add_argument("--worker", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
         worker(*args.worker)
         return 0
+    for name in ("cv2", "pandas", "pyarrow.parquet", "PIL.Image"):  # before timing: a first export pays for them
+        importlib.import_module(name)
     base = Path(args.work) if args.work else Path(tempfile.mkdtemp(dir="/dev/shm" if Path("/dev/shm").is_dir() else None))
     try:
         print(f"{'size':>9} {'format':>8} {'pokes':>6} {'pokes/s':>8} {'MB':>8} {'store MB':>9} {'ratio':>6}")
@@ -78,8 +81,9 @@ def main() -> int:
                 print(f"{w}x{h:<5} {fmt:>8} {res['frames']:>6} {rate:>8.1f} {res['bytes'] / 1e6:>8.1f} {store_mb:>9.1f} "
                       f"{res['bytes'] / 1e6 / store_mb:>6.2f}")
             shutil.rmtree(src)
-        print(f"\npeak RSS of an export in a fresh process (32x32 px), as the store grows {args.big // (args.big // 10)}x:")
-        for n in (args.big // 10, args.big):
+        if args.big:
+            print("\npeak RSS of an export in a fresh process (32x32 px), as the store grows 10x:")
+        for n in (args.big // 10, args.big) if args.big else ():
             src = make_store(base / f"store_{n}", n, 32, 32, per_episode=100)
             for fmt in ("lerobot", "parquet"):
                 res = export_in_process(src, base / f"{fmt}_{n}", fmt)
