@@ -12,6 +12,7 @@ the pick loop is never called, waited on or slowed beyond what any reader of its
     world/tooltip                     the tooltip's contact points of the episode so far (base frame, m)
     world/camera                      T_base_cam and the pinhole of the camera (static)
     status/success_rate, status/picks the running success rate and count
+    status/state                      `cell view`: the daemon's state as its control socket reports it, on each change
 Timelines: `poke` (the store's record id), `time` (the poke's UNIX time), `episode`.
 """
 
@@ -132,6 +133,19 @@ def replay(root: Path, save: str | Path | None = None, model: str | Path | None 
         rec.disconnect()
 
 
+def daemon_state(data_dir: Path) -> str | None:
+    """The running daemon's state line (`cell status`'s first), or None with no daemon answering."""
+    from cell.control import ControlError, request, socket_path
+
+    if not socket_path(data_dir).exists():
+        return None
+    try:
+        s = request(data_dir, "status", timeout=1.0)
+    except ControlError:
+        return None
+    return f"{s.get('state')}" + (f" ({s['reason']})" if s.get("reason") else "") + f", episode {s.get('episode')}"
+
+
 def follow(data_dir: Path, save: str | Path | None = None, poll_s: float = 1.0, max_pokes: int | None = None,
            until: Callable[[], bool] | None = None, progress: Callable[[int], None] | None = None) -> int:
     """Log a cell's store as it grows: what is there, then each new record as it lands (polled read-only every
@@ -140,7 +154,7 @@ def follow(data_dir: Path, save: str | Path | None = None, poll_s: float = 1.0, 
     from model.data import open_store
 
     rec = recording(save, f"live:{Path(data_dir).resolve()}")
-    logger, last, n, model_mtime = PokeLogger(rec), 0, 0, None
+    logger, last, n, model_mtime, state = PokeLogger(rec), 0, 0, None, None
     current = Path(data_dir) / "registry" / "current.json"
     try:
         while True:
@@ -154,6 +168,12 @@ def follow(data_dir: Path, save: str | Path | None = None, poll_s: float = 1.0, 
             if rows:
                 n += _log_rows(logger, data_dir, rows, progress)
                 last = rows[-1]["id"]
+            now = daemon_state(data_dir)
+            if now is not None and now != state:
+                import rerun as rr
+
+                rec.log("status/state", rr.TextLog(now))
+                state = now
             if (max_pokes is not None and n >= max_pokes) or (until is not None and until()):
                 return n
             time.sleep(poll_s)

@@ -74,8 +74,12 @@ def test_cell_view_follows_records_as_they_land(store, tmp_path):
     record, and stops after --max-pokes."""
     import shutil
 
+    from cell.control import ControlServer
+
     live = tmp_path / "live"
     shutil.copytree(store, live)
+    states = iter(["running", "running", "paused"])  # what the daemon's status says, request by request
+    server = ControlServer(live, lambda req: {"ok": True, "state": next(states, "paused"), "episode": 3}).start()
     rrd = tmp_path / "live.rrd"
     result = {}
     viewer = threading.Thread(target=lambda: result.setdefault("rc", cell_main(
@@ -85,7 +89,9 @@ def test_cell_view_follows_records_as_they_land(store, tmp_path):
         for meta, rgb, depth, gt, seg in synthetic_records(3, width=32, height=24, seed=4, pokes_per_episode=4):
             s.append({**meta, "episode": 3}, rgb, depth, gt_depth=gt, gt_seg=seg)
     viewer.join(timeout=120)
+    server.close()
     assert not viewer.is_alive() and result["rc"] == 0
     counts, _, pokes = read_rrd(rrd)
     assert counts["/camera/rgb"] == 15 and pokes["/camera/rgb"] == list(range(1, 16))
     assert np.diff(pokes["/status/picks"]).min() == 1
+    assert 1 <= counts["/status/state"] <= 2  # logged when the state changes, not on every look
