@@ -23,6 +23,7 @@ COMMAND_MODULES = [
     "cell.commands.run_cmds",
     "cell.commands.web_cmd",
     "cell.commands.data_cmds",
+    "cell.commands.view_cmd",
     "cell.commands.arm_cmds",
     "cell.commands.camera_cmds",
     "cell.commands.model_cmds",
