@@ -95,6 +95,8 @@ class RetrainScheduler:
         # inherit it (renicing afterwards would race them; preexec_fn is unsafe in a threaded daemon).
         nice = self.cfg.retrain.nice if shutil.which("nice") else 0
         launch = ["nice", "-n", str(nice), *cmd] if nice else cmd
+        # Through the stdlib-only bootstrap: the kernel ends the trainer with the daemon, even mid-import.
+        launch = [sys.executable, "-m", "model.parent_watch", *launch]
         # Its own session: a Ctrl-C meant for the daemon's terminal does not kill a training half-way.
         self.proc = subprocess.Popen(launch, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                      start_new_session=True, cwd=os.getcwd(), env=env)

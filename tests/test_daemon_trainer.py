@@ -30,6 +30,15 @@ SLOW_TRAINER = textwrap.dedent("""
     sys.exit(mt.main(["--data", sys.argv[2], "--quiet"]))
 """)
 
+# A trainer still in its imports (torch takes seconds on a loaded cell), before any code of its own runs: the
+# pid file says it got there, the sleep stands for the rest of the imports.
+IMPORTING_TRAINER = textwrap.dedent("""
+    import os, sys, time, pathlib
+    pathlib.Path(sys.argv[1]).write_text(str(os.getpid()))
+    time.sleep(120)
+    import model.train
+""")
+
 
 def pid_alive(pid: int) -> bool:
     try:
@@ -55,6 +64,45 @@ def test_trainer_ends_when_its_daemon_is_killed(tmp_path):
         os.kill(p.pid, signal.SIGKILL)
         p.wait()
     wait_for(lambda: not pid_alive(trainer), timeout=10, what="the orphaned trainer to exit")
+
+
+def test_trainer_killed_with_its_daemon_while_still_importing(tmp_path):
+    """The daemon SIGKILLed while its trainer cannot watch it yet (bench/soak_kill.py's stale trainers): the
+    kernel ends the trainer (PR_SET_PDEATHSIG, set by the bootstrap the daemon starts it through)."""
+    (tmp_path / "trainer.py").write_text(IMPORTING_TRAINER)
+    pidfile = tmp_path / "trainer.pid"
+    d = instant_dict(tmp_path / "data")
+    d["retrain"].update(enabled=True, every=5,
+                        command=["{python}", str(tmp_path / "trainer.py"), str(pidfile), "{data}"])
+    p = start(write_config(tmp_path, d), tmp_path / "data")
+    trainer = None
+    try:
+        wait_for(lambda: pidfile.exists() and pidfile.read_text(), timeout=60, what="trainer importing")
+        trainer = int(pidfile.read_text())
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+        wait_for(lambda: not pid_alive(trainer), timeout=10, what="the trainer killed mid-import to exit")
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        if trainer is not None and pid_alive(trainer):
+            os.kill(trainer, signal.SIGKILL)
+
+
+def test_bootstrap_starts_nothing_for_a_daemon_already_gone(tmp_path):
+    """The daemon died before the bootstrap's prctl took: the trainer is not started at all."""
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    ident = identity(gone.pid)
+    gone.wait()
+    marker = tmp_path / "started"
+    r = subprocess.run([sys.executable, "-m", "model.parent_watch", sys.executable, "-c",
+                        f"open({str(marker)!r}, 'w')"], env={**os.environ, "DBP_PARENT": ident}, cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 128 + signal.SIGTERM and not marker.exists()
+    r = subprocess.run([sys.executable, "-m", "model.parent_watch", str(tmp_path / "no-such-trainer")], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 127 and len(r.stderr.strip().splitlines()) == 1 and "no-such-trainer" in r.stderr
 
 
 def test_a_stale_trainer_is_reaped_at_start(tmp_path):
