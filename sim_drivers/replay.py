@@ -39,8 +39,15 @@ from drivers.base import (
     RecordingError,
     StopReason,
 )
+from kinematics.robot import IKError
 from sim_drivers.config import ReplayArmSection, ReplayCameraSection, ReplayGripperSection
 from store import DB_NAME, FrameMismatch, FrameMissing, StoreError, StoreReader, read_frame
+
+# A recorded stop this little below a descent's end is the stop that descent makes: the recording's arm
+# stopped at its own travel limit or on the floor (with the cup compressed to that same limit), and the
+# joint angles it reported carry encoder noise (the sim's 1e-5 rad moves the tooltip ~10 um) and the IK's
+# residual. Without it, 15 of 80 floor contacts replayed as travel limits. Far below any bin's geometry.
+REACH_TOLERANCE_M = 5e-4
 
 
 class StoreTape:
@@ -303,16 +310,22 @@ class ReplayArm(Arm):
             z = self.robot.fk(np.asarray(rec["q"], float))[2, 3]
         except (TypeError, ValueError, KeyError):
             return False  # no usable contact: the descent says so
-        return bool(self.pose[2, 3] - max_travel > z + 1e-9)
+        return bool(self.pose[2, 3] - max_travel > z + REACH_TOLERANCE_M)
 
     def descend_until_contact(self, speed: float, max_travel: float, force_threshold: float,
                               gripper: Gripper | None = None) -> ContactResult:
         if self.tape._reader is not None and (self.tape.frame_record is not None or not self.tape.camera_drives) \
                 and self._ends_above(max_travel):
-            start_z = self.pose[2, 3]
-            self.pose = self.pose.copy()
-            self.pose[2, 3] = start_z - max_travel
-            return ContactResult(self.q.copy(), self.pose.copy(), 0.0, StopReason.TRAVEL_LIMIT, float(max_travel))
+            pose = self.pose.copy()
+            pose[2, 3] -= max_travel
+            # The joint angles of where the descent ends, not of where it began: a label is FK of q.
+            try:
+                q = self.robot.ik(pose, self.q)
+            except IKError as exc:
+                raise RecordingError(f"{self.tape.root}: a descent of {max_travel:.4f} m ends where the arm cannot "
+                                     f"reach ({exc})") from None
+            self.q, self.pose = q, pose
+            return ContactResult(q.copy(), pose.copy(), 0.0, StopReason.TRAVEL_LIMIT, float(max_travel))
         rec = self._next_contact()
         where = f"{self.tape.root}: record {rec['id']} ({rec['uid']})"
         try:

@@ -215,3 +215,33 @@ def test_the_loop_runs_on_a_recording_and_rebuilds_its_labels(tmp_path):
         assert a.gt_z_cam is not None and b.extra["camera_serial"] == f"replay:{cfg.cell.id}"
         for k in ("rgb", "depth", "gt_depth"):
             np.testing.assert_array_equal(aa[k], ba[k])
+
+
+def test_a_sim_recording_replays_with_every_label_it_recorded(tmp_path):
+    """Issue 22, item 4: on the MuJoCo cell the probe stops on the floor at its own travel end (the cup
+    compressed by gripper.compression), and the recorded joint angles carry encoder noise, a few um below that
+    end. The replay took each such contact for one beyond its reach: a travel_limit labelled at the travel
+    height (the joint angles of where the descent began), where the recording had a force contact."""
+    d = copy.deepcopy(sim_dict())
+    d["policy"].update(empty_detection="depth")
+    cfg = parse_config(d)
+    hw = build_hardware(cfg)
+    hw.connect()
+    try:
+        original, _ = run_loop(cfg, hw, tmp_path / "orig", 40)
+    finally:
+        hw.close()
+    floor = cfg.bins.pick.pose.xyz[2] - cfg.gripper.compression  # where the probe's travel ends
+    assert any(r.reason == "force" and r.z < floor for r in original)  # contacts just past the travel end
+    rcfg = replay_config(tmp_path / "orig", policy={"empty_detection": "depth"})
+    hw = build_hardware(rcfg)
+    hw.connect()
+    try:
+        replayed, _ = run_loop(rcfg, hw, tmp_path / "again", 100)
+    finally:
+        hw.close()
+    for a, b in zip(original, replayed):
+        assert (b.reason, b.y) == (a.reason, a.y), \
+            f"record {a.id}: recorded {a.reason} at z {a.z:.6f}, replayed {b.reason} at z {b.z:.6f}"
+        assert b.z == pytest.approx(a.z, abs=1e-9) and b.z_cam == pytest.approx(a.z_cam, abs=1e-9)
+    assert [r.extra.get("replayed_uid") for r in replayed] == [r.uid for r in original]
