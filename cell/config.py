@@ -13,10 +13,10 @@ Every section forbids unknown keys, nested ones included, so a typo is an error 
 ignored setting. A bad file raises `ConfigError` (settings.errors, the one ConfigError every package
 raises), whose message names each offending field by its dotted path; the CLI prints it and exits 2.
 
-Hostile files are refused before they cost anything: a file over `MAX_CONFIG_BYTES` is not parsed, YAML
-anchors and aliases (the "billion laughs") and nesting deeper than `MAX_YAML_DEPTH` are refused while
-parsing, and every number must be finite and within bounds that keep arrays and loops sized by the
-config small (a focal length of 1e300 px or a billion items would otherwise reach numpy).
+Hostile files are refused before they cost anything by the one bounded YAML reader (settings.yaml_read:
+regular files only, a size limit, no anchors or aliases, bounded nesting, YAML 1.2's core schema), and every
+number must be a number (not a boolean or a string), finite and within bounds that keep arrays and loops
+sized by the config small (a focal length of 1e300 px or a billion items would otherwise reach numpy).
 """
 
 from __future__ import annotations
@@ -40,6 +40,7 @@ from drivers.config import (
 from model.config import TrainConfig
 from settings.base import Angle, Coord, Point3, Pose, SafePath, Section, Seed, Vec3
 from settings.errors import ConfigError
+from settings.yaml_read import MAX_CONFIG_BYTES, MAX_YAML_DEPTH, read_yaml  # noqa: F401 (cell.config's names)
 from sim_drivers.config import (
     EmulatorCameraSection,
     InstantArmSection,
@@ -57,10 +58,6 @@ from sim_drivers.config import (
 __all__ = ["ARM_KINDS", "CAMERA_KINDS", "GRIPPER_KINDS", "ArmSection", "CameraSection", "Config", "ConfigError",
            "GripperSection", "IntrinsicsSection", "Pose", "RetrainSection", "Section", "SimSection", "TrainConfig",
            "load_config", "parse_config", "read_yaml", "write_config"]
-
-MAX_CONFIG_BYTES = 1 << 20  # 1 MiB: a config is a few KB; anything bigger is not parsed at all
-MAX_YAML_DEPTH = 32  # nesting levels (a config needs 6); deeper files are refused before they recurse
-MAX_INT_DIGITS = 40  # longer integer literals are refused before Python converts them
 
 # kind -> the section of that driver. cell.hardware has the same kinds in its table of adapters.
 CAMERA_KINDS: dict[str, type[CameraSection]] = {
@@ -241,102 +238,6 @@ class Config(Section):
 
 
 # ----------------------------------------------------------------------------------------- loading
-class _StrictLoader(yaml.SafeLoader):
-    """yaml.SafeLoader that refuses what a config never needs and an attacker would use: anchors and
-    aliases (an alias bomb expands a few hundred bytes into billions of nodes), nesting deeper than
-    MAX_YAML_DEPTH (PyYAML composes recursively), integer literals too long to convert cheaply, and
-    duplicate keys (the second silently replaced the first)."""
-
-    def __init__(self, stream):
-        super().__init__(stream)
-        self._depth = 0
-
-    def compose_node(self, parent, index):
-        event = self.peek_event()
-        if isinstance(event, yaml.AliasEvent):
-            raise yaml.composer.ComposerError(None, None, f"aliases (*{event.anchor}) are not allowed in a config",
-                                              event.start_mark)
-        if getattr(event, "anchor", None) is not None:
-            raise yaml.composer.ComposerError(None, None, f"anchors (&{event.anchor}) are not allowed in a config",
-                                              event.start_mark)
-        self._depth += 1
-        try:
-            if self._depth > MAX_YAML_DEPTH:
-                raise yaml.composer.ComposerError(None, None, f"nested more than {MAX_YAML_DEPTH} levels deep",
-                                                  event.start_mark)
-            return super().compose_node(parent, index)
-        finally:
-            self._depth -= 1
-
-    def construct_yaml_int(self, node):
-        digits = sum(c.isdigit() for c in str(node.value))
-        if digits > MAX_INT_DIGITS:
-            raise yaml.constructor.ConstructorError(None, None, f"an integer of {digits} digits is too long "
-                                                    f"(at most {MAX_INT_DIGITS})", node.start_mark)
-        return super().construct_yaml_int(node)
-
-    def construct_mapping(self, node, deep=False):
-        if isinstance(node, yaml.MappingNode):
-            seen: set = set()
-            for key_node, _ in node.value:
-                if isinstance(key_node, yaml.ScalarNode):
-                    key = (key_node.tag, key_node.value)
-                    if key in seen and key_node.tag != "tag:yaml.org,2002:merge":
-                        raise yaml.constructor.ConstructorError(
-                            None, None, f"duplicate key {key_node.value!r}", key_node.start_mark)
-                    seen.add(key)
-        return super().construct_mapping(node, deep)
-
-
-_StrictLoader.add_constructor("tag:yaml.org,2002:int", _StrictLoader.construct_yaml_int)
-
-
-def _one_line(text: Any) -> str:
-    return " ".join(str(text).split())
-
-
-def read_yaml(path: str | Path, what: str = "config file") -> Any:
-    """Parse a YAML file written by a person, with bounded cost: at most MAX_CONFIG_BYTES read (the size
-    is checked before parsing), UTF-8 text only, no anchors or aliases, at most MAX_YAML_DEPTH levels.
-    Every failure is a one-line ConfigError naming the file."""
-    path = Path(path)
-    try:
-        with open(path, "rb") as f:
-            raw = f.read(MAX_CONFIG_BYTES + 1)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such {what}") from None
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read ({exc.strerror or exc})") from None
-    if len(raw) > MAX_CONFIG_BYTES:
-        raise ConfigError(f"{path}: larger than the {MAX_CONFIG_BYTES / 2**20:g} MiB size limit for a {what} "
-                          f"(cell.config.MAX_CONFIG_BYTES): not parsed")
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"{path}: not a text {what} (invalid UTF-8 at byte {exc.start})") from None
-    try:
-        loader = _StrictLoader(text)
-        try:
-            return loader.get_single_data()
-        finally:
-            loader.dispose()
-    except yaml.MarkedYAMLError as exc:
-        mark = exc.problem_mark or exc.context_mark
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        why = ": ".join(str(part) for part in (exc.context, exc.problem) if part) or str(exc)
-        raise ConfigError(f"{path}: not valid YAML{where}: {_one_line(why)}") from None
-    except yaml.reader.ReaderError as exc:
-        char = f"#x{exc.character:04x}" if isinstance(exc.character, int) else repr(exc.character)
-        raise ConfigError(f"{path}: not a text {what} (unacceptable character {char} at position "
-                          f"{exc.position})") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML: {_one_line(exc)}") from None
-    except RecursionError:
-        raise ConfigError(f"{path}: nested too deeply to parse") from None
-    except (ValueError, TypeError, OverflowError) as exc:  # a constructor's conversion (dates, numbers)
-        raise ConfigError(f"{path}: not valid YAML: {_one_line(exc)}") from None
-
-
 def _shown(value: Any, limit: int = 60) -> str:
     text = repr(value)
     return text if len(text) <= limit else text[:limit - 3] + "..."
@@ -388,7 +289,7 @@ def parse_config(data: Any, source: str = "<config>") -> Config:
         return Config.model_validate(data)
     except ValidationError as exc:
         lines = [_describe(e) for e in exc.errors()]
-        raise ConfigError(f"{source}: invalid configuration\n  " + "\n  ".join(lines)) from None
+        raise ConfigError("\n".join(f"{source}: {line}" for line in lines)) from None  # one line a problem
 
 
 def set_dotted(d: dict, dotted: str, value) -> None:

@@ -19,10 +19,10 @@ from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import AfterValidator, ConfigDict, Field, ValidationError
+from pydantic import AfterValidator, ConfigDict, Field, ValidationError, model_validator
 from pydantic.dataclasses import dataclass
 
-from settings.base import Seed
+from settings.base import Seed, refuse_non_numbers
 from settings.errors import ConfigError  # noqa: F401 (model.config.ConfigError: the one ConfigError)
 
 
@@ -86,6 +86,12 @@ class TrainConfig:
     prior: Literal["none", "cup_min_channel", "cup_min_residual"] = "none"
     cup_diameter: _bounded(float, gt=0, le=0.2) = 0.034  # m: the prior's cup (the cell's gripper.cup_diameter)
 
+    @model_validator(mode="before")
+    @classmethod
+    def _numbers_are_numbers(cls, data):
+        """`epochs: true` in a cell config is not 1 (from_dict's own reading refuses it too)."""
+        return refuse_non_numbers(cls.__name__, cls.__pydantic_fields__, data)
+
     def problems(self) -> list[str]:
         """What the trainer refuses beyond the schema: a backbone `model.network` does not have, a device
         name torch does not know. One line each, starting with training.FIELD."""
@@ -109,7 +115,7 @@ class TrainConfig:
         unknown = sorted(set(data) - set(known), key=str)
         if unknown:
             lines = [f"training.{k}: unknown key" for k in unknown]
-            raise ConfigError("invalid training settings\n  " + "\n  ".join(lines))
+            raise ConfigError("\n".join(lines))
         bad, clean = [], {}
         for k, v in data.items():
             try:
@@ -124,7 +130,7 @@ class TrainConfig:
             else:
                 bad = cfg.problems()
         if bad:
-            raise ConfigError("invalid training settings\n  " + "\n  ".join(bad))
+            raise ConfigError("\n".join(bad))
         return cfg
 
     def to_dict(self) -> dict:
@@ -188,27 +194,28 @@ def _coerce(v, default):
 def load_train_config(path: str | Path | None, overrides: dict | None = None) -> TrainConfig:
     """A cell config (its `training:` section is used) or a file holding only training settings; YAML
     or JSON. None gives the defaults."""
+    from settings.yaml_read import read_text, read_yaml  # the one bounded reader of what a person wrote
+
     data: dict = {}
     if path is not None:
         path = Path(path)
-        try:
-            text = path.read_text()
-        except OSError as exc:
-            raise ConfigError(f"{path}: cannot read ({exc.strerror or exc})") from None
         if path.suffix == ".json":
-            data = json.loads(text)
-        else:
-            import yaml  # the project's YAML reader; only needed when a YAML file is given
-
             try:
-                data = yaml.safe_load(text) or {}
-            except yaml.YAMLError as exc:
-                raise ConfigError(f"{path}: not valid YAML ({exc})") from None
+                data = json.loads(read_text(path, "training settings file"))
+            except json.JSONDecodeError as exc:
+                raise ConfigError(f"{path}: not valid JSON ({exc})") from None
+        else:
+            data = read_yaml(path, "training settings file") or {}
         if not isinstance(data, dict):
             raise ConfigError(f"{path}: the top level must be a mapping")
         if "training" in data or "cell" in data:
             data = data.get("training") or {}
-    return TrainConfig.from_dict({**data, **(overrides or {})})
+    try:
+        return TrainConfig.from_dict({**data, **(overrides or {})})
+    except ConfigError as exc:
+        if path is None:
+            raise
+        raise ConfigError("\n".join(f"{path}: {line}" for line in str(exc).splitlines())) from None
 
 
 FIELDS = tuple(f.name for f in fields(TrainConfig))

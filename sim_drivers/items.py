@@ -31,10 +31,11 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from settings.base import refuse_non_numbers
 from settings.errors import ConfigError
+from settings.yaml_read import read_yaml
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 OPTICAL_CLASSES = ("diffuse", "shiny", "transparent", "mirror")
@@ -48,6 +49,11 @@ class ItemLibraryError(ConfigError):
 
 class _Spec(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _numbers_are_numbers(cls, data):
+        return refuse_non_numbers(cls.__name__, cls.model_fields, data)  # `weight: true` is not 1 kg
 
 
 def _as_range(v):
@@ -180,21 +186,18 @@ def resolve_library_path(path: str | Path) -> Path:
 
 def load_library_file(path: str | Path) -> list[ItemType]:
     p = resolve_library_path(path)
-    try:
-        data = yaml.safe_load(p.read_text())
-    except FileNotFoundError:
-        raise ItemLibraryError(f"{path}: no such item library file") from None
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark else ""
-        raise ItemLibraryError(f"{p}: not valid YAML{where}") from None
+    if not p.exists() and not p.is_symlink():
+        raise ItemLibraryError(f"{path}: no such item library file")
+    try:  # bounded: regular files only, a size limit, no aliases
+        data = read_yaml(p, "item library file")
+    except ConfigError as exc:
+        raise ItemLibraryError(str(exc)) from None
     if not isinstance(data, dict):
         raise ItemLibraryError(f"{p}: the top level must be a mapping with an `items:` list")
     try:
         lib = ItemLibrary.model_validate(data)
     except ValidationError as exc:
-        lines = "\n  ".join(_describe(e) for e in exc.errors())
-        raise ItemLibraryError(f"{p}: invalid item library\n  {lines}") from None
+        raise ItemLibraryError("\n".join(f"{p}: {_describe(e)}" for e in exc.errors())) from None  # one line a problem
     out = []
     for i, t in enumerate(lib.items):
         if t.mesh is not None:

@@ -11,6 +11,7 @@ Every failure is exit 2, a message naming the dotted path, and no traceback.
 from __future__ import annotations
 
 import copy
+import re
 import resource
 import subprocess
 import sys
@@ -19,6 +20,7 @@ import pytest
 import yaml
 
 import cell.config
+import settings.yaml_read
 from cell.cli import main
 from cell.config import MAX_YAML_DEPTH, ConfigError, load_config, set_dotted
 from conftest import ROOT, sim_dict, write_config
@@ -43,8 +45,13 @@ def check(capsys, path) -> tuple[int, str, str]:
 
 
 def problem_lines(err: str) -> list[str]:
-    """The indented problem lines of a ConfigError as the CLI prints it."""
-    return [line.strip() for line in err.splitlines() if line.startswith("  ")]
+    """The problems of a ConfigError as the CLI prints it: indented under a verdict (preflight's), or one a line
+    after the file's name (the schema's)."""
+    return [line.strip() if line.startswith("  ") else line.removeprefix("cell: ").split(": ", 1)[-1]
+            for line in err.splitlines() if line.startswith("  ") or SCHEMA_LINE.match(line.removeprefix("cell: "))]
+
+
+SCHEMA_LINE = re.compile(r"^\S+: [a-z_]+(\.[\w]+)*: ")  # FILE: dotted.path: what is wrong
 
 
 def set_path(d: dict, dotted: str, value) -> dict:
@@ -347,9 +354,9 @@ def test_ten_megabyte_file_is_not_parsed(tmp_path, capsys):
 def test_size_limit_boundary(tmp_path, capsys, monkeypatch):
     path = write_config(tmp_path, base(tmp_path))
     size = path.stat().st_size
-    monkeypatch.setattr(cell.config, "MAX_CONFIG_BYTES", size)
+    monkeypatch.setattr(settings.yaml_read, "MAX_CONFIG_BYTES", size)
     load_config(path)  # exactly at the limit: parsed
-    monkeypatch.setattr(cell.config, "MAX_CONFIG_BYTES", size - 1)
+    monkeypatch.setattr(settings.yaml_read, "MAX_CONFIG_BYTES", size - 1)
     with pytest.raises(ConfigError, match="size limit"):
         load_config(path)
 

@@ -20,6 +20,7 @@ from cell.cli import main
 from cell.config import load_config
 from conftest import ROOT, write_config
 from drivers.config import RealSenseFilters
+from test_config_hostile import problem_lines
 
 
 def full(name: str) -> dict:
@@ -77,7 +78,7 @@ def test_a_misspelt_key_is_refused_by_its_dotted_path(tmp_path, capsys, name, pa
     rc = main(["check-config", str(write_config(tmp_path, d))])
     out, err = capsys.readouterr()
     assert rc == 2 and out == "" and "Traceback" not in err
-    problems = [line.strip() for line in err.splitlines() if line.startswith("  ")]
+    problems = problem_lines(err)
     assert any(wrong in line for line in problems), err
 
 

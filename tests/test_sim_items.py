@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 
 import numpy as np
@@ -59,7 +60,7 @@ def test_bad_library_names_file_and_field(tmp_path, change, expect):
 
 def test_duplicate_names_and_missing_files(tmp_path):
     with pytest.raises(ItemLibraryError, match="repeated: box"):
-        load_library_file(_write(tmp_path, [GOOD, GOOD]))
+        load_library_file(_write(tmp_path, [GOOD, copy.deepcopy(GOOD)]))  # one object twice is written as an alias
     with pytest.raises(ItemLibraryError, match="no such item library file"):
         load_library([tmp_path / "nope.yaml"])
     mesh_item = {k: v for k, v in GOOD.items() if k != "size"} | {"shape": "mesh", "mesh": "x.obj"}
