@@ -403,10 +403,10 @@ def _why(exc: BaseException) -> str:
 
 
 def _lines(exc: BaseException, field: str) -> list[str]:
-    """One problem a line, each starting with a dotted path: a multi-line error (a ConfigError listing
-    several fields) gives its items; a message that names no field gets `field`."""
+    """One problem a line, each starting with a dotted path: a multi-line error (a ConfigError, one line a
+    problem) gives its lines; a message that names no field gets `field`."""
     text = str(exc).strip()
-    items = [line.strip() for line in text.splitlines()[1:] if line.strip()] if "\n" in text else []
+    items = [line.strip() for line in text.splitlines() if line.strip()] if "\n" in text else []
     out = []
     for line in items or [_why(exc)]:
         head = line.split(" ", 1)[0].rstrip(":")

@@ -124,7 +124,8 @@ def _read_regular(path: Path, what: str) -> bytes:
             kind = ("a directory" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode)
                     else "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode)
                     else "a socket" if stat.S_ISSOCK(mode) else "a special file")
-            raise ConfigError(f"{path}: cannot read {kind} as a {what} (only regular files are read)")
+            article = "an" if what[:1] in "aeiou" else "a"
+            raise ConfigError(f"{path}: cannot read {kind} as {article} {what} (only regular files are read)")
         with os.fdopen(fd, "rb", closefd=False) as f:
             return f.read(MAX_CONFIG_BYTES + 1)
     except OSError as exc:

@@ -142,7 +142,7 @@ class SensorParams:
                     errors.append(msg)  # a rule across parameters names its field itself
                 else:
                     errors.append(f"{where}: {msg} (got {d.get(e['loc'][0])!r})")
-            raise ConfigError("invalid sensor model parameters\n  " + "\n  ".join(errors)) from None
+            raise ConfigError("\n".join(errors)) from None  # one line a problem
 
 
 _SENSOR = TypeAdapter(SensorParams)
