@@ -40,7 +40,7 @@ from drivers.config import (
 from model.config import TrainConfig
 from settings.base import Angle, Coord, Point3, Pose, SafePath, Section, Seed, Vec3
 from settings.errors import ConfigError
-from settings.yaml_read import MAX_CONFIG_BYTES, MAX_YAML_DEPTH, read_yaml  # noqa: F401 (cell.config's names)
+from settings.yaml_read import MAX_CONFIG_BYTES, MAX_YAML_DEPTH, parse_yaml, read_yaml  # noqa: F401 (cell.config's names)
 from sim_drivers.config import (
     EmulatorCameraSection,
     InstantArmSection,
@@ -334,15 +334,18 @@ def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> Co
 def write_config(path: str | Path, updates: dict[str, Any], *, yes: bool = False, **kw) -> bool:
     """What a bring-up command found, written into the cell's YAML at `path` (dotted paths to values),
     keeping its comments: the diff is shown and the operator asked first (`yes` skips the question), and
-    the edited file must still be a valid config (settings.yaml_edit.write_updates)."""
-    from settings.yaml_edit import write_updates
+    the edited file must still be a valid config (settings.yaml_edit.write_updates). A file another editor
+    changed meanwhile, or one that cannot be written, is a UserError (exit 1): nothing was written."""
+    from cell.errors import UserError
+    from settings.yaml_edit import FileChanged, write_updates
 
     def validate(text: str) -> None:
-        tmp = Path(path).with_name(f".{Path(path).name}.check")
-        try:
-            tmp.write_text(text, encoding="utf-8")
-            parse_config(read_yaml(tmp), str(path))
-        finally:
-            tmp.unlink(missing_ok=True)
+        parse_config(parse_yaml(text, path), str(path))
 
-    return write_updates(path, updates, yes=yes, validate=validate, **kw)
+    try:
+        return write_updates(path, updates, yes=yes, validate=validate, **kw)
+    except FileChanged as exc:
+        raise UserError(str(exc), 1) from None
+    except OSError as exc:
+        where = f": {exc.filename}" if exc.filename and str(exc.filename) != str(path) else ""
+        raise UserError(f"{path}: cannot write it ({exc.strerror or exc}{where}): nothing written", 1) from None

@@ -7,11 +7,18 @@ passed in as `validate` so this package keeps importing nothing from `cell`), th
 and the file is replaced atomically (fsync, rename) only after the operator says yes (`--yes` for
 scripts; with no terminal to ask on and no `--yes`, nothing is written). The previous text is kept beside
 it as `<name>.bak`, so a wrong calibration written back can be undone by hand.
+
+Two editors of one file (a `teach` and a `gripper check` at once, or a person's editor) never lose each
+other's change: the replace happens under an fcntl lock on the sidecar `.<name>.lock` (left in place:
+removing a lock file races the next locker), and only if the file still holds the text the diff was made
+from; otherwise `FileChanged` says so and nothing is written.
 """
 
 from __future__ import annotations
 
+import contextlib
 import difflib
+import fcntl
 import io
 import os
 import sys
@@ -25,8 +32,30 @@ from ruamel.yaml.comments import CommentedMap, CommentedSeq
 from ruamel.yaml.util import load_yaml_guess_indent
 
 from settings.errors import ConfigError
+from settings.yaml_read import read_text
 
 DIGITS = 6  # decimals written for floats: micrometres and microradians, more than any calibration resolves
+
+
+class FileChanged(RuntimeError):
+    """The file changed on disk between reading it and replacing it: nothing was written."""
+
+
+def _read(path: Path) -> str | None:
+    """The file's text (by the bounded reader: a config is small), or None where there is no file."""
+    return read_text(path) if os.path.lexists(path) else None
+
+
+@contextlib.contextmanager
+def locked(path: Path):
+    """Holds the exclusive lock of `path`'s sidecar `.<name>.lock` (made if absent) for the block: every writer
+    through this module replaces the file under it."""
+    with open(path.with_name(f".{path.name}.lock"), "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def _plain(value: Any) -> Any:
@@ -155,6 +184,17 @@ def write_text_atomic(path: Path, text: str) -> None:
         os.close(fd)
 
 
+def replace_text(path: Path, new: str, read: str | None) -> None:
+    """Replaces `path` with `new`, keeping its previous text as `<name>.bak`, provided it still holds `read` (None:
+    no file), under the sidecar lock; FileChanged (nothing written) where another editor wrote it since."""
+    with locked(path):
+        if _read(path) != read:  # another editor wrote it since: writing now would undo their change
+            raise FileChanged(f"{path} changed on disk since it was read: run again (nothing written)")
+        if read:
+            write_text_atomic(path.with_name(path.name + ".bak"), read)
+        write_text_atomic(path, new)
+
+
 def write_updates(path: str | Path, updates: Mapping[str, Any], *, yes: bool = False,
                   validate: Callable[[str], Any] | None = None, ask: Callable[[str], str] | None = None,
                   out: Callable[[str], None] = print, interactive: bool | None = None) -> bool:
@@ -162,7 +202,8 @@ def write_updates(path: str | Path, updates: Mapping[str, Any], *, yes: bool = F
     with `yes`), writes it. `validate(text)` must accept the edited text (raise ConfigError otherwise): a
     change that makes the config invalid is never written. Returns whether the file was written."""
     path = Path(path)
-    old = path.read_text(encoding="utf-8") if path.exists() else ""
+    read = _read(path)
+    old = read or ""
     new = edited_text(old, updates)
     if validate is not None:
         validate(new)
@@ -180,8 +221,6 @@ def write_updates(path: str | Path, updates: Mapping[str, Any], *, yes: bool = F
         if answer not in ("y", "yes"):
             out(f"{path}: not written")
             return False
-    if old:
-        write_text_atomic(path.with_name(path.name + ".bak"), old)
-    write_text_atomic(path, new)
+    replace_text(path, new, read)
     out(f"{path}: written" + (f" (the previous version is {path.name}.bak)" if old else ""))
     return True

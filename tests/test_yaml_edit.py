@@ -2,6 +2,7 @@
 the integrator's comments and layout survive, the diff is shown, nothing is written without a yes, a change
 that would make the config invalid is refused, and the previous text is kept. And `cell init`."""
 
+import os
 import shutil
 import subprocess
 import sys
@@ -97,3 +98,60 @@ def test_a_file_in_its_own_block_style_keeps_it(tmp_path):
             "    n_items:\n    - 10\n    - 16\n")
     out = edited_text(text, {"policy.seed": 3})
     assert out == text.replace("seed: 0", "seed: 3")
+
+
+# ------------------------------------------------------------- issue 22, item 3: two editors at once
+EDITOR = """
+import sys
+from cell.config import write_config
+write_config(sys.argv[1], {sys.argv[2]: float(sys.argv[3])}, yes=True, out=lambda s: None)
+"""
+
+
+def other_editor(path, dotted: str, value: float) -> None:
+    """A second process writing the same file through the editor (another bring-up command)."""
+    subprocess.run([sys.executable, "-c", EDITOR, str(path), dotted, str(value)], cwd=ROOT, check=True, timeout=120,
+                   env={**os.environ, "PYTHONPATH": str(ROOT)})
+
+
+def test_a_change_written_while_the_operator_reads_the_diff_is_not_overwritten(cell_yaml):
+    """Before, the editor replaced the file with the text it had read plus its own change: the other
+    editor's change (written while this one waited for its yes) was lost without a word."""
+    from cell.errors import UserError
+
+    def ask(question):
+        other_editor(cell_yaml, "gripper.seal_wait_s", 0.3)  # lands between this editor's read and its replace
+        return "y"
+
+    theirs = cell_yaml.read_text()
+    with pytest.raises(UserError) as err:
+        write_config(cell_yaml, {"policy.descent_speed": 0.02}, interactive=True, ask=ask, out=lambda s: None)
+    assert str(err.value) == f"{cell_yaml} changed on disk since it was read: run again (nothing written)"
+    assert err.value.status == 1
+    cfg = load_config(cell_yaml)
+    assert cfg.gripper.seal_wait_s == 0.3 and cfg.policy.descent_speed != 0.02  # theirs kept, ours not written
+    assert (cell_yaml.parent / "my_cell.yaml.bak").read_text() == theirs  # their .bak, not ours
+    assert write_config(cell_yaml, {"policy.descent_speed": 0.02}, yes=True, out=lambda s: None)  # run again
+    cfg = load_config(cell_yaml)
+    assert cfg.gripper.seal_wait_s == 0.3 and cfg.policy.descent_speed == 0.02
+
+
+def test_the_replace_waits_for_the_lock_of_another_editor(cell_yaml):
+    """A writer holding the sidecar lock (mid-replace) keeps this one out until it is done."""
+    import fcntl
+    import threading
+
+    lock = open(cell_yaml.with_name(f".{cell_yaml.name}.lock"), "a")
+    fcntl.flock(lock, fcntl.LOCK_EX)
+    done = []
+    t = threading.Thread(target=lambda: done.append(
+        write_config(cell_yaml, {"gripper.seal_wait_s": 0.3}, yes=True, out=lambda s: None)))
+    t.start()
+    try:
+        t.join(2.0)
+        assert t.is_alive() and load_config(cell_yaml).gripper.seal_wait_s != 0.3  # waiting, nothing written
+    finally:
+        fcntl.flock(lock, fcntl.LOCK_UN)
+        lock.close()
+    t.join(60)
+    assert done == [True] and load_config(cell_yaml).gripper.seal_wait_s == 0.3

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from cell.config import parse_config, read_yaml
+from cell.config import parse_config
 from cell.errors import UserError
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
@@ -16,10 +16,12 @@ TEMPLATES = {"ur-realsense": "ur5e_realsense.yaml", "sim": "sim.yaml", "sim-ur":
 
 
 def _init(args) -> int:
-    from settings.yaml_edit import edited_text, write_text_atomic
+    from settings.yaml_edit import FileChanged, edited_text, replace_text
+    from settings.yaml_read import parse_yaml, read_text
 
     out = Path(args.config)
-    if out.exists() and not args.force:
+    old = read_text(out) if out.exists() else None
+    if old is not None and not args.force:
         raise UserError(f"{out}: already exists; `cell init` never overwrites a config (pass --force to replace it, "
                         "its old text is kept as .bak)", status=2)
     template = CONFIG_DIR / TEMPLATES[args.template]
@@ -37,17 +39,15 @@ def _init(args) -> int:
             raise UserError("--camera-serial: only a RealSense camera has a serial to set", status=2)
         updates["camera.serial"] = args.camera_serial
     text = edited_text(template.read_text(encoding="utf-8"), updates)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    check = out.with_name(f".{out.name}.check")
-    try:  # the template with the facts given must be a config `cell run` loads
-        check.write_text(text, encoding="utf-8")
-        parse_config(read_yaml(check), str(out))
-    finally:
-        check.unlink(missing_ok=True)
-    old = out.read_text(encoding="utf-8") if out.exists() else None
-    if old is not None:  # --force
-        write_text_atomic(out.with_name(out.name + ".bak"), old)
-    write_text_atomic(out, text)
+    parse_config(parse_yaml(text, out), str(out))  # the template with the facts given must be a config `cell run` loads
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        replace_text(out, text, old)  # under the editors' lock, and only over the text read above
+    except FileChanged as exc:
+        raise UserError(str(exc)) from None
+    except OSError as exc:  # a read-only or full filesystem, a directory of someone else's
+        where = f": {exc.filename}" if exc.filename and str(exc.filename) != str(out) else ""
+        raise UserError(f"{out}: cannot write it ({exc.strerror or exc}{where}): nothing written") from None
     print(f"wrote {out} from {template.name}" + (f" (the previous version is {out.name}.bak)" if old is not None else ""))
     print(f"next: `cell check-config {out}`, then the bring-up steps of the README's \"A real cell, step by step\"")
     return 0

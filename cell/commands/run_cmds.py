@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import sys
 from pathlib import Path
@@ -10,6 +11,7 @@ from cell.config import load_config
 from cell.control import ControlError, request
 
 DEFAULT_CONFIG = "config/sim.yaml"
+_NOT_WRITABLE = {errno.EROFS, errno.EACCES, errno.EPERM, errno.ENOSPC, errno.EDQUOT}  # a data dir cell run cannot write
 
 
 def _user_error(msg: str, status: int = 1):
@@ -35,14 +37,27 @@ def _run(args) -> int:
         raise _user_error(str(exc), 2)
     except StoreError as exc:  # a running daemon's store, a damaged or foreign directory: nothing touched
         raise _user_error(str(exc))
+    except OSError as exc:
+        data = Path(args.data or cfg.cell.data_dir).expanduser().absolute()
+        where = Path(exc.filename).absolute() if isinstance(exc.filename, str) else None
+        if exc.errno not in _NOT_WRITABLE or where is None or not (where.is_relative_to(data) or data.is_relative_to(where)):
+            raise _refused(args, cfg, exc) from None
+        # The config is fine; its data directory cannot be written (a read-only or full filesystem): run time.
+        raise _user_error(f"{where}: cannot write ({exc.strerror}): `cell run` needs a writable data directory "
+                          f"({data}); nothing was written", 1) from None
     except Exception as exc:  # a robot model or driver the config names cannot be built: what check-config says
-        from cell.safety import preflight
-        problems = preflight(cfg)[0] or [f"{type(exc).__name__}: {exc}"]
-        raise _user_error(f"{args.config}: `cell run` refuses this configuration:\n  " + "\n  ".join(problems), 2)
+        raise _refused(args, cfg, exc) from None
     try:
         return daemon.run()
     except (CErr, StoreError) as exc:
         raise _user_error(str(exc))
+
+
+def _refused(args, cfg, exc: Exception):
+    """What check-config says of a config `cell run` could not build."""
+    from cell.safety import preflight
+    problems = preflight(cfg)[0] or [f"{type(exc).__name__}: {exc}"]
+    return _user_error(f"{args.config}: `cell run` refuses this configuration:\n  " + "\n  ".join(problems), 2)
 
 
 def _send(cmd: str):
