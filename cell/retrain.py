@@ -20,15 +20,21 @@ from typing import Any
 from cell.config import Config
 from model.parent_watch import ENV as PARENT_ENV
 from model.parent_watch import alive, identity
-from model.registry import Registry
+from model.registry import Registry, RegistryError
 from store import Store
 
 RETRY_BASE_S, RETRY_MAX_S = 30.0, 3600.0  # pause after a failed retrain: doubles per failure, up to an hour
 
 
-def current_model(data_dir: Path) -> dict[str, Any] | None:
-    """The promoted model of the data directory's registry (`model.registry`), or None before the first."""
-    return Registry(Path(data_dir) / "registry").poll_current()
+def current_model(data_dir: Path, warn: Callable[[str], None] | None = None) -> dict[str, Any] | None:
+    """The promoted model of the data directory's registry (`model.registry`), or None before the first and
+    while its pointer is unusable (a corrupt current.json, a model outside the registry): `warn` is told why."""
+    try:
+        return Registry(Path(data_dir) / "registry").poll_current()
+    except RegistryError as exc:
+        if warn is not None:
+            warn(str(exc))
+        return None
 
 
 class RetrainScheduler:
@@ -37,10 +43,18 @@ class RetrainScheduler:
         self.proc: subprocess.Popen | None = None
         self.started_at = 0.0
         self.last = store.get_meta_json("retrain", {"last_id": 0})
-        self.model = current_model(self.data_dir)
+        self._warned: str | None = None
+        self.model = current_model(self.data_dir, self._bad_pointer)
         self.on_model: Callable[[dict[str, Any]], None] | None = None
         self.retry_at = 0.0  # after a failed retrain, not before this (time.time())
         self._reap_stale()
+
+    def _bad_pointer(self, why: str) -> None:
+        """The registry's pointer cannot be used: say so once (one line, and the log), run on without a model."""
+        if why != self._warned:
+            self._warned = why
+            print(f"cell: warning: {why}; running without a model", file=sys.stderr, flush=True)
+            self.log("model_pointer_unusable", error=why)
 
     def _reap_stale(self) -> None:
         """A trainer left by a daemon that was killed (it should have ended with it: model.parent_watch)
@@ -113,7 +127,7 @@ class RetrainScheduler:
         self.retry_at = time.time() + min(RETRY_MAX_S, RETRY_BASE_S * 2 ** (failures - 1)) if failures else 0.0
         self.proc = None
         self.store.set_meta("retrain_proc", None)
-        model = current_model(self.data_dir)
+        model = current_model(self.data_dir, self._bad_pointer)
         if model is not None and model != self.model:
             self.model = model
             self.last["version"] = model.get("version")

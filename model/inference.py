@@ -16,7 +16,7 @@ import torch.nn.functional as F
 
 from model.data import resize_depth, resize_rgb
 from model.io import load_model
-from model.registry import Registry, registry_dir
+from model.registry import Registry, RegistryError, registry_dir
 
 
 class NoModel(FileNotFoundError):
@@ -33,8 +33,10 @@ def resolve_model_path(path: str | Path) -> Path:
         raise NoModel(f"{path}: no such model file or directory")
     if (path / "model.pt").is_file() and not (path / "current.json").exists():
         return path / "model.pt"
-    reg = Registry(path)
-    cur = reg.current()
+    try:
+        cur = Registry(path).current()
+    except RegistryError as exc:  # a pointer that is not one, or names a file outside the registry
+        raise NoModel(str(exc)) from None
     if cur is None:
         raise NoModel(f"{path}: no promoted model in {registry_dir(path)} (train one with `cell train`)")
     return Path(cur["path"])

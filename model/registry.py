@@ -21,9 +21,12 @@ the recorded metrics are compared. A version registered before the validation sp
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import json
+import os
 import shutil
+import stat
 import time
 from pathlib import Path
 
@@ -43,7 +46,29 @@ def score(metrics: dict | None) -> tuple[float | None, str]:
 
 
 class RegistryError(RuntimeError):
-    """A registry that cannot be read or written; the message names the folder or version."""
+    """A registry that cannot be read or written; the message names the folder, version or file."""
+
+
+MAX_POINTER_BYTES = 1 << 20  # current.json is a few hundred bytes
+
+
+def _read_small(path: Path) -> bytes:
+    """A regular file's bytes, at most MAX_POINTER_BYTES (a FIFO or a device is refused before it is read)."""
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise OSError(errno.EINVAL, "not a regular file", str(path))
+        raw = os.read(fd, MAX_POINTER_BYTES + 1)
+    finally:
+        os.close(fd)
+    if len(raw) > MAX_POINTER_BYTES:
+        raise OSError(errno.EFBIG, f"larger than {MAX_POINTER_BYTES} bytes", str(path))
+    return raw
+
+
+def _shown(value, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 def registry_dir(path: str | Path) -> Path:
@@ -74,26 +99,52 @@ class Registry:
         return json.loads(meta.read_text())
 
     def current(self) -> dict | None:
-        """The promoted version's pointer (with `path`, the model file's absolute path), or None."""
-        p = self.root / "current.json"
-        try:
-            cur = json.loads(p.read_text())
-        except FileNotFoundError:
-            return None
-        cur["path"] = str(self.root / cur["model"])
-        return cur
+        """The promoted version's pointer (with `path`, the model file's absolute path), or None before the first.
+        RegistryError, one line naming current.json, where it is not a pointer into this registry."""
+        return self._pointer()
 
     def poll_current(self) -> dict | None:
-        """`current()` for a poller (the daemon, between attempts): None rather than an error while there
-        is no promoted model or its pointer is not whole yet (a trainer command of the operator's own may
-        write it in place; the next poll sees it), and `path` only where the pointer names a model file."""
+        """`current()` for a poller (the daemon, between attempts). A trainer command of the operator's own may
+        write the pointer in place, so a pointer that is not whole is a RegistryError now and read whole at
+        the next poll; the poller warns and goes on without a model meanwhile."""
+        return self._pointer()
+
+    def _pointer(self) -> dict | None:
+        """current.json, checked: a JSON object whose `model` is a path that resolves inside the registry (a
+        pointer to /tmp/outside/model.pt is never loaded, whatever wrote it), `version` a string, `metrics` an
+        object."""
+        p = self.root / "current.json"
         try:
-            cur = json.loads((self.root / "current.json").read_text())
-        except (FileNotFoundError, json.JSONDecodeError):
+            raw = _read_small(p)
+        except FileNotFoundError:
             return None
-        if isinstance(cur, dict) and "model" in cur:
-            cur["path"] = str(self.root / cur["model"])
+        except OSError as exc:
+            raise RegistryError(f"{p}: cannot read ({exc.strerror or exc})") from None
+        try:
+            cur = json.loads(raw.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise RegistryError(f"{p}: not a JSON pointer to a model ({exc})") from None
+        if not isinstance(cur, dict):
+            raise RegistryError(f"{p}: holds a JSON {type(cur).__name__}, not an object naming a model")
+        model, version, metrics = cur.get("model"), cur.get("version"), cur.get("metrics")
+        if not isinstance(model, str) or not model or "\0" in model:
+            raise RegistryError(f"{p}: `model` must be a path inside {self.root} (got {_shown(model)})")
+        if version is not None and not isinstance(version, str):
+            raise RegistryError(f"{p}: `version` must be a string (got {_shown(version)})")
+        if metrics is not None and not isinstance(metrics, dict):
+            raise RegistryError(f"{p}: `metrics` must be an object (got {_shown(metrics)})")
+        cur["path"] = str(self._inside(model, p))
         return cur
+
+    def _inside(self, rel: str, source: Path) -> Path:
+        """The file `rel` (read from `source`) names under the registry, symlinks resolved; RegistryError where
+        it resolves outside it (an absolute path, `..`, a link out)."""
+        root = self.root.resolve()
+        target = (root / rel).resolve()
+        if not target.is_relative_to(root):
+            raise RegistryError(f"{source}: `model` {rel!r} resolves to {target}, outside the registry {root}: "
+                                "not loaded")
+        return target
 
     # ------------------------------------------------------------------------------------ writing
     @contextlib.contextmanager
@@ -125,8 +176,13 @@ class Registry:
             shutil.rmtree(tmp, ignore_errors=True)
             tmp.mkdir()
             shutil.copyfile(model_file, tmp / "model.pt")
-            cur = self.current()
+            try:
+                cur, broken = self.current(), None
+            except RegistryError as exc:  # a damaged pointer: the new version may replace it
+                cur, broken = None, str(exc)
             promoted, reason = self._decide(metrics, cur, promote, comparison)
+            if broken:
+                reason += f" (the pointer it replaces was unusable: {broken})" if promoted else f" ({broken})"
             meta = {"version": version, "created": time.time(), "config": config, "metrics": metrics,
                     "data": data, "records": sum(d.get("records", 0) for d in data),
                     "max_ids": {d["path"]: d["max_id"] for d in data if "path" in d},

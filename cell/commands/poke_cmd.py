@@ -109,9 +109,12 @@ def grasp_at_point(frame, xy, limits, margin: float, T_base_cam: np.ndarray):
 def _model_depth(data_dir: Path, frame, g) -> tuple[str, float] | str:
     """(version, depth at g) of the promoted model in the cell's registry (the daemon's: DIR/registry), or why
     there is none."""
-    from model.registry import Registry
+    from model.registry import Registry, RegistryError
 
-    cur = Registry(data_dir / "registry").current()
+    try:
+        cur = Registry(data_dir / "registry").current()
+    except RegistryError as exc:
+        return str(exc)
     if cur is None:
         return f"none promoted in {data_dir / 'registry'}"
     from model.inference import Predictor
