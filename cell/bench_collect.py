@@ -21,9 +21,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import yaml
-
 from cell.config import parse_config
+from settings.yaml_read import read_yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 COLLECTION_SEED_STRIDE = 100_003  # sim seed of training collection k: seed + k * stride (resumes add the pokes held)
@@ -69,7 +68,7 @@ def item_file(name: str) -> Path:
 
 
 def sim_config(preset, items: Path, data_dir: Path, seed: int):
-    d = yaml.safe_load((ROOT / "config" / "sim.yaml").read_text())
+    d = read_yaml(ROOT / "config" / "sim.yaml")
     px = preset.camera_px
     f = 135.0 * px / 128
     d["camera"].update(width=px, height=px, intrinsics={"fx": f, "fy": f, "ppx": (px - 1) / 2, "ppy": (px - 1) / 2})

@@ -46,6 +46,7 @@ from cell.closed_loop_runs import (  # noqa: F401  (the bench's public names: te
     summarise,
 )
 from cell.config import get_dotted, set_dotted
+from settings.yaml_read import read_yaml
 
 REAL_CELL = ROOT / "config" / "ur5e_realsense.yaml"
 UR_EMULATOR_CONFIG = ROOT / "config" / "sim_ur.yaml"
@@ -100,7 +101,7 @@ MODES = {
 # ------------------------------------------------------------------------------------------- configs
 def real_speeds(path: Path = REAL_CELL) -> dict[str, Any]:
     """The speeds, accelerations and seal wait config/ur5e_realsense.yaml sets (SPEED_KEYS), by dotted path."""
-    d = yaml.safe_load(Path(path).read_text())
+    d = read_yaml(path)
     return {k: v for k in SPEED_KEYS if (v := get_dotted(d, k)) is not None}
 
 
@@ -128,7 +129,7 @@ def sim_loop_config(mode: Mode, items: Path, data_dir: Path, seed: int, *, guide
 
 def train_dict(mode: Mode, seed: int) -> dict:
     """The timing runs' model: config/sim.yaml's training section with the mode's changes."""
-    d = yaml.safe_load((ROOT / "config" / "sim.yaml").read_text())["training"]
+    d = read_yaml(ROOT / "config" / "sim.yaml")["training"]
     return {**d, **mode.model_train, "seed": seed, "device": "auto"}
 
 
@@ -340,7 +341,7 @@ def run_emulator(data_dir: Path, pokes: int, predictor, version: str, say: Calla
     from store import Store
     cfgs = {}
     for way in ("slow", "guided"):
-        d = loop_dict(yaml.safe_load(UR_EMULATOR_CONFIG.read_text()), guided=way == "guided")
+        d = loop_dict(read_yaml(UR_EMULATOR_CONFIG), guided=way == "guided")
         d["cell"]["data_dir"] = str(data_dir / "store")
         d["policy"]["empty_source"] = "sensor"  # as in the sim's timing runs: the approach alone differs
         path = data_dir / f"{way}.yaml"

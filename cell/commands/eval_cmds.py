@@ -15,13 +15,13 @@ def _say(msg: str) -> None:
 
 def _training_overrides(pairs: list[str]) -> dict:
     """`--set key=value` pairs -> training fields (values read as YAML scalars: 3e-3, true, null, a path)."""
-    from ruamel.yaml import YAML
+    from settings.yaml_read import parse_yaml  # the one YAML reader: no aliases, YAML 1.2 scalars
     out = {}
     for pair in pairs:
         key, eq, value = pair.partition("=")
         if not eq or not key.strip():
             raise UserError(f"--set {pair!r}: expected KEY=VALUE, e.g. --set pretrained=weights/resnet101.pt", 2)
-        out[key.strip()] = YAML(typ="safe").load(value) if value.strip() else None
+        out[key.strip()] = parse_yaml(value, f"--set {key.strip()}") if value.strip() else None
     return out
 
 
