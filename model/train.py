@@ -371,7 +371,11 @@ def compare_with_current(net: torch.nn.Module, data: Data, reg: Registry, *, cfg
     did not train on (newer than its snapshot, or validation under its own split): `{"version", "n",
     "candidate_rmse_mm", "current_rmse_mm"}` for `Registry.register`, or None (no current model, no such
     pokes, or an unreadable one; promotion then compares the recorded metrics)."""
-    cur = reg.current()
+    try:
+        cur = reg.current()
+    except RegistryError as exc:  # an unusable pointer: registering the new model replaces it
+        say(f"registry: {exc}")
+        return None
     if cur is None or not len(data.val):
         return None
     try:

@@ -118,3 +118,15 @@ def test_cell_run_warns_and_runs_without_a_model(tmp_path, registry, case):
     assert "model_pointer_unusable" in events and "model_loaded" not in events and "model_load_failed" not in events
     with Store.open(data, readonly=True) as s:
         assert len(s) == 2  # it ran
+
+
+@pytest.mark.parametrize("case", ["list", "binary"])
+def test_registering_replaces_an_unusable_pointer(tmp_path, registry, case):
+    """A trainer finishing against a corrupt pointer registers its model and points at it (it used to crash
+    on the pointer after the whole training run)."""
+    (registry / "current.json").write_bytes(CORRUPT[case][0])
+    model = tmp_path / "new.pt"
+    model.write_bytes(b"weights")
+    meta = Registry(registry).register(model, {}, {"val_rmse_mm": 5.0}, [])
+    assert meta["promoted"] and CORRUPT[case][1] in meta["reason"]
+    assert Registry(registry).current()["version"] == meta["version"]
