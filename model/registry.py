@@ -30,7 +30,7 @@ import stat
 import time
 from pathlib import Path
 
-from store.files import atomic_write_json, fsync_dir
+from store.files import atomic_write_json, fsync_dir, inside
 
 METRIC = "val_rmse_mm"
 LEGACY_METRIC = "test_rmse_mm"  # what versions from before the validation split were promoted on
@@ -138,13 +138,13 @@ class Registry:
 
     def _inside(self, rel: str, source: Path) -> Path:
         """The file `rel` (read from `source`) names under the registry, symlinks resolved; RegistryError where
-        it resolves outside it (an absolute path, `..`, a link out)."""
-        root = self.root.resolve()
-        target = (root / rel).resolve()
-        if not target.is_relative_to(root):
-            raise RegistryError(f"{source}: `model` {rel!r} resolves to {target}, outside the registry {root}: "
-                                "not loaded")
-        return target
+        it resolves outside it (an absolute path, `..`, a link out): the store's one path check."""
+        path = inside(self.root, rel)
+        if path is None:
+            target = os.path.realpath(os.path.join(self.root, str(rel)))
+            raise RegistryError(f"{source}: `model` {rel!r} resolves to {target}, outside the registry "
+                                f"{self.root.resolve()}: not loaded")
+        return path.resolve()
 
     # ------------------------------------------------------------------------------------ writing
     @contextlib.contextmanager
