@@ -173,9 +173,10 @@ TRAINER = textwrap.dedent("""
     (data / "trainer-env.json").write_text(json.dumps(
         {"nice": os.getpriority(os.PRIO_PROCESS, 0), "omp": os.environ.get("OMP_NUM_THREADS")}))
     n = sqlite3.connect(data / "store.sqlite").execute("select count(*) from records").fetchone()[0]
-    (data / "registry").mkdir(exist_ok=True)
+    (data / "registry" / f"v{n}").mkdir(parents=True, exist_ok=True)  # a pointer names a model inside the registry
+    (data / "registry" / f"v{n}" / "model.pt").write_bytes(b"")
     (data / "registry" / "current.json").write_text(json.dumps(
-        {"version": f"v{n}", "metrics": {"test_rmse_mm": 12.5, "sensor_rmse_mm": 40.0, "test_n": 3, "train_n": n}}))
+        {"version": f"v{n}", "model": f"v{n}/model.pt", "metrics": {"test_rmse_mm": 12.5, "sensor_rmse_mm": 40.0, "test_n": 3, "train_n": n}}))
 """)
 
 
