@@ -22,9 +22,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from cell.config import parse_config  # noqa: E402
-from cell.hardware import Hardware, build_instant_cell  # noqa: E402
+from cell.hardware import Hardware  # noqa: E402
 from cell.loop import PickLoop  # noqa: E402
 from kinematics import build_robot  # noqa: E402
+from sim_drivers.build import build_instant_cell  # noqa: E402
 from store import Store  # noqa: E402
 
 

@@ -2,11 +2,12 @@
 
 Each schema has one home, and this module composes them into the file a cell reads:
 
-- `camera`, `arm` and `gripper` are unions on `kind`: each kind's section lives next to its driver
-  (`drivers.config` for realsense, oak and ur; `sim_drivers.config` for sim, instant, replay and
-  ur_emulator) and holds only that driver's fields; `cell.hardware` hands each driver its own section;
+- `camera`, `arm` and `gripper` are unions on `kind` of the sections the driver packages registered in
+  `drivers.registry` (realsense, oak and ur by the real drivers' config module; sim, instant, replay and
+  ur_emulator by the simulator's), each holding only that driver's fields; `cell.hardware` hands each driver
+  its own section. This module names no driver package: `drivers.registry.load_driver_kinds` imports them;
 - `training` is `model.config.TrainConfig` itself (what model.train trains); `retrain` is when the daemon
-  runs it (cell/retrain.py); `sim` is the simulated world's (`sim_drivers.config.SimSection`);
+  runs it (cell/retrain.py); `sim` is the simulated world's, the section the simulator's config registered;
 - `cell`, `robot`, `bins`, `safety` and `policy` are the cell's own, defined here.
 
 Every section forbids unknown keys, nested ones included, so a typo is an error rather than a silently
@@ -27,50 +28,23 @@ from typing import Annotated, Any, Literal, Union
 import yaml
 from pydantic import BaseModel, Field, ValidationError, field_validator, model_validator
 
-from drivers.config import (
-    ArmSection,
-    CameraSection,
-    GripperSection,
-    IntrinsicsSection,
-    OakCameraSection,
-    RealSenseCameraSection,
-    URArmSection,
-    URGripperSection,
-)
+from drivers import registry
+from drivers.config import ArmSection, CameraSection, GripperSection, IntrinsicsSection
 from model.config import TrainConfig
 from settings.base import Angle, Coord, Point3, Pose, SafePath, Section, Seed, Vec3
 from settings.errors import ConfigError
 from settings.yaml_read import MAX_CONFIG_BYTES, MAX_YAML_DEPTH, parse_yaml, read_yaml  # noqa: F401 (cell.config's names)
-from sim_drivers.config import (
-    EmulatorCameraSection,
-    InstantArmSection,
-    InstantCameraSection,
-    InstantGripperSection,
-    ReplayArmSection,
-    ReplayCameraSection,
-    ReplayGripperSection,
-    SimArmSection,
-    SimCameraSection,
-    SimGripperSection,
-    SimSection,
-)
 
 __all__ = ["ARM_KINDS", "CAMERA_KINDS", "GRIPPER_KINDS", "ArmSection", "CameraSection", "Config", "ConfigError",
            "GripperSection", "IntrinsicsSection", "Pose", "RetrainSection", "Section", "SimSection", "TrainConfig",
            "load_config", "parse_config", "read_yaml", "write_config"]
 
-# kind -> the section of that driver. cell.hardware has the same kinds in its table of adapters.
-CAMERA_KINDS: dict[str, type[CameraSection]] = {
-    "sim": SimCameraSection, "realsense": RealSenseCameraSection, "oak": OakCameraSection,
-    "replay": ReplayCameraSection, "instant": InstantCameraSection, "ur_emulator": EmulatorCameraSection,
-}
-ARM_KINDS: dict[str, type[ArmSection]] = {
-    "sim": SimArmSection, "ur": URArmSection, "replay": ReplayArmSection, "instant": InstantArmSection,
-}
-GRIPPER_KINDS: dict[str, type[GripperSection]] = {
-    "sim": SimGripperSection, "ur": URGripperSection, "replay": ReplayGripperSection,
-    "instant": InstantGripperSection,
-}
+# kind -> the section of that driver, as the driver packages registered them (cell.hardware builds each
+# kind with the builder registered beside its section).
+CAMERA_KINDS: dict[str, type[CameraSection]] = registry.sections("camera")
+ARM_KINDS: dict[str, type[ArmSection]] = registry.sections("arm")
+GRIPPER_KINDS: dict[str, type[GripperSection]] = registry.sections("gripper")
+SimSection: type[Section] = registry.section("sim") or Section  # no simulator installed: no `sim:` keys
 
 
 def _by_kind(kinds: dict[str, type[BaseModel]]):

@@ -142,7 +142,7 @@ class Daemon:
             self.log = JsonLog(self.data_dir / "logs" / "cell.jsonl")
             if any(self.store.swept.values()):
                 self.log("swept", **self.store.swept)
-            self.hw = hardware or build_hardware(cfg)
+            self.hw = hardware or build_hardware(cfg, robot)  # the one robot model of this process
             self.loop = PickLoop(cfg, self.hw, self.store, self.log, robot=robot)
             self.retrain = RetrainScheduler(cfg, self.data_dir, self.store, self.log)
         except BaseException:

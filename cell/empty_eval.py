@@ -43,7 +43,7 @@ def false_empty_rates(cfg, predictor, n_bins: int, items_per_bin: int, seed: int
     holding items that it calls empty, and `false_full`, the share of empty bins it calls not empty (with
     the counts), and `n_full`/`n_empty`, the bins each share is over. A pile whose items all came to rest
     outside the bin counts as an empty bin."""
-    from cell.hardware import build_sim_cell
+    from sim_drivers.build import build_sim_cell
 
     cell = build_sim_cell(cfg)
     cell.camera.joints = None  # the arm is not drawn: parked out of view, the check sees the bins alone

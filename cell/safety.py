@@ -482,7 +482,7 @@ def preflight(cfg: Config) -> tuple[list[str], list[str]]:
         return problems, notes
     kinds = f"{c.kind} camera, {cfg.arm.kind} arm, {cfg.gripper.kind} gripper"
     try:
-        hw = build_hardware(cfg)
+        hw = build_hardware(cfg, robot)  # the robot model built above, not a second one
     except Exception as exc:
         if _missing_sdk(exc):
             notes.append(f"drivers ({kinds}): not built: {_why(exc)}")

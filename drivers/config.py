@@ -1,7 +1,8 @@
 """The config sections of the real drivers (`camera.kind` realsense and oak, `arm.kind` and `gripper.kind`
 ur), and what every camera, arm and gripper section has in common. Each driver's `from_config` takes its
-own section; `cell.config` composes these with the simulated kinds' (`sim_drivers.config`) into unions on
-`kind`, so a section holds only the fields of the driver it names and a typo anywhere is an error.
+own section; `drivers.kinds` registers each kind's section with its builder in `drivers.registry`, from which
+`cell.config` composes unions on `kind` (with the simulated kinds), so a section holds only the fields of the
+driver it names and a typo anywhere is an error.
 
 Light on purpose (pydantic only, no SDK): validating a config never imports a driver.
 """

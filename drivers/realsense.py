@@ -43,7 +43,9 @@ from drivers.base import (
     RecordingError,
 )
 from drivers.realsense_device import (  # noqa: F401  (re-exported: the driver's names for them)
+    INSTALL_HINT,
     SENSOR_OPTIONS,
+    _rs,
     apply_sensor_options,
     check_stream_request,
     describe_profiles,
@@ -56,7 +58,6 @@ from drivers.realsense_playback import Playback, compose_frameset  # noqa: F401 
 if TYPE_CHECKING:
     from drivers.config import RealSenseCameraSection
 
-INSTALL_HINT = "pip install 'dbp-cell[realsense]'"
 RECORDING_SUFFIXES = (".db3", ".bag")
 
 # config name -> librealsense processing block; applied in librealsense's recommended order (this one),
@@ -67,14 +68,6 @@ FILTERS = {"decimation": "decimation_filter", "threshold": "threshold_filter", "
 OPTION_ALIASES = {"magnitude": "filter_magnitude", "smooth_alpha": "filter_smooth_alpha",
                   "smooth_delta": "filter_smooth_delta", "alpha": "filter_smooth_alpha",
                   "delta": "filter_smooth_delta", "persistence": "holes_fill"}
-
-
-def _rs():
-    try:
-        import pyrealsense2 as rs
-    except ImportError as exc:
-        raise DriverError(f"the RealSense driver needs pyrealsense2, which is not installed: {INSTALL_HINT}") from exc
-    return rs
 
 
 def build_filters(spec: dict[str, dict[str, float]], rs=None) -> list[Any]:

@@ -1,7 +1,9 @@
 """What the RealSense driver sets and checks on a live device: the sensor options of `camera.options`
 (applied and read back at connect, after a hardware reset and after librealsense restarts a pipeline), the
 global time domain, and whether the link (USB 2 or 3) can carry the requested profile. `drivers.realsense`
-uses these; they take the pyrealsense2 module as `rs`, so tests hand in the real one with a software device."""
+uses these; they take the pyrealsense2 module as `rs`, so tests hand in the real one with a software device.
+The driver's import of pyrealsense2 (`_rs`, with its install hint) is here too, so imports go one way:
+drivers.realsense -> drivers.realsense_device."""
 
 from __future__ import annotations
 
@@ -9,6 +11,17 @@ import contextlib
 from typing import Any
 
 from drivers.base import DriverError
+
+INSTALL_HINT = "pip install 'dbp-cell[realsense]'"
+
+
+def _rs():
+    try:
+        import pyrealsense2 as rs
+    except ImportError as exc:
+        raise DriverError(f"the RealSense driver needs pyrealsense2, which is not installed: {INSTALL_HINT}") from exc
+    return rs
+
 
 # ------------------------------------------------------------------------------------ sensor options
 # camera.options field -> (sensor, librealsense option, the option's auto switch). Applied in this order: a
@@ -81,7 +94,6 @@ def apply_sensor_options(device, options: dict[str, Any], rs=None) -> dict[str, 
     (sensor.get_option_range) and read back: {field: what the camera reads back}. A value the camera
     cannot take is a `DriverError` naming the field and the camera's range."""
     if rs is None:
-        from drivers.realsense import _rs  # the driver's import of pyrealsense2, with its install hint
         rs = _rs()
     options = {k: v for k, v in options.items() if v is not None}
     roles, applied = sensor_roles(device, rs), {}

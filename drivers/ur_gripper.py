@@ -5,7 +5,7 @@ arm's connections to the controller (drivers.ur.URArm.connection; `build_ur` mak
 from __future__ import annotations
 
 import time
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -14,7 +14,13 @@ from drivers.ur_connection import URConnection
 
 if TYPE_CHECKING:
     from drivers.config import URGripperSection
-    from drivers.ur import URArm
+
+
+class ConnectedArm(Protocol):
+    """What the gripper needs of the arm (drivers.ur.URArm): its connections. Named so, drivers.ur imports
+    this module and not the other way round."""
+
+    connection: URConnection
 
 
 class URGripper(Gripper):
@@ -40,7 +46,7 @@ class URGripper(Gripper):
         self.analog_input, self.full_scale, self.threshold = analog_input, analog_full_scale, seal_threshold
 
     @classmethod
-    def from_config(cls, g: URGripperSection, arm: URArm) -> URGripper:
+    def from_config(cls, g: URGripperSection, arm: ConnectedArm) -> URGripper:
         """The suction tool of its config section (`gripper.kind: ur`, drivers.config), on `arm`'s
         connections to the controller (the tool IO is the arm's)."""
         conn = arm.connection

@@ -1,8 +1,10 @@
 """The config sections of everything that stands in for hardware: the simulated camera (with the
 structured-light sensor model's parameters, `camera.sensor`), arm and gripper (`kind: sim`), the instant
 test doubles (`kind: instant`), the replay drivers (`kind: replay`), the UR emulator's camera
-(`camera.kind: ur_emulator`), and the simulated world (`sim:`). `cell.config` composes them with the real
-drivers' sections (`drivers.config`); the sim drivers take these sections, never the cell's whole config.
+(`camera.kind: ur_emulator`), and the simulated world (`sim:`). `sim_drivers.kinds` registers each kind's
+section with its builder (and `sim:`) in `drivers.registry`, from which `cell.config` composes the cell's
+config with the real drivers' sections (`drivers.config`); the sim drivers take these sections, never the
+cell's whole config.
 
 Light on purpose (pydantic only): validating a config never imports MuJoCo.
 """

@@ -3,7 +3,7 @@
 `build_sim_cell` is the one entry point: it builds the world from the `sim:` section, the bins and the
 item library, the drivers from their own `camera`, `arm` and `gripper` sections and the robot model, and
 drops a first pile into bin A. Everything random flows from `sim.seed`: the same seed gives the same
-scenes and the same frames. (`cell.hardware.build_sim_cell` hands it those pieces of a cell config.)
+scenes and the same frames. (`sim_drivers.build.build_sim_cell` hands it those pieces of a cell config.)
 """
 
 from __future__ import annotations
@@ -161,7 +161,7 @@ class SimCell:
     arm: SimArm
     gripper: SimGripper
     world: BinWorld
-    # The cell config this was built from, when a cell built it (cell.hardware): the scripted oracle and
+    # The cell config this was built from, when a cell built it (sim_drivers.build): the scripted oracle and
     # the tests read the loop's settings (safety, policy) there; the drivers never do.
     config: object | None = None
 

@@ -46,9 +46,10 @@ def instant_config(tmp_path):
 @pytest.fixture
 def loop(instant_config, tmp_path):
     """A parked pick loop on the instant test-double cell (6 items, seed 3); `loop.events` is its log."""
-    from cell.hardware import Hardware, build_instant_cell
+    from cell.hardware import Hardware
     from cell.loop import PickLoop
     from kinematics import build_robot
+    from sim_drivers.build import build_instant_cell
     from store import Store
 
     robot = build_robot(instant_config.robot)

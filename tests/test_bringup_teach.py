@@ -49,14 +49,14 @@ def test_poke_teach_finds_bins_that_stand_elsewhere_than_configured(tmp_path, mo
     """The simulated world's bins are shifted, turned and raised 2 mm; the config has them a few cm larger
     where the drawing says (as the poke method asks). The effective tool is the configured one (true length
     = tool_offset z + the cup's compression), so touches see true heights."""
-    import cell.hardware
+    import sim_drivers.build
     from sim_drivers.scene import Bin
 
     def true_bins(cfg):
         return {k: Bin(k, pose_from_xyz_rpy(xyz, [0, 0, yaw]), size)
                 for k, (xyz, yaw, size) in zip("AB", TRUE_SIM.values())}
 
-    monkeypatch.setattr(cell.hardware, "sim_bins", true_bins)
+    monkeypatch.setattr(sim_drivers.build, "sim_bins", true_bins)
     path = derived(tmp_path, "sim.yaml", {"sim.n_items": [0, 0], "sim.tool_length": 0.154,
                                           "bins.pick.size": [0.33, 0.37, 0.12], "bins.place.size": [0.33, 0.37, 0.12]})
     before = path.read_text()

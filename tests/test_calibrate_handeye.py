@@ -42,7 +42,7 @@ def cell_yaml(path: Path) -> Path:
 
 def true_T_base_cam(path: Path) -> np.ndarray:
     """Where the simulated camera of this config truly is: what its SimCamera renders from."""
-    from cell.hardware import build_sim_cell
+    from sim_drivers.build import build_sim_cell
     return build_sim_cell(load_config(path)).camera.T_base_cam
 
 
@@ -161,9 +161,9 @@ def test_touch_method_touches_the_true_corners_and_improves_the_pose(tmp_path):
     assert result["touches"] == 6 and result["residual_mm"] < 0.6  # the touches fit the board's geometry
     # where the simulated operator truly laid the board (the same seeded placement on a fresh cell)
     from cell.commands.handeye_cmd import floor_board_pose
-    from cell.hardware import build_sim_cell
     from kinematics import transform_points
     from kinematics.charuco import CharucoSpec
+    from sim_drivers.build import build_sim_cell
 
     spec = CharucoSpec(5, 6, 0.05, 0.04)
     cam = build_sim_cell(load_config(path.with_name(path.name + ".bak")), width=32, height=32).camera
@@ -177,8 +177,8 @@ def test_touch_method_touches_the_true_corners_and_improves_the_pose(tmp_path):
 
 
 def test_board_appears_only_while_attached_and_the_camera_renders_from_its_true_pose(tmp_path):
-    from cell.hardware import build_sim_cell
     from kinematics.charuco import CharucoSpec
+    from sim_drivers.build import build_sim_cell
     from sim_drivers.sensor import BOARD_GEOM
 
     path = cell_yaml(tmp_path / "cell.yaml")

@@ -16,13 +16,14 @@ import numpy as np
 import pytest
 
 from cell.config import load_config
-from cell.hardware import Hardware, build_instant_cell, build_sim_cell
+from cell.hardware import Hardware
 from cell.loop import TOOL_DOWN, CameraFault, PickLoop
 from cell.safety import SafetyLimits, check_config
 from conftest import sim_dict, write_config
 from drivers.base import Camera, Intrinsics, ProtectiveStop
 from kinematics import build_robot
 from kinematics.arm_view import ARM_SEGMENTATION_ID, arm_hides_bin, bin_corners
+from sim_drivers.build import build_instant_cell, build_sim_cell
 from store import Store
 
 

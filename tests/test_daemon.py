@@ -223,3 +223,15 @@ def test_both_bins_empty_waits_for_a_person_instead_of_swapping_for_ever(in_proc
     n = s["picks"]
     request(d.data_dir, "confirm-reset")
     wait_for(lambda: status(d.data_dir)["picks"] > n, what="picks after the reset")
+
+
+def test_daemon_hands_its_robot_model_to_the_drivers(tmp_path):
+    """One robot model a process: the model the daemon checks the config and runs the loop with is the one
+    its drivers (here the instant arm's IK) use."""
+    cfg = load_config(write_config(tmp_path, instant_dict(tmp_path / "data")))
+    d = Daemon(cfg, status_stream=open(os.devnull, "w"))
+    try:
+        assert d.hw.arm.robot is d.loop.robot
+    finally:
+        d.hw.close()
+        d.store.close()

@@ -58,7 +58,7 @@ def spy_measure(monkeypatch, on_gripper=None):
 
 
 def plate_xy(path):
-    from cell.hardware import build_sim_cell
+    from sim_drivers.build import build_sim_cell
     cell = build_sim_cell(load_config(path))  # the same seed drops the plate where the command's cell will
     return [f"{v:.4f}" for v in cell.world.item_position(0)[:2]]
 

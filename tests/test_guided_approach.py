@@ -15,13 +15,14 @@ import pytest
 import yaml
 
 from cell.config import load_config, set_dotted
-from cell.hardware import Hardware, build_sim_cell
+from cell.hardware import Hardware
 from cell.loop import PickLoop
 from cell.policy import Grasp, deproject_pixels
 from cell.safety import SafeArm, SafetyLimits, check_config
 from conftest import emulator_fixtures, sim_dict, sim_ur_dict, write_config
 from drivers.base import ContactResult, ProtectiveStop, SafetyViolation, StopReason
 from kinematics import CameraModel, build_robot
+from sim_drivers.build import build_sim_cell
 from store import Store
 
 

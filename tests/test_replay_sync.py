@@ -13,10 +13,11 @@ import numpy as np
 import pytest
 
 from cell.config import parse_config
-from cell.hardware import Hardware, build_arm, build_camera, build_hardware, build_instant_cell
+from cell.hardware import Hardware, build_arm, build_camera, build_hardware
 from cell.loop import PickLoop
 from drivers.base import CameraTimeout, DriverError, EndOfRecording, RecordingError
 from kinematics import build_robot
+from sim_drivers.build import build_instant_cell
 from sim_drivers.replay import ReplayCamera
 from store import Store
 from test_replay import replay_config, run_loop, sim_dict, small_store  # noqa: F401  (a fixture)

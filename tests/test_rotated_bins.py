@@ -9,13 +9,14 @@ import numpy as np
 import pytest
 
 from cell.config import load_config
-from cell.hardware import Hardware, build_hardware, build_instant_cell
+from cell.hardware import Hardware, build_hardware
 from cell.loop import PickLoop
 from cell.policy import EmptyBinDetector, RandomPolicy
 from cell.safety import SafetyLimits, bin_box, check_config
 from conftest import instant_dict, sim_dict, write_config
 from drivers.base import SafetyViolation
 from kinematics import build_robot
+from sim_drivers.build import build_instant_cell
 from sim_drivers.instant import BoxItem
 from store import Store
 

@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 
 from cell.config import load_config
-from cell.hardware import build_instant_cell
 from cell.loop import TOOL_DOWN
 from cell.safety import SafeArm, SafetyLimits, check_config
 from conftest import sim_dict, write_config
 from drivers.base import SafetyViolation
 from kinematics import build_robot
+from sim_drivers.build import build_instant_cell
 
 
 class Recorder:
@@ -118,3 +118,23 @@ def test_rising_out_of_a_small_overshoot_below_the_floor_is_allowed(guarded):
     rec.arm.pose = pose(0.45, -0.2, -0.2)
     with pytest.raises(SafetyViolation):
         arm.move_to(pose(0.45, -0.2, 0.25), 0.5, 1.0)  # nor from far outside
+
+
+def test_preflight_builds_the_robot_model_once(tmp_path, monkeypatch):
+    """`cell check-config` builds the robot model for check_config and hands that one to the drivers."""
+    import cell.hardware
+    import kinematics
+    from cell.safety import preflight
+    from conftest import instant_dict
+
+    built = []
+
+    def counted(section):
+        built.append(section)
+        return build_robot(section)
+
+    monkeypatch.setattr(kinematics, "build_robot", counted)  # preflight's own import
+    monkeypatch.setattr(cell.hardware, "build_robot", counted)  # the drivers' Parts
+    problems, _ = preflight(load_config(write_config(tmp_path, instant_dict(tmp_path / "data"))))
+    assert problems == []
+    assert len(built) == 1

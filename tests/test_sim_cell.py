@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from cell.config import load_config
-from cell.hardware import build_sim_cell
 from drivers.base import CameraTimeout, ProtectiveStop, SafetyViolation, StopReason
 from sim_drivers import scripted
+from sim_drivers.build import build_sim_cell
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -16,7 +16,7 @@ PROBE = textwrap.dedent("""
     import numpy as np
     from conftest import sim_dict
     from cell.config import parse_config
-    from cell.hardware import build_sim_cell
+    from sim_drivers.build import build_sim_cell
     d = sim_dict(); d["camera"]["sensor"] = {"rgb": "egl"}
     try:
         egl = build_sim_cell(parse_config(d)).camera.read()

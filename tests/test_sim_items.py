@@ -97,7 +97,7 @@ f 1 4 6
 
 def test_mesh_items_drop_into_the_bin(tmp_path):
     from cell.config import load_config
-    from cell.hardware import bin_world
+    from sim_drivers.build import bin_world
 
     (tmp_path / "gem.obj").write_text(OCTAHEDRON)
     lib = _write(tmp_path, [{"name": "gem", "shape": "mesh", "mesh": "gem.obj", "scale": [0.9, 1.2],

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from cell.config import ConfigError, load_config
-from cell.hardware import bin_world
 from kinematics.camera import CameraModel
+from sim_drivers.build import bin_world
 from sim_drivers.items import ItemType, load_library
 from sim_drivers.scene import CEILING_Z
 from sim_drivers.sensor import SensorParams, simulate_depth, trace_scene
@@ -58,7 +58,7 @@ def test_params_validated_with_dotted_names(cfg):
         SensorParams.from_dict({"projector_offset": [0.05, 0]})
     with pytest.raises(ConfigError, match=r"camera\.sensor\.rgb: must be one of raycast, egl"):
         SensorParams.from_dict({"rgb": "vulkan"})
-    from cell.hardware import build_sim_cell
+    from sim_drivers.build import build_sim_cell
     with pytest.raises(ConfigError, match=r"camera\.sensor\.focal_px: must be > 0"):
         build_sim_cell(load_config(ROOT / "config/sim.yaml", {"camera.sensor.focal_px": 0}))  # refused on load
 

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from cell.config import load_config
-from cell.hardware import bin_world
 from kinematics.camera import CameraModel, contact_to_pixel
+from sim_drivers.build import bin_world
 from sim_drivers.items import ItemType
 from sim_drivers.sim_robot import disc_samples
 from sim_drivers.world import BinWorld

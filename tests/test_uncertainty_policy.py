@@ -12,12 +12,13 @@ from scipy.stats import binomtest, chi2_contingency
 
 from cell.config import ConfigError, parse_config
 from cell.depth_model import Prediction
-from cell.hardware import Hardware, build_instant_cell
+from cell.hardware import Hardware
 from cell.loop import PickLoop
 from cell.policy import RandomPolicy, UncertaintyPolicy, make_policy
 from cell.safety import SafetyLimits
 from conftest import instant_dict
 from kinematics import build_robot
+from sim_drivers.build import build_instant_cell
 from store import Store
 
 FLOOR = 0.005 ** 2

@@ -18,13 +18,14 @@ import pytest
 from cell.config import load_config
 from cell.control import ControlError, request
 from cell.daemon import Daemon
-from cell.hardware import Hardware, build_hardware, build_instant_cell, build_sim_cell
+from cell.hardware import Hardware, build_hardware
 from cell.loop import PickLoop
 from cell.policy import Grasp
 from conftest import ROOT, instant_dict, write_config
 from drivers.base import StopReason, VacuumFault
 from kinematics import build_robot
 from sim_drivers import scripted
+from sim_drivers.build import build_instant_cell, build_sim_cell
 from sim_drivers.instant import BoxItem
 from sim_drivers.sim_robot import Touch
 from store import Store

@@ -182,7 +182,7 @@ def _arm_power_on(args) -> int:
 
 
 def _ur_emulator(args) -> int:
-    from cell.hardware import build_emulator
+    from sim_drivers.build import build_emulator
     from sim_drivers.ur_emulator.app import run_foreground
     from sim_drivers.ur_emulator.server import EmulatorError
 

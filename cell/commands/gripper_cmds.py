@@ -213,14 +213,14 @@ def suggest(m: Measurement, margin: float) -> dict[str, float]:
 
 
 def _build(cfg):
-    from cell.hardware import ARMS, GRIPPERS, Parts
+    from cell.hardware import Parts, build_part
 
     for section, kind in (("arm", cfg.arm.kind), ("gripper", cfg.gripper.kind)):
         if kind in ("replay", "instant"):
             raise UserError(f"{section}.kind is {kind!r}: `cell gripper check` switches a real valve (kind ur) or the "
                             "simulated cell's (kind sim)", status=2)
     p = Parts(cfg)
-    return ARMS[cfg.arm.kind](p), GRIPPERS[cfg.gripper.kind](p)
+    return build_part(cfg, "arm", p), build_part(cfg, "gripper", p)
 
 
 def _target(limits, bin_arg: str, at):

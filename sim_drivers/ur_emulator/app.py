@@ -1,5 +1,5 @@
 """Building and running the emulator: from the arm, tool, vacuum wiring and world a cell config describes
-(`cell.hardware.build_emulator` hands them over) or from defaults, plus the admin commands tests and the
+(`sim_drivers.build.build_emulator` hands them over) or from defaults, plus the admin commands tests and the
 emulator camera use."""
 
 from __future__ import annotations
