@@ -60,8 +60,8 @@ def load_driver_kinds() -> None:
         try:
             importlib.import_module(name)
         except ModuleNotFoundError as exc:
-            if exc.name is None or not name.startswith(exc.name):  # not the package itself that is missing
-                raise
+            if exc.name is None or not (name == exc.name or name.startswith(exc.name + ".")):
+                raise  # not the package itself that is missing: something it needs
 
 
 def kinds(role: str) -> dict[str, DriverKind]:
