@@ -25,7 +25,7 @@ from cell.safety import SafeArm, SafetyLimits
 from drivers.base import CameraTimeout, DriverError, Frame, StopReason, VacuumFault
 from kinematics import CameraModel, IKError, build_robot, contact_to_pixel
 from kinematics.arm_view import arm_hides_bin
-from store import AsyncWriter, Poke, Store
+from store import AsyncWriter, Poke, PokeExtra, Store
 
 TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # tool z along -base z: the suction cup points at the floor
 STILL_RAD = 2e-4  # joint readings this close, STILL_DT apart, mean the arm has stopped (encoder noise: ~1e-5)
@@ -341,7 +341,7 @@ class PickLoop:
             self._store_timed_out(frame, grasp, exc)
             raise
         poke, summary = self._label(frame, grasp, result, success)
-        poke.extra["carried"] = carried
+        poke.extra.update(PokeExtra(carried=carried))
         self._count_approach(poke)
         uid = self.writer.submit(poke)
         s = self.state
@@ -362,7 +362,7 @@ class PickLoop:
         if cut is None:
             return
         poke, summary = self._label(frame, grasp, cut, False)
-        poke.extra.update(carried=False, interrupted=f"{type(exc).__name__}: {exc}")
+        poke.extra.update(PokeExtra(carried=False, interrupted=f"{type(exc).__name__}: {exc}"))
         self._count_approach(poke)
         uid = self.writer.submit(poke)
         self.state.picks += 1
@@ -372,7 +372,7 @@ class PickLoop:
     def _count_approach(self, poke: Poke) -> None:
         """The approach the poke took into its record (poke.extra["approach"]), and into the session's counters."""
         plan = self._approach
-        poke.extra["approach"] = None if plan is None else plan.record()
+        poke.extra.update(PokeExtra(approach=None if plan is None else plan.record()))
         if plan is not None:
             self.state.guided += int(plan.guided)
             self.state.overshoots += int(plan.overshoot)
@@ -587,6 +587,5 @@ class PickLoop:
             poke, summary = self._label(frame, grasp, result, success)
         finally:
             self.state.pick_bin = chosen
-        poke.extra["carried"] = carried
-        poke.extra["approach"] = self._approach.record()
+        poke.extra.update(PokeExtra(carried=carried, approach=self._approach.record()))
         return poke, {**summary, "carried": carried}

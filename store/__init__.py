@@ -1,6 +1,7 @@
 """The dataset store: the `Poke` record and its crash-safe home on disk (docs/store.md).
 
-    store/record.py        Poke, the `records` columns, FORMAT_VERSION, split_for_episode
+    store/record.py        Poke, the `records` columns, FORMAT_VERSION, PokeExtra (the known keys of extra)
+    store/splits.py        the split rules: test (split_for_episode, stored) and validation (split_of, at read time)
     store/layout.py        the names inside a store directory
     store/files.py         atomic writes and fsync (also used by model/ for models and checkpoints), `inside`:
                            the one check of a path read from a file, reading only regular files
@@ -25,14 +26,15 @@ from store.files import atomic_write_bytes, atomic_write_json, fsync_dir, inside
 from store.layout import CHECKPOINT_NAME, DB_NAME, FRAME_META, FRAMES, LOCK_NAME, QUARANTINE, RECOVERING_NAME
 from store.lock import WriterLock
 from store.reader import Record, StoreReader, connect_readonly, read_frame
-from store.record import COLUMNS, FORMAT_VERSION, JSON_COLUMNS, Poke, split_for_episode
+from store.record import COLUMNS, FORMAT_VERSION, JSON_COLUMNS, Poke, PokeExtra
 from store.recover import recover
+from store.splits import split_for_episode
 from store.verify import unreferenced_files, verify
 from store.writer import Store
 
 __all__ = [
     "AsyncWriter", "CHECKPOINT_NAME", "COLUMNS", "Checkpoint", "DB_NAME", "DiskFull", "FORMAT_VERSION",
-    "FRAMES", "FRAME_META", "FrameMismatch", "FrameMissing", "JSON_COLUMNS", "LOCK_NAME", "Poke", "QUARANTINE", "RECOVERING_NAME",
+    "FRAMES", "FRAME_META", "FrameMismatch", "FrameMissing", "JSON_COLUMNS", "LOCK_NAME", "Poke", "PokeExtra", "QUARANTINE", "RECOVERING_NAME",
     "Record", "Store", "StoreError", "StoreLocked", "StoreReader", "WriterLock", "atomic_write_bytes",
     "atomic_write_json", "connect_readonly", "fsync_dir", "inside", "is_disk_full", "open_regular", "read_frame", "recover",
     "sha256_bytes", "sha256_file", "split_for_episode", "unreferenced_files", "verify",

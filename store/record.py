@@ -12,10 +12,13 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
-from typing import Any
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields
+from typing import Any, TypedDict
 
 import numpy as np
+
+from store.splits import split_for_episode
 
 FORMAT_VERSION = 1
 
@@ -34,9 +37,13 @@ REQUIRED_META = ("episode", "bin", "intrinsics", "T_base_cam", "y", "reason")
 STORE_COLUMNS = ("split", "width", "height", "frame_file", "frame_sha256")
 
 
-def split_for_episode(episode: int) -> str:
-    """Whole episodes, one in ten to test, stable as the store grows."""
-    return "test" if episode % 10 == 9 else "train"
+class PokeExtra(TypedDict, total=False):
+    """The keys of `Poke.extra` that the cell's loop writes and its readers (the status page, the closed-loop
+    bench) rely on. Collectors add keys of their own beside them (frame_number, policy, replayed_uid, ...)."""
+
+    approach: dict[str, Any] | None  # the approach the descent took (`cell.approach.Approach.record()`), or None
+    carried: bool  # an item came out of the pick bin
+    interrupted: str  # the error that stopped the cell after a timed-out descent was labelled
 
 
 @dataclass(kw_only=True)
@@ -66,7 +73,7 @@ class Poke:
     gt_z_cam: float | None = None  # the true surface depth at g along the optical axis (m)
     gt_depth: np.ndarray | None = None  # H x W float32 true depth
     gt_seg: np.ndarray | None = None  # H x W int16 item index, -1 for bins and floor, -2 the arm
-    extra: dict[str, Any] = field(default_factory=dict)  # anything else (JSON-able)
+    extra: dict[str, Any] = field(default_factory=dict)  # anything else (JSON-able); known keys: PokeExtra
     # Identity: the store fills in what is left None.
     time: float = field(default_factory=time.time)  # UNIX time of the attempt (s)
     cell_id: str | None = None
@@ -79,34 +86,45 @@ class Poke:
     def columns(self) -> dict[str, Any]:
         """The record's values by column name, as `Store.append` stores them (all but what the store
         fills in: split, image size, frame file and hash; and uid and cell_id where they are None)."""
-        cmd = self.cmd if self.cmd is not None else (None, None)
-        g = self.g if self.g is not None else (None, None)
-        row = {"time": self.time, "episode": self.episode, "bin": self.bin, "intrinsics": self.intrinsics,
-               "T_base_cam": self.T_base_cam, "cmd_u": cmd[0], "cmd_v": cmd[1], "g_u": g[0], "g_v": g[1],
-               "y": int(self.y), "z": self.z, "z_cam": self.z_cam, "contact": self.contact, "q": self.q,
-               "force": self.force, "vacuum": self.vacuum, "reason": self.reason, "gt_z_cam": self.gt_z_cam,
-               "extra": self.extra}
-        for k in ("uid", "cell_id"):
-            if getattr(self, k) is not None:
-                row[k] = getattr(self, k)
+        row: dict[str, Any] = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name in FRAME_FIELDS or (f.name in IDENTITY_FIELDS and value is None):
+                continue
+            if f.name in PIXEL_FIELDS:
+                row.update(zip(PIXEL_FIELDS[f.name], value if value is not None else (None, None)))
+            else:
+                row[f.name] = int(value) if f.name == "y" else value
         return row
 
     @classmethod
     def from_row(cls, row: dict[str, Any], arrays: dict[str, np.ndarray]) -> Poke:
         """A stored record back as a Poke: its row (JSON columns decoded) and its frame file's arrays."""
-        def pair(a: str, b: str):
-            return None if row.get(a) is None else (row[a], row[b])
+        kw: dict[str, Any] = {}
+        for f in fields(cls):
+            if f.name in FRAME_FIELDS:
+                kw[f.name] = arrays[f.name] if f.name in ("rgb", "depth") else arrays.get(f.name)
+            elif f.name in PIXEL_FIELDS:
+                a, b = PIXEL_FIELDS[f.name]
+                kw[f.name] = None if row.get(a) is None else (row[a], row[b])
+            elif row.get(f.name) is not None:  # a NULL column takes the field's default (extra: {})
+                kw[f.name] = _DECODE.get(f.name, _same)(row[f.name])
+        return cls(**kw)
 
-        def array(k: str):
-            return None if row.get(k) is None else np.asarray(row[k], float)
 
-        return cls(rgb=arrays["rgb"], depth=arrays["depth"], g=pair("g_u", "g_v"), y=int(row["y"]), z=row.get("z"),
-                   z_cam=row.get("z_cam"), episode=int(row["episode"]), bin=row["bin"], intrinsics=row["intrinsics"],
-                   T_base_cam=np.asarray(row["T_base_cam"], float).reshape(4, 4), cmd=pair("cmd_u", "cmd_v"),
-                   contact=array("contact"), q=array("q"), force=row.get("force"), vacuum=row.get("vacuum"),
-                   reason=row["reason"], gt_z_cam=row.get("gt_z_cam"), gt_depth=arrays.get("gt_depth"),
-                   gt_seg=arrays.get("gt_seg"), extra=row.get("extra") or {}, time=row["time"],
-                   cell_id=row.get("cell_id"), uid=row.get("uid"))
+# How `Poke`'s fields map to columns: images go to the frame file, pixels to two columns each, the rest to
+# the column of their own name (COLUMNS), decoded on reading by `_DECODE`.
+FRAME_FIELDS = ("rgb", "depth", "gt_depth", "gt_seg")
+PIXEL_FIELDS = {"g": ("g_u", "g_v"), "cmd": ("cmd_u", "cmd_v")}
+IDENTITY_FIELDS = ("uid", "cell_id")  # the store fills these in when they are None
+_DECODE: dict[str, Callable[[Any], Any]] = {
+    "y": int, "episode": int, "T_base_cam": lambda v: np.asarray(v, float).reshape(4, 4),
+    "contact": lambda v: np.asarray(v, float), "q": lambda v: np.asarray(v, float),
+}
+
+
+def _same(value: Any) -> Any:
+    return value
 
 
 def jsonable(value: Any) -> Any:

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from cell.control import ControlError, request
-from store import DB_NAME, StoreError, StoreReader, read_frame
+from store import DB_NAME, PokeExtra, StoreError, StoreReader, read_frame
 
 LAST_POKES = 12  # table rows, and the marks drawn on the frame
 STATUS_TIMEOUT_S = 2.0  # a daemon that does not answer in this is shown as not answering
@@ -138,7 +138,8 @@ class PokeTable:
         rows = store.rows(list(POKE_COLUMNS), after_id=max(0, last - LAST_POKES))
         out = []
         for r in rows[::-1]:
-            ap = (r.get("extra") or {}).get("approach") or {}
+            extra: PokeExtra = r.get("extra") or {}
+            ap = extra.get("approach") or {}
             model = ap.get("source") == "model"
             has_g = r["g_u"] is not None and r["g_v"] is not None
             out.append({"id": r["id"], "time": r["time"], "episode": r["episode"], "bin": r["bin"], "y": r["y"],
