@@ -14,7 +14,6 @@ are left out: their `z_cam` is where the descent gave up, not a surface.
 
 from __future__ import annotations
 
-import hashlib
 import math
 import sqlite3
 from dataclasses import dataclass
@@ -26,6 +25,7 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
 
 from store import StoreError, StoreReader, connect_readonly, read_frame
+from store.splits import split_of, val_by_episode
 
 DEFAULT_EXCLUDE = ("travel_limit", "timeout")
 _COLUMNS = ("id", "uid", "episode", "split", "width", "height", "g_u", "g_v", "y", "z_cam", "gt_z_cam", "frame_file",
@@ -78,38 +78,8 @@ def store_max_id(root: str | Path) -> int:
 
 
 # ------------------------------------------------------------------------------------------ splits
-# The store writes train or test per record (`store.record.split_for_episode`: episode % 10 == 9 is test).
-# Validation is carved from the training records when they are read, so every store, old or new, has one:
-# whole episodes (episode % 10 == 8) once a store has VAL_MIN_EPISODES of them holding VAL_MIN_POKES usable
-# pokes, before that a fixed VAL_POKE_FRACTION of its training pokes by a hash of their uid. The leakage
-# trade-off is in docs/store.md ("Splits").
+# The split rules (test as stored, validation carved at read time) are the store's: store/splits.py.
 SPLITS = ("train", "val", "test", "trainval")  # trainval: the stored train split, validation included
-VAL_EPISODE_RESIDUE = 8
-VAL_MIN_EPISODES = 3
-VAL_MIN_POKES = 50
-VAL_POKE_FRACTION = 0.15
-
-
-def _uid_fraction(uid: str) -> float:
-    """A stable number in [0, 1) for a poke uid (not Python's salted `hash`)."""
-    return int.from_bytes(hashlib.blake2b(str(uid).encode(), digest_size=8).digest(), "big") / 2.0**64
-
-
-def val_by_episode(records) -> bool:
-    """Whether one store's usable records (stored split) are enough for the episode-level validation split."""
-    val = [r for r in records if r.get("stored_split", r["split"]) == "train" and r["episode"] % 10 == VAL_EPISODE_RESIDUE]
-    return len({r["episode"] for r in val}) >= VAL_MIN_EPISODES and len(val) >= VAL_MIN_POKES
-
-
-def split_of(record: dict, by_episode: bool) -> str:
-    """"train", "val" or "test" for one record: test as stored; of the stored train split, whole episodes
-    with episode % 10 == 8 (`by_episode`, see `val_by_episode`) or ~15 % of the pokes by uid."""
-    stored = record.get("stored_split", record["split"])
-    if stored != "train":
-        return stored
-    if by_episode:
-        return "val" if record["episode"] % 10 == VAL_EPISODE_RESIDUE else "train"
-    return "val" if _uid_fraction(record["uid"]) < VAL_POKE_FRACTION else "train"
 
 
 def _read_split(root: str | Path, split: str | None, max_id: int | None, exclude_reasons) -> tuple[list[dict], str]:

@@ -28,7 +28,8 @@ from store.frame_io import lost_frames
 from store.layout import DB_NAME, FRAMES, MAX_FRAME_PIXELS, frame_file
 from store.lock import WriterLock
 from store.reader import StoreReader, check_format, connect_readonly
-from store.record import COLUMNS, FORMAT_VERSION, REQUIRED_META, Poke, encode_row, jsonable, split_for_episode
+from store.record import COLUMNS, FORMAT_VERSION, REQUIRED_META, Poke, encode_row, jsonable
+from store.splits import split_for_episode
 from store.sweep import check_new_store_dir, check_not_recovering, sweep_orphans
 
 

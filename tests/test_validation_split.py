@@ -8,25 +8,24 @@ import pytest
 
 import model.data as data_mod
 import model.train as train_mod
+import store.splits as splits_mod
 from cell.cli import main as cell_main
 from cell.config import load_config
 from cell.daemon import Daemon
 from conftest import instant_dict, synthetic_store, write_config
 from model.config import TrainConfig
-from model.data import (
+from model.data import DataError, PokeDataset, read_records
+from model.registry import Registry
+from model.synthetic import synthetic_records, write_synthetic_store
+from store import Store, split_for_episode
+from store.splits import (
     VAL_EPISODE_RESIDUE,
     VAL_MIN_EPISODES,
     VAL_MIN_POKES,
     VAL_POKE_FRACTION,
-    DataError,
-    PokeDataset,
-    read_records,
     split_of,
     val_by_episode,
 )
-from model.registry import Registry
-from model.synthetic import synthetic_records, write_synthetic_store
-from store import Store, split_for_episode
 
 TINY = dict(image_size=16, epochs=1, batch_size=64, num_workers=0, min_train=8, lr=3e-3)
 
@@ -79,7 +78,7 @@ def test_val_and_train_never_share_a_poke_nor_at_the_episode_level_an_episode(ep
     assert {r["uid"] for r in read_records(episodes_store, "trainval", 100)} == uids["train"] | uids["val"]
     # A poke's split does not change as the store grows while the split is by poke.
     assert uids["val"] <= {r["uid"] for r in read_records(episodes_store, "val")}
-    monkeypatch.setattr(data_mod, "VAL_MIN_POKES", 10)  # 3 episodes of 5 pokes count as enough here
+    monkeypatch.setattr(splits_mod, "VAL_MIN_POKES", 10)  # 3 episodes of 5 pokes count as enough here
     full = {s: PokeDataset(episodes_store, s, 16) for s in ("train", "val")}
     assert full["val"].val_by[str(episodes_store)] == "episode" and len(full["val"]) == 15
     eps = {s: {r["episode"] for r in ds.records} for s, ds in full.items()}
@@ -129,7 +128,7 @@ def test_promotion_compares_both_models_on_validation_pokes_neither_trained_on(t
     with Store.open(data, cell_id="synthetic") as s:  # ten more episodes (20..29): validation goes by episode
         for meta, rgb, depth, gt, seg in synthetic_records(50, width=16, height=16, pokes_per_episode=5, seed=1):
             s.append({**meta, "episode": meta["episode"] + 20}, rgb, depth, gt_depth=gt, gt_seg=seg)
-    monkeypatch.setattr(data_mod, "VAL_MIN_POKES", 10)
+    monkeypatch.setattr(splits_mod, "VAL_MIN_POKES", 10)
     second = train_mod.train(data, TrainConfig(**TINY), tmp_path / "b", registry=True, progress=False)
     assert second["metrics"]["val_by"] == "episode"
     meta = Registry(data).get(second["version"])
