@@ -6,7 +6,7 @@
 
 One run: read the usable pokes (ids up to each store's current maximum, fixed for the run), train for
 `epochs` with the configured loss, evaluate at the validation grasp pixels every `eval_every` epochs
-(`val_*`: RMSE/MAE in mm, and the raw sensor's on the same pixels; the split is `model.data.split_of`'s),
+(`val_*`: RMSE/MAE in mm, and the raw sensor's on the same pixels; the split is `store.splits.split_of`'s),
 write `OUT/checkpoint.pt` after every epoch (a rerun with the same settings resumes it), `OUT/metrics.jsonl`
 (one JSON object per epoch), `OUT/model.pt`, and `OUT/status.json`. The test split is opened once, when
 training is over, for the report (`test_*`, `sensor_*`); nothing is chosen on it. The model then becomes a
@@ -47,7 +47,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
 
 from model.config import ConfigError, TrainConfig, load_train_config
-from model.data import DataError, PokeDataset, TensorSet, augment, crop_batch, focal_px, loader, split_of
+from model.data import DataError, PokeDataset, TensorSet, augment, crop_batch, focal_px, loader
 from model.distributed import Dist, distributed
 from model.io import atomic_torch_save, load_model, save_model
 from model.losses import dbp_loss, gather_at
@@ -56,8 +56,10 @@ from model.network import build_network, count_parameters
 from model.parent_watch import watch_parent
 from model.progress import Progress, epoch_text
 from model.registry import Registry, RegistryError
-from model.train_args import build_parser, parse_overrides
+from model.train_args import build_parser
+from settings.yaml_read import parse_set
 from store.files import atomic_write_json
+from store.splits import split_of
 
 EXIT_OK, EXIT_FAILED, EXIT_CONFIG, EXIT_DATA = 0, 1, 2, 3
 CHECKPOINT, METRICS, MODEL, STATUS = "checkpoint.pt", "metrics.jsonl", "model.pt", "status.json"
@@ -208,7 +210,7 @@ class Data:
         return loader(self.val, 64, num_workers=num_workers)
 
     def val_by(self) -> str:
-        """How the validation split was carved: "episode", "poke" (`model.data.split_of`), or "mixed" (stores differ)."""
+        """How the validation split was carved: "episode", "poke" (`store.splits.split_of`), or "mixed" (stores differ)."""
         kinds = set(self.train.val_by.values())
         return kinds.pop() if len(kinds) == 1 else "mixed"
 
@@ -518,7 +520,7 @@ def main(argv: list[str] | None = None) -> int:
     main_rank = int(os.environ.get("RANK", 0)) == 0
     summary: dict = {}
     try:
-        summary = run(args, load_train_config(args.config, parse_overrides(args.set)))
+        summary = run(args, load_train_config(args.config, parse_set(args.set)))
     except ConfigError as exc:
         summary = {"status": "error", "exit_code": EXIT_CONFIG, "message": str(exc)}
     except DataError as exc:

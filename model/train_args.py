@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from model.config import ConfigError, TrainConfig
+from model.config import TrainConfig
 
 DESCRIPTION = "Train the DbP network on stores' train splits, evaluate on their test splits, register the result."
 CONFIG_HELP = "cell config (its training: section) or a training-only YAML/JSON"
@@ -37,20 +37,6 @@ def add_arguments(p: argparse.ArgumentParser, *, config_help: str = CONFIG_HELP)
 
 def build_parser() -> argparse.ArgumentParser:
     return add_arguments(argparse.ArgumentParser(prog="python -m model.train", description=DESCRIPTION))
-
-
-def parse_overrides(items: list[str] | None) -> dict:
-    """`--set KEY=VALUE` items as a dict; a value is JSON if it parses as JSON, else the string."""
-    out = {}
-    for item in items or []:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise ConfigError(f"--set {item!r}: expected KEY=VALUE")
-        try:
-            out[key.strip()] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key.strip()] = value
-    return out
 
 
 def command_line(args: argparse.Namespace, cfg: TrainConfig) -> list[str]:

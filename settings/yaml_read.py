@@ -176,3 +176,16 @@ def read_yaml(path: str | Path, what: str = "config file") -> Any:
     """Parse a YAML file written by a person, with bounded cost (see the module's docstring). Every failure
     is a one-line ConfigError naming the file; `what` says what the file was meant to be."""
     return parse_yaml(read_text(path, what), Path(path), what)
+
+
+def parse_set(items: list[str] | None, example: str = "epochs=5") -> dict[str, Any]:
+    """`--set KEY=VALUE` items (every command's one parser) as a dict: each value read as a YAML scalar or
+    flow value by `parse_yaml` (3e-3, true, null, [1, 2], a path; what json.dumps writes reads back the same),
+    an empty value as None. A ConfigError names an item without `=` or a key, or a value that is not YAML."""
+    out = {}
+    for item in items or []:
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip():
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. --set {example}")
+        out[key.strip()] = parse_yaml(value, f"--set {key.strip()}") if value.strip() else None
+    return out

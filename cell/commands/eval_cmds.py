@@ -13,23 +13,12 @@ def _say(msg: str) -> None:
     print(f"{time.strftime('%H:%M:%S')} {msg}", file=sys.stderr, flush=True)
 
 
-def _training_overrides(pairs: list[str]) -> dict:
-    """`--set key=value` pairs -> training fields (values read as YAML scalars: 3e-3, true, null, a path)."""
-    from settings.yaml_read import parse_yaml  # the one YAML reader: no aliases, YAML 1.2 scalars
-    out = {}
-    for pair in pairs:
-        key, eq, value = pair.partition("=")
-        if not eq or not key.strip():
-            raise UserError(f"--set {pair!r}: expected KEY=VALUE, e.g. --set pretrained=weights/resnet101.pt", 2)
-        out[key.strip()] = parse_yaml(value, f"--set {key.strip()}") if value.strip() else None
-    return out
-
-
 def _benchmark(args) -> int:
     from cell.benchmark import run_benchmark
+    from settings.yaml_read import parse_set  # the one --set parser
     try:
         results = run_benchmark(args.preset, Path(args.out), args.seed, Path(args.items) if args.items else None, _say,
-                                training=_training_overrides(args.set))
+                                training=parse_set(args.set, "pretrained=weights/resnet101.pt"))
     except (ValueError, FileNotFoundError, FileExistsError) as exc:
         raise UserError(str(exc), 2)
     from model.report import table_markdown

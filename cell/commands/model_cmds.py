@@ -17,7 +17,7 @@ def _train_config(args):
     section, with the `--set` overrides, is what model.train gets."""
     from model.config import ConfigError as ModelConfigError
     from model.config import TrainConfig
-    from model.train_args import parse_overrides
+    from settings.yaml_read import parse_set
 
     base = {}
     if args.config:
@@ -25,7 +25,7 @@ def _train_config(args):
 
         base = load_config(args.config).training.to_dict()
     try:
-        return TrainConfig.from_dict({**base, **parse_overrides(args.set)})
+        return TrainConfig.from_dict({**base, **parse_set(args.set)})
     except ModelConfigError as exc:
         raise UserError(str(exc), status=2) from None
 
