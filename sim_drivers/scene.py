@@ -13,6 +13,7 @@ from functools import lru_cache
 import mujoco
 import numpy as np
 
+from kinematics.transforms import rot_x, rot_y
 from sim_drivers.items import ItemInstance
 
 GROUP_STATIC, GROUP_OPAQUE, GROUP_TRANSPARENT, GROUP_CEILING, GROUP_TOOL = 0, 1, 2, 3, 5
@@ -49,21 +50,6 @@ def mat_to_quat(R: np.ndarray) -> np.ndarray:
     q = np.zeros(4)
     mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=float).ravel())
     return q
-
-
-def rot_x(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-
-
-def rot_y(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-
-
-def rot_z(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
 def axis_up(k: int) -> np.ndarray:

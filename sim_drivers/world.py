@@ -15,6 +15,7 @@ import logging
 import mujoco
 import numpy as np
 
+from kinematics.transforms import rot_x, rot_y, rot_z
 from sim_drivers.config import SimSection
 from sim_drivers.items import ItemInstance, ItemType, load_library, sample_items
 from sim_drivers.raycast import camera_rays
@@ -28,9 +29,6 @@ from sim_drivers.scene import (
     axis_up,
     mat_to_quat,
     mesh_extents,
-    rot_x,
-    rot_y,
-    rot_z,
     static_spec,
 )
 

@@ -12,8 +12,9 @@ import mujoco
 import numpy as np
 import yaml
 
+from kinematics.transforms import rot_x, rot_y, rot_z
 from sim_drivers.items import load_library
-from sim_drivers.scene import Bin, rot_x, rot_y, rot_z
+from sim_drivers.scene import Bin
 from sim_drivers.world import MAX_SPIN, BinWorld
 
 ROOT = Path(__file__).resolve().parents[1]
