@@ -1,7 +1,7 @@
 """The record: one poke (attempt) as the cell collects it, and the `records` table it is stored in.
 
 This file and docs/store.md are the whole definition of the dataset format: to change the record, change
-`Poke`, `COLUMNS` and the two conversions between them here, and the table in docs/store.md.
+`Poke` and `COLUMNS` here (the conversions between them follow `Poke`'s fields), and the table in docs/store.md.
 
 The paper's tuple is `(I, D, g, y, z)`: `Poke.rgb` is I, `Poke.depth` is D, `g` the contact pixel, `y` the
 outcome and `z` the tooltip height at contact (`z_cam`, the same point's depth along the camera's optical

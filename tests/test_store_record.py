@@ -43,6 +43,19 @@ def test_a_poke_comes_back_as_it_was_written(tmp_path):
             assert got == want, f.name
 
 
+def test_a_sparse_poke_comes_back_with_its_none_fields_and_an_empty_extra(tmp_path):
+    """A NULL column reads back as its field's default: no pixels, contact, joints or ground truth."""
+    poke = make_poke(g=None, cmd=None, z=None, z_cam=None, contact=None, q=None, force=None, vacuum=None,
+                     gt_z_cam=None, gt_depth=None, gt_seg=None, extra={})
+    with Store.open(tmp_path, cell_id="c1") as s:
+        s.append(poke)
+    with StoreReader.open(tmp_path) as r:
+        back = next(iter(r.records())).poke()
+    for name in ("g", "cmd", "z", "z_cam", "contact", "q", "force", "vacuum", "gt_z_cam", "gt_depth", "gt_seg"):
+        assert getattr(back, name) is None, name
+    assert back.extra == {} and back.y == 1 and back.episode == 0 and back.T_base_cam.shape == (4, 4)
+
+
 def test_the_record_has_one_set_of_columns():
     """Every value a Poke carries has its column; the store fills in the rest."""
     cols = make_poke().columns()
