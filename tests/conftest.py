@@ -36,6 +36,30 @@ def instant_dict(data_dir: Path) -> dict:
     return d
 
 
+def daemon_with_a_disk_that_fills(tmp_path: Path, monkeypatch):
+    """A daemon on the instant cell whose frame writes fail with ENOSPC while the returned Event is set
+    (the store's own disk-full path, without filling a real disk), retrying every 0.05 s."""
+    import os
+    import threading
+
+    from cell.config import load_config
+    from cell.daemon import Daemon
+    from store import Store
+    cfg = load_config(write_config(tmp_path, instant_dict(tmp_path / "data")))
+    d = Daemon(cfg, status_stream=open(os.devnull, "w"))
+    d.loop.writer.retry_s = 0.05
+    full = threading.Event()
+    real = Store._write_frame
+
+    def write_frame(self, rel, **arrays):
+        if full.is_set():
+            raise OSError(28, "No space left on device")
+        return real(self, rel, **arrays)
+
+    monkeypatch.setattr(Store, "_write_frame", write_frame)
+    return d, full
+
+
 @pytest.fixture
 def instant_config(tmp_path):
     from cell.config import load_config

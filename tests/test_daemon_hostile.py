@@ -15,7 +15,7 @@ import pytest
 from cell.config import load_config
 from cell.control import ControlError, request
 from cell.daemon import Daemon
-from conftest import ROOT, instant_dict, sim_dict, wait_for, write_config
+from conftest import ROOT, daemon_with_a_disk_that_fills, instant_dict, sim_dict, wait_for, write_config
 from store import Store
 
 
@@ -73,18 +73,7 @@ def test_max_picks_below_one_is_refused_before_any_poke(tmp_path, n):
 def test_stop_on_a_full_disk_is_refused_while_records_wait_in_memory(tmp_path, monkeypatch):
     """`cell stop` while the full disk holds records in memory is refused (exit 1, one line saying why);
     the cell keeps waiting for room, writes them, resumes, and a stop then loses nothing."""
-    cfg = load_config(write_config(tmp_path, instant_dict(tmp_path / "data")))
-    d = Daemon(cfg, status_stream=open(os.devnull, "w"))
-    d.loop.writer.retry_s = 0.05
-    full = threading.Event()
-    real = Store._write_frame
-
-    def write_frame(self, rel, **arrays):
-        if full.is_set():
-            raise OSError(28, "No space left on device")
-        return real(self, rel, **arrays)
-
-    monkeypatch.setattr(Store, "_write_frame", write_frame)
+    d, full = daemon_with_a_disk_that_fills(tmp_path, monkeypatch)
     outcome = {}
 
     def run():

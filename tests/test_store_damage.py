@@ -298,22 +298,9 @@ def test_writer_keeps_records_through_a_full_disk(tmpfs):
 def test_daemon_pauses_on_a_full_disk_and_resumes_by_itself(tmp_path, monkeypatch):
     """The daemon's side of a full disk (injected, so it runs everywhere): pause with "disk full", keep
     every record, resume when the writer gets through."""
-    from cell.config import load_config
-    from cell.daemon import Daemon
-    from conftest import instant_dict, write_config
+    from conftest import daemon_with_a_disk_that_fills
     from test_daemon import status, wait_for
-    cfg = load_config(write_config(tmp_path, instant_dict(tmp_path / "data")))
-    d = Daemon(cfg, status_stream=open(os.devnull, "w"))
-    d.loop.writer.retry_s = 0.05
-    full = threading.Event()
-    real = Store._write_frame
-
-    def write_frame(self, rel, **arrays):
-        if full.is_set():
-            raise OSError(28, "No space left on device")
-        return real(self, rel, **arrays)
-
-    monkeypatch.setattr(Store, "_write_frame", write_frame)
+    d, full = daemon_with_a_disk_that_fills(tmp_path, monkeypatch)
     t = threading.Thread(target=d.run, daemon=True)
     t.start()
     try:
