@@ -27,7 +27,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from cell.closed_loop_bench import MODES, ClosedLoopBench, table  # noqa: E402
+from cell.evaluation.closed_loop_bench import MODES, ClosedLoopBench, table  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

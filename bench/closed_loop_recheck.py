@@ -21,8 +21,8 @@ sys.path.insert(0, str(ROOT))
 # One thread for torch: the loop predicts per frame, and more threads than cores beside a trainer slow it 6-fold.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from cell.bench_collect import bench_out, fresh_dir, item_file  # noqa: E402
-from cell.closed_loop_bench import MODES, SETS, guided_count, run_sim_loop, sim_loop_config, summarise  # noqa: E402
+from cell.evaluation.bench_collect import bench_out, fresh_dir, item_file  # noqa: E402
+from cell.evaluation.closed_loop_bench import MODES, SETS, guided_count, run_sim_loop, sim_loop_config, summarise  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"({time.monotonic() - t0:.0f} s)", flush=True)
         res[name]["speedup"] = res[name]["slow"]["median_s"] / res[name]["guided"]["median_s"]
         print(f"{name} speed-up {res[name]['speedup']:.2f}x", flush=True)
-    from cell.closed_loop_figures import standoff_audit_figure
+    from cell.evaluation.closed_loop_figures import standoff_audit_figure
     res["standoff_audit"] = standoff_audit_figure({n: args.out / f"{n}_guided" for n in SETS},
                                                   args.out / "standoff_audit.png", f"guided pokes, sim seed {args.sim_seed}")
     (args.out / "results.json").write_text(json.dumps(res, indent=1, default=str))

@@ -1,8 +1,8 @@
-"""The benchmarks delete only directories they made (cell.bench_collect.fresh_dir and its marker)."""
+"""The benchmarks delete only directories they made (cell.evaluation.bench_collect.fresh_dir and its marker)."""
 
 import pytest
 
-from cell.bench_collect import fresh_dir, made_here, prefix_stores
+from cell.evaluation.bench_collect import fresh_dir, made_here, prefix_stores
 from test_store_record import make_poke
 
 
@@ -38,7 +38,7 @@ def test_a_learning_curve_copy_does_not_delete_a_store_it_did_not_make(tmp_path)
 
 
 def test_a_resumable_run_directory_is_claimed_when_new_reused_when_its_own_and_a_foreign_one_refused(tmp_path):
-    from cell.bench_collect import bench_out
+    from cell.evaluation.bench_collect import bench_out
     new = bench_out(tmp_path / "new")
     (new / "results.json").write_text("{}")
     assert bench_out(new) == new and (new / "results.json").read_text() == "{}"  # a rerun reuses it

@@ -6,8 +6,8 @@ import re
 
 import pytest
 
-from cell.benchmark import Preset, run_benchmark
-from model.report import METHODS, validate_results
+from cell.evaluation.benchmark import Preset, run_benchmark
+from cell.evaluation.report import METHODS, validate_results
 
 # A whole benchmark run, even a tiny one, takes 1.5-3 minutes on 2 cores: the slow run has it
 # (`python -m pytest -m slow`); tests/test_stats.py and tests/test_eval_baselines.py cover its parts by default.
@@ -102,8 +102,8 @@ def test_report_names_the_objectives_and_shows_the_figures(tiny):
 
 def test_a_rerun_reuses_collected_data_and_trained_models(tiny):
     out, _, _ = tiny
-    from cell.bench_fit import JOB_FILE, run_job
-    from cell.benchmark import collect
+    from cell.evaluation.bench_fit import JOB_FILE, run_job
+    from cell.evaluation.benchmark import collect
     msgs = []
     preset = Preset(picks={"consumer": 300}, camera_px=64, n_items=(3, 4), train={})
     collect(preset, "consumer", None, out / "data" / "consumer", 0, msgs.append)
@@ -113,7 +113,7 @@ def test_a_rerun_reuses_collected_data_and_trained_models(tiny):
     again = run_job("dbp", tuple(saved["roots"]), saved["cfg"], job_dir, None)
     assert again["reused"] is True
     changed = {**saved["cfg"], "epochs": 2}
-    from cell.bench_fit import _identity, _reuse
+    from cell.evaluation.bench_fit import _identity, _reuse
     assert _reuse(job_dir, _identity("dbp", saved["roots"], changed)) is None  # other settings: trained again
 
 

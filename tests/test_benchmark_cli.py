@@ -2,8 +2,8 @@
 
 import pytest
 
-import cell.benchmark as bm
-from cell.cli import main as cell_main
+import cell.evaluation.benchmark as bm
+from cell.cli.main import main as cell_main
 
 
 def test_set_overrides_reach_every_model_and_bad_ones_are_refused(tmp_path, monkeypatch, capsys):

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cell.cli import main
+from cell.cli.main import main
 from cell.config import load_config
 from conftest import ROOT, emulator_fixtures
 from conftest import printed_number as _num

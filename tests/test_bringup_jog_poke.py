@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 import cell.hardware
-from cell.bringup import open_session
-from cell.cli import main
-from cell.commands.jog_cmd import jog_keys, jog_once
+from cell.bringup.session import open_session
+from cell.cli.commands.jog_cmd import jog_keys, jog_once
+from cell.cli.main import main
 from cell.config import load_config
 from conftest import printed_number as _num
 from conftest import printed_vector as _vec

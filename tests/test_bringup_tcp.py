@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cell.bringup import fit_plane
-from cell.cli import main
+from cell.bringup.session import fit_plane
+from cell.cli.main import main
 from cell.config import load_config
 from settings.yaml_edit import edited_text
 

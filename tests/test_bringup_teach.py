@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cell.cli import main
+from cell.cli.main import main
 from cell.config import load_config
 from kinematics import build_robot, pose_from_xyz_rpy
 from settings.yaml_edit import edited_text

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cell.cli import main
+from cell.cli.main import main
 from cell.config import load_config
 from kinematics import CameraModel, contact_to_pixel, matrix_to_rotvec, pose_from_xyz_rpy
 from kinematics.handeye import pose_to_xyz_rpy
@@ -160,7 +160,7 @@ def test_touch_method_touches_the_true_corners_and_improves_the_pose(tmp_path):
     result = json.loads((tmp_path / "report" / "result.json").read_text())
     assert result["touches"] == 6 and result["residual_mm"] < 0.6  # the touches fit the board's geometry
     # where the simulated operator truly laid the board (the same seeded placement on a fresh cell)
-    from cell.commands.handeye_cmd import floor_board_pose
+    from cell.cli.commands.handeye_cmd import floor_board_pose
     from kinematics import transform_points
     from kinematics.charuco import CharucoSpec
     from sim_drivers.build import build_sim_cell

@@ -1,5 +1,5 @@
 """`cell camera view`: the bins, the workspace, the camera-clear arm and the last pokes drawn into the camera's
-colour and depth images (cell/camera_view.py), checked against the simulated cell's ground truth: the drawn
+colour and depth images (cell/bringup/camera_view.py), checked against the simulated cell's ground truth: the drawn
 rim outline lies on the rendered rim, a mis-set camera.T_base_cam moves it off, pokes land at their g."""
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ import cv2
 import numpy as np
 import pytest
 
-from cell.camera_view import POKE, RIM, read_pokes, render_view
-from cell.cli import main
+from cell.bringup.camera_view import POKE, RIM, read_pokes, render_view
+from cell.cli.main import main
 from cell.config import load_config
 from cell.hardware import build_camera
 from cell.safety import SafetyLimits

@@ -9,7 +9,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from cell.cli import main as cell_main
+from cell.cli.main import main as cell_main
 from cell.config import load_config
 from cell.control import request
 from cell.daemon import Daemon

@@ -1,12 +1,12 @@
-"""The closed-loop bench's bookkeeping (cell/closed_loop_bench.py, bench/closed_loop.py) on a few pokes of the
+"""The closed-loop bench's bookkeeping (cell/evaluation/closed_loop_bench.py, bench/closed_loop.py) on a few pokes of the
 simulated cell at the real cell's speeds, driven by a ground-truth oracle in place of a trained model."""
 
 import statistics
 
 import pytest
 
-from cell.bench_collect import item_file
-from cell.closed_loop_bench import (
+from cell.evaluation.bench_collect import item_file
+from cell.evaluation.closed_loop_bench import (
     GroundTruthOracle,
     LoopRun,
     Mode,
@@ -15,7 +15,7 @@ from cell.closed_loop_bench import (
     sim_loop_config,
     summarise,
 )
-from cell.closed_loop_figures import standoff_audit_figure
+from cell.evaluation.closed_loop_figures import standoff_audit_figure
 
 pytest.importorskip("mujoco")
 

@@ -19,7 +19,7 @@ import sys
 
 import pytest
 
-from cell.cli import main
+from cell.cli.main import main
 from cell.config import ConfigError, load_config
 from conftest import ROOT, sim_dict, write_config
 from settings.yaml_read import parse_yaml, read_yaml

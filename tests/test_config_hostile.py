@@ -21,7 +21,7 @@ import yaml
 
 import cell.config
 import settings.yaml_read
-from cell.cli import main
+from cell.cli.main import main
 from cell.config import MAX_YAML_DEPTH, ConfigError, load_config, set_dotted
 from conftest import ROOT, sim_dict, write_config
 

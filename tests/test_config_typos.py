@@ -16,7 +16,7 @@ import sys
 
 import pytest
 
-from cell.cli import main
+from cell.cli.main import main
 from cell.config import load_config
 from conftest import ROOT, write_config
 from drivers.config import RealSenseFilters

@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from cell.evaluation.report import combine_seeds, table_markdown, validate_results, write_report
 from model.baselines import (
     GF_SIGMAS_PX,
     Split,
@@ -20,7 +21,6 @@ from model.baselines import (
 )
 from model.data import read_records
 from model.metrics import discard_curve, point_metrics
-from model.report import combine_seeds, table_markdown, validate_results, write_report
 from model.synthetic import write_synthetic_store
 from store import Store
 

@@ -8,7 +8,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from cell.cli import main as cell_main
+from cell.cli.main import main as cell_main
 from model.export import ExportError, ExportReader, export
 from model.export.card import column_meanings
 from model.export.features import DEPTH, NOT_EXPORTED, RGB, STORE_ID

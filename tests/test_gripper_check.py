@@ -11,9 +11,9 @@ from statistics import median
 import pytest
 import yaml
 
-from cell.cli import main
-from cell.commands import gripper_cmds
-from cell.commands.gripper_cmds import Measurement, suggest
+from cell.cli.commands import gripper_cmds
+from cell.cli.commands.gripper_cmds import Measurement, suggest
+from cell.cli.main import main
 from cell.config import load_config
 from conftest import ROOT, write_config
 

@@ -14,7 +14,7 @@ import pytest
 import yaml
 
 from cell.config import ConfigError, parse_config
-from cell.empty_eval import false_empty_rates, ground_truth_oracle
+from cell.evaluation.empty_eval import false_empty_rates, ground_truth_oracle
 from conftest import ROOT, instant_dict, sim_dict
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from cell.cli import main as cell_main
+from cell.cli.main import main as cell_main
 from cell.config import load_config
 from model.config import ConfigError, TrainConfig, load_train_config
 from model.inference import Predictor

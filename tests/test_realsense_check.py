@@ -11,7 +11,7 @@ import yaml
 
 pytest.importorskip("pyrealsense2")
 
-from cell.cli import main  # noqa: E402
+from cell.cli.main import main  # noqa: E402
 from test_realsense import CH, COLOR_COEFFS, COLOR_K, CW, ROOT, color_img, make_recording  # noqa: E402
 
 

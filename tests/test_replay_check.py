@@ -7,7 +7,7 @@ import json
 import numpy as np
 import yaml
 
-from cell.cli import main
+from cell.cli.main import main
 from store import Store
 from test_replay import ROOT, H, W, images, intr
 

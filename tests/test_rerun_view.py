@@ -6,7 +6,7 @@ import threading
 import numpy as np
 import pytest
 
-from cell.cli import main as cell_main
+from cell.cli.main import main as cell_main
 from model.synthetic import synthetic_records, write_synthetic_store
 from store import Store
 

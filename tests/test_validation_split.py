@@ -9,7 +9,7 @@ import pytest
 import model.data as data_mod
 import model.train as train_mod
 import store.splits as splits_mod
-from cell.cli import main as cell_main
+from cell.cli.main import main as cell_main
 from cell.config import load_config
 from cell.daemon import Daemon
 from conftest import instant_dict, synthetic_store, write_config

@@ -1,5 +1,5 @@
 """`cell web` through FastAPI's TestClient: what the page is served, what it shows of a real daemon (instant
-drivers, on a thread) and who may command it (cell/web/security.py). The real server and a real browser:
+drivers, on a thread) and who may command it (cell/tools/web/security.py). The real server and a real browser:
 tests/test_web_browser.py."""
 
 import os
@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from cell.cli import main
+from cell.cli.main import main
 from cell.config import load_config
 from cell.control import ControlError, request
 from cell.daemon import Daemon
 from cell.hardware import build_hardware
-from cell.web import security
-from cell.web.app import WebSettings, create_app
-from cell.web.snapshot import classify, model_history, rmse_interval
+from cell.tools.web import security
+from cell.tools.web.app import WebSettings, create_app
+from cell.tools.web.snapshot import classify, model_history, rmse_interval
 from conftest import instant_dict, wait_for, write_config
 
 LOOP = "http://127.0.0.1:8080"
@@ -98,7 +98,7 @@ def test_the_state_shows_the_daemon_the_last_pokes_and_the_frame_with_them(cell)
     assert r.status_code == 200 and r.headers["content-type"] == "image/png"
     img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1]
     assert img.shape[1] == 2 * img.shape[0]  # colour and depth side by side
-    from cell.camera_view import POKE, RIM
+    from cell.bringup.camera_view import POKE, RIM
     colours = {tuple(c) for c in img.reshape(-1, 3)}
     assert RIM["A"] in colours and RIM["B"] in colours  # the bins, from the config
     assert any(POKE[int(q["y"])] in colours for q in pokes)  # the pokes' marks, coloured by outcome
@@ -111,7 +111,7 @@ def test_with_only_the_data_directory_the_bins_come_from_the_config_the_daemon_r
     snap = state(c)
     assert snap["status"]["config"] == str(cfg.source.resolve())
     img = cv2.imdecode(np.frombuffer(c.get(f"/api/frame.png?id={snap['frame_id']}").content, np.uint8), cv2.IMREAD_COLOR)
-    from cell.camera_view import RIM
+    from cell.bringup.camera_view import RIM
     assert RIM["A"] in {tuple(c) for c in img[:, :, ::-1].reshape(-1, 3)}
 
 

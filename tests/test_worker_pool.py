@@ -7,14 +7,14 @@ import subprocess
 import sys
 from pathlib import Path
 
-from cell.worker_pool import worker_pool
+from cell.evaluation.worker_pool import worker_pool
 from conftest import wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 
 PARENT = """
 import time
-from cell.worker_pool import worker_pool
+from cell.evaluation.worker_pool import worker_pool
 pool = worker_pool(2)
 jobs = [pool.submit(time.sleep, 120) for _ in range(2)]
 print("submitted", flush=True)
