@@ -39,12 +39,10 @@ from pathlib import Path
 
 import yaml
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from cell.control import ControlError, request  # noqa: E402
-from model.parent_watch import alive  # noqa: E402
-from store import DB_NAME, QUARANTINE, RECOVERING_NAME, StoreError, StoreReader  # noqa: E402
+from cell.control import ControlError, request
+from cell.evaluation import ROOT
+from model.parent_watch import alive
+from store import DB_NAME, QUARANTINE, RECOVERING_NAME, StoreError, StoreReader
 
 
 def soak_config(data: Path, retrain_every: int) -> dict:

@@ -8,13 +8,10 @@ import argparse
 import statistics
 import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from anywhere in the tree
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from kinematics import UR_DH, dh_fk, load_robot  # noqa: E402
+from kinematics import UR_DH, dh_fk, load_robot
 
 TARGET_US = 5.0
 

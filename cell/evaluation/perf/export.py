@@ -18,14 +18,11 @@ import time
 import uuid
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))  # run from anywhere in the tree
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from model.export import export  # noqa: E402
-from model.synthetic import synthetic_records  # noqa: E402
-from store import Store  # noqa: E402
+from model.export import export
+from model.synthetic import synthetic_records
+from store import Store
 
 
 def du(path: Path) -> int:
@@ -57,6 +54,7 @@ def export_in_process(src: Path, out: Path, fmt: str) -> dict:
 
 
 def main() -> int:
+    np.seterr(all="ignore")  # for the whole run, as when it stood in the script's __main__ block
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pokes", type=int, default=300, help="pokes per store for the rates (default 300)")
     ap.add_argument("--big", type=int, default=20000, help="pokes of the memory test's large store (default 20000; 0: none)")
@@ -98,5 +96,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    np.seterr(all="ignore")
     sys.exit(main())

@@ -10,23 +10,19 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 import yaml
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from cell.config import parse_config  # noqa: E402
-from cell.hardware import Hardware  # noqa: E402
-from cell.loop import PickLoop  # noqa: E402
-from kinematics import build_robot  # noqa: E402
-from sim_drivers.build import build_instant_cell  # noqa: E402
-from store import Store  # noqa: E402
+from cell.config import parse_config
+from cell.evaluation import ROOT
+from cell.hardware import Hardware
+from cell.loop import PickLoop
+from kinematics import build_robot
+from sim_drivers.build import build_instant_cell
+from store import Store
 
 
 class Timed:

@@ -27,16 +27,14 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import numpy as np
+import torch
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-from model.config import TrainConfig  # noqa: E402
-from model.data import PokeDataset, TensorSet, loader  # noqa: E402
-from model.inference import Predictor, pick_device  # noqa: E402
-from model.network import build_network, count_parameters  # noqa: E402
-from model.train import train_step  # noqa: E402
+from model.config import TrainConfig
+from model.data import PokeDataset, TensorSet, loader
+from model.inference import Predictor, pick_device
+from model.network import build_network, count_parameters
+from model.train import train_step
 
 
 def _sync(device):

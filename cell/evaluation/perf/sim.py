@@ -14,15 +14,14 @@ import argparse
 import logging
 import statistics
 import time
-from pathlib import Path
 
 import numpy as np
 
 from cell.config import load_config
+from cell.evaluation import ROOT
 from sim_drivers import scripted
 from sim_drivers.build import build_sim_cell
 
-ROOT = Path(__file__).resolve().parents[1]
 SETS = {"consumer": "config/items/consumer.yaml", "adversarial": "config/items/adversarial.yaml"}
 CLASSES = ("diffuse", "shiny", "transparent", "mirror")
 

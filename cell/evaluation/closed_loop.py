@@ -24,10 +24,8 @@ import argparse
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from cell.evaluation.closed_loop_bench import MODES, ClosedLoopBench, table  # noqa: E402
+from cell.evaluation import ROOT
+from cell.evaluation.closed_loop_bench import MODES, ClosedLoopBench, table
 
 
 def main(argv: list[str] | None = None) -> int:

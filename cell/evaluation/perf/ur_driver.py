@@ -24,14 +24,12 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from cell.config import load_config  # noqa: E402
-from drivers.base import StopReason  # noqa: E402
-from drivers.ur import build_ur  # noqa: E402
-from kinematics import load_robot, pose_from_xyz_rpy  # noqa: E402
-from sim_drivers.ur_emulator.testing import EmulatorProcess  # noqa: E402
+from cell.config import load_config
+from cell.evaluation import ROOT
+from drivers.base import StopReason
+from drivers.ur import build_ur
+from kinematics import load_robot, pose_from_xyz_rpy
+from sim_drivers.ur_emulator.testing import EmulatorProcess
 
 SEAL_RISE_S = 0.04  # s from the seal to the switch in the label measurements
 LABEL_SPEED = 0.03  # m/s of the label descents: config/ur5e_realsense.yaml's descent speed

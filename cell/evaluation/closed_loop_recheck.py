@@ -16,13 +16,11 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 # One thread for torch: the loop predicts per frame, and more threads than cores beside a trainer slow it 6-fold.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from cell.evaluation.bench_collect import bench_out, fresh_dir, item_file  # noqa: E402
-from cell.evaluation.closed_loop_bench import MODES, SETS, guided_count, run_sim_loop, sim_loop_config, summarise  # noqa: E402
+from cell.evaluation.bench_collect import bench_out, fresh_dir, item_file
+from cell.evaluation.closed_loop_bench import MODES, SETS, guided_count, run_sim_loop, sim_loop_config, summarise
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -28,11 +28,9 @@ from pathlib import Path
 
 import yaml
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from sim_drivers.ur_emulator.testing import EmulatorProcess  # noqa: E402
-from store import Store  # noqa: E402
+from cell.evaluation import ROOT
+from sim_drivers.ur_emulator.testing import EmulatorProcess
+from store import Store
 
 CELL = [sys.executable, "-m", "cell.cli"]
 
