@@ -92,3 +92,21 @@ def test_check_exits_one_naming_each_violation(tmp_path):
     assert "runtime module cell.loop imports cell.cli.main" in res.stderr, res.stderr
     assert "runtime module cell.loop imports sim_drivers.world, a driver implementation" in res.stderr, res.stderr
     assert not (tmp_path / "docs").exists()  # --check writes nothing
+
+
+def test_every_bench_script_is_a_thin_entry_point_into_evaluation():
+    """bench/*.py: no sys.path edit, nothing imported but sys and one cell.evaluation module's `main`, which exists."""
+    import ast
+
+    scripts = sorted((ROOT / "bench").glob("*.py"))
+    assert len(scripts) >= 10
+    for path in scripts:
+        tree = ast.parse(path.read_text())
+        assert "sys.path" not in ast.unparse(tree), path.name
+        froms = [n for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
+        plain = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+        assert plain == ["sys"] and len(froms) == 1 and [a.name for a in froms[0].names] == ["main"], path.name
+        module = froms[0].module
+        assert module.startswith("cell.evaluation."), (path.name, module)
+        body = ast.parse((ROOT / (module.replace(".", "/") + ".py")).read_text()).body
+        assert any(isinstance(n, ast.FunctionDef) and n.name == "main" for n in body), module
