@@ -13,7 +13,8 @@ rules (DESIGN.md, issue 23):
   other, one room in two folders: the mutual pairs are listed; the CLI, bring-up, evaluation and the tools are
   rooms of their own, and the next rule keeps the runtime from importing them);
 - no runtime module (cell/*.py) imports the CLI, bring-up, evaluation, the tools, or a driver implementation
-  (sim_drivers, or drivers/* other than the contracts and the kind registry: RUNTIME_MAY_USE);
+  (sim_drivers, or drivers/* other than the contracts and the kind registry: RUNTIME_MAY_USE), and each is
+  imported by the daemon, directly or not (a module it never uses belongs in a room above the runtime);
 - no package holds more than a quarter of the product's lines.
 Standard library only (ast), so it runs before anything is installed.
 """
@@ -31,6 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("cell", "drivers", "kinematics", "model", "settings", "sim_drivers", "store")  # pyproject's packages
 SCRIPT_DIRS = ("bench",)  # folders of scripts, each one node
 RUNTIME = "cell"
+RUNTIME_ENTRY = "cell.daemon"  # what runs a cell: every runtime module is imported by it, directly or not
 ABOVE_RUNTIME = ("cell.cli", "cell.bringup", "cell.evaluation", "cell.tools")  # and their subpackages
 IMPLEMENTATIONS = ("drivers", "sim_drivers")  # driver implementations live here, real and simulated
 RUNTIME_MAY_USE = ("drivers", "drivers.base", "drivers.config", "drivers.registry")  # contracts, sections, kinds
@@ -178,6 +180,20 @@ def runtime_violations(g: Graph) -> list[str]:
     return out
 
 
+def unused_by_the_runtime(g: Graph) -> list[str]:
+    """Runtime modules the daemon never imports, directly or not (the package's own __init__ aside)."""
+    if RUNTIME_ENTRY not in g.package_of:
+        return []
+    seen, todo = set(), [RUNTIME_ENTRY]
+    while todo:
+        mod = todo.pop()
+        if mod not in seen:
+            seen.add(mod)
+            todo += [t for t in g.imports.get(mod, ()) if g.package_of[t] == RUNTIME]
+    return [f"runtime module {m} is not imported by {RUNTIME_ENTRY}, directly or not: it belongs above the runtime"
+            for m in sorted(m for m, p in g.package_of.items() if p == RUNTIME and m != RUNTIME and m not in seen)]
+
+
 def size_violations(g: Graph) -> list[str]:
     per = g.package_lines()
     total = sum(per.values())
@@ -188,7 +204,7 @@ def size_violations(g: Graph) -> list[str]:
 def violations(g: Graph) -> list[str]:
     out = [f"import circle between modules: {', '.join(c)} (each reaches the others)" for c in module_circles(g)]
     out += [f"import circle between packages: {', '.join(c)} (each reaches the others)" for c in package_circles(g.edges())]
-    return out + runtime_violations(g) + size_violations(g)
+    return out + runtime_violations(g) + unused_by_the_runtime(g) + size_violations(g)
 
 
 def node_id(package: str) -> str:
@@ -227,7 +243,7 @@ def markdown(g: Graph, found: list[str]) -> str:
               " other (one room in two folders), here: " + (", ".join(f"`{a}` and `{b}`" for a, b in mutual_nested(edges)) or "none") + ";",
               "- no runtime module (`cell/*.py`) imports " + ", ".join(f"`{p}`" for p in ABOVE_RUNTIME)
               + " or a driver implementation (`sim_drivers`, `drivers.*` other than "
-              + ", ".join(f"`{p}`" for p in RUNTIME_MAY_USE) + ");",
+              + ", ".join(f"`{p}`" for p in RUNTIME_MAY_USE) + f"), and each is imported by `{RUNTIME_ENTRY}`, directly or not;",
               f"- no package holds more than {MAX_SHARE:.0%} of the lines.", ""]
     lines += [f"Violations: {len(found)}.", ""] + [f"- {v}" for v in found]
     return "\n".join(lines).rstrip() + "\n"

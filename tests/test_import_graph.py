@@ -26,7 +26,7 @@ def tree(tmp_path: Path, extra: dict[str, str]) -> list[str]:
     """The checker's violations on a tree of five packages of about equal size (a fifth of the lines each) plus
     `extra`'s files."""
     body = "".join(f"x{i} = {i}\n" for i in range(20))
-    files = {"cell/__init__.py": "", "cell/loop.py": "import drivers.base\n" + body,
+    files = {"cell/__init__.py": "", "cell/daemon.py": "from cell import loop\n", "cell/loop.py": "import drivers.base\n" + body,
              "cell/cli/__init__.py": "", "cell/cli/main.py": "from cell.loop import x1\n" + body,
              "drivers/__init__.py": "", "drivers/base.py": body, "drivers/ur.py": "from drivers.base import x1\n",
              "store/__init__.py": "", "store/record.py": body, "settings/__init__.py": "", "settings/base.py": body}
@@ -38,6 +38,7 @@ def test_the_product_keeps_the_rules():
     g = ig.scan()
     assert ig.violations(g) == []
     assert g.package_of["cell.loop"] == "cell" and g.package_of["cell.cli.main"] == "cell.cli"
+    assert g.package_of[ig.RUNTIME_ENTRY] == "cell"  # so the rule on what the daemon imports was applied
     assert "cell.safety" in g.imports["cell.loop"]  # a real edge was seen, so the empty list means something
 
 
@@ -52,13 +53,18 @@ def test_the_synthetic_tree_is_clean(tmp_path):
 
 
 def test_a_runtime_module_importing_the_cli_is_named(tmp_path):
-    found = tree(tmp_path, {"cell/daemon.py": "def f():\n    from cell.cli.main import x1\n"})
-    assert any("runtime module cell.daemon imports cell.cli.main" in v for v in found), found
+    found = tree(tmp_path, {"cell/loop.py": "def f():\n    from cell.cli.main import x1\n"})
+    assert any("runtime module cell.loop imports cell.cli.main" in v for v in found), found
 
 
 def test_a_runtime_module_importing_a_driver_implementation_is_named(tmp_path):
     found = tree(tmp_path, {"cell/hardware.py": "from drivers import ur\n"})
     assert any("runtime module cell.hardware imports drivers.ur, a driver implementation" in v for v in found), found
+
+
+def test_a_runtime_module_the_daemon_never_imports_is_named(tmp_path):
+    found = tree(tmp_path, {"cell/benchmark.py": "from cell.loop import x1\n"})
+    assert found == ["runtime module cell.benchmark is not imported by cell.daemon, directly or not: it belongs above the runtime"]
 
 
 def test_a_circle_between_packages_is_named(tmp_path):
