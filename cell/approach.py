@@ -15,7 +15,6 @@ import numpy as np
 from cell.depth_model import Prediction
 from cell.policy import Grasp, deproject_pixels
 from drivers.base import Frame
-from kinematics import CameraModel
 from kinematics.footprint import cup_radius_px, footprint_values
 
 MIRROR_TOLERANCE = 0.01  # m: sensor depth this far below the bin floor is a reflection (a mirror), not a surface
@@ -55,7 +54,7 @@ def plan_approach(frame: Frame, grasp: Grasp, pred: Prediction | None, policy, b
     u, v = grasp.pixel
     h, w = frame.depth.shape
     d = float(frame.depth[int(np.clip(round(v), 0, h - 1)), int(np.clip(round(u), 0, w - 1))])
-    cam = CameraModel.from_intrinsics(frame.intrinsics)
+    cam = frame.intrinsics
 
     def point(z_cam: float) -> np.ndarray:  # the base-frame point of the pixel's ray at camera depth z_cam
         pts, _ = deproject_pixels(np.array([[u, v]], float), np.array([z_cam]), cam, T_base_cam, float(b.lo[2]))

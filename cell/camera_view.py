@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from cell.safety import Box, SafetyLimits
-from kinematics import CameraModel
+from kinematics import Intrinsics
 
 EDGE_STEP = 0.005  # m between the points each 3-D edge is sampled at
 MIN_DEPTH = 0.05  # m: points closer to the camera plane than this (or behind it) are not drawn
@@ -45,7 +45,7 @@ class PokeMark:
     height: int
 
 
-def project(points_base: np.ndarray, T_base_cam: np.ndarray, model: CameraModel) -> np.ndarray:
+def project(points_base: np.ndarray, T_base_cam: np.ndarray, model: Intrinsics) -> np.ndarray:
     """(N, 3) base-frame points -> (N, 2) pixels; NaN where a point is (nearly) behind the camera or so far
     outside the image that drawing it would overflow."""
     T = np.linalg.inv(np.asarray(T_base_cam, float))
@@ -82,14 +82,14 @@ def split_finite(uv: np.ndarray) -> list[np.ndarray]:
     return runs
 
 
-def box_outline(box: Box, z: float, T_base_cam: np.ndarray, model: CameraModel) -> list[np.ndarray]:
+def box_outline(box: Box, z: float, T_base_cam: np.ndarray, model: Intrinsics) -> list[np.ndarray]:
     """A (possibly rotated) box's footprint at height z, projected: polylines of pixels."""
     xy = box.corners_xy()
     corners = np.column_stack([xy, np.full(len(xy), z)])
     return split_finite(project(sample_loop(corners), T_base_cam, model))
 
 
-def workspace_edges(box: Box, T_base_cam: np.ndarray, model: CameraModel) -> list[np.ndarray]:
+def workspace_edges(box: Box, T_base_cam: np.ndarray, model: Intrinsics) -> list[np.ndarray]:
     """The workspace box's twelve edges, projected."""
     lo, hi = box.lo, box.hi
     lines = [box_outline(box, z, T_base_cam, model) for z in (lo[2], hi[2])]
@@ -115,7 +115,7 @@ def clear_pose_q(cfg, robot) -> np.ndarray | None:
         return None
 
 
-def arm_discs(caps, margin: float, T_base_cam: np.ndarray, model: CameraModel, step: float = 0.01):
+def arm_discs(caps, margin: float, T_base_cam: np.ndarray, model: Intrinsics, step: float = 0.01):
     """The capsules (a, b, radius) fattened by `margin`, as discs (centre (2,), radius px) along their axes: the
     image region the arm covers. Each disc's radius is its sphere's at that depth."""
     f = 0.5 * (model.fx + model.fy)
@@ -161,7 +161,7 @@ def auto_scale(width: int) -> int:
     return max(1, int(np.ceil(VIEW_WIDTH / max(width, 1))))
 
 
-def overlay(image: np.ndarray, frame_model: CameraModel, cfg, pokes=(), robot=None, scale: int = 1,
+def overlay(image: np.ndarray, frame_model: Intrinsics, cfg, pokes=(), robot=None, scale: int = 1,
             legend: bool = True) -> np.ndarray:
     """`image` (RGB, the frame's size times `scale`) with the cell's geometry drawn in (module doc)."""
     from kinematics.arm_view import arm_capsules
@@ -212,7 +212,7 @@ def _legend(img: np.ndarray, scale: int) -> None:
 def render_view(frame, cfg, pokes=(), robot=None, scale: int | None = None, legend: bool = True) -> np.ndarray:
     """The frame's colour image and its colourised depth side by side (RGB, H*scale x 2*W*scale), each with
     the cell's geometry drawn in. `scale`: the enlargement (default: small frames to VIEW_WIDTH wide)."""
-    model = CameraModel.from_intrinsics(frame.intrinsics)
+    model = frame.intrinsics
     s = auto_scale(model.width) if scale is None else int(scale)
     size = (model.width * s, model.height * s)
     panels = []

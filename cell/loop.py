@@ -23,7 +23,7 @@ from cell.hardware import Hardware
 from cell.policy import EmptyBinDetector, Grasp, make_policy
 from cell.safety import SafeArm, SafetyLimits
 from drivers.base import CameraTimeout, DriverError, Frame, StopReason, VacuumFault
-from kinematics import CameraModel, IKError, build_robot, contact_to_pixel
+from kinematics import IKError, build_robot, contact_to_pixel
 from kinematics.arm_view import arm_hides_bin
 from store import AsyncWriter, Poke, PokeExtra, Store
 
@@ -553,7 +553,7 @@ class PickLoop:
         """The paper's tuple, and a summary for the log: FK of the joint angles at contact gives the label,
         never the commanded pose."""
         contact = self.robot.tooltip_position(result.q)
-        cam = CameraModel.from_intrinsics(frame.intrinsics)
+        cam = frame.intrinsics
         g, z_cam = contact_to_pixel(contact, self.T_base_cam, cam)
         gt = result.ground_truth
         gt_z_cam = None

@@ -12,7 +12,7 @@ import numpy as np
 from cell.depth_model import Prediction
 from cell.safety import Box
 from drivers.base import Frame
-from kinematics import CameraModel, transform_points
+from kinematics import Intrinsics, transform_points
 
 
 @dataclass(frozen=True)
@@ -27,7 +27,7 @@ class Policy(Protocol):
     def choose(self, frame: Frame, bin_box: Box, T_base_cam: np.ndarray, prediction: Prediction | None = None) -> Grasp: ...
 
 
-def deproject_pixels(uv: np.ndarray, depth_at: np.ndarray, camera: CameraModel, T_base_cam: np.ndarray,
+def deproject_pixels(uv: np.ndarray, depth_at: np.ndarray, camera: Intrinsics, T_base_cam: np.ndarray,
                      floor_z: float) -> tuple[np.ndarray, np.ndarray]:
     """Base-frame points for pixels: by sensor depth where valid, else where the ray meets the floor."""
     rays = transform_points(T_base_cam, camera.deproject(uv, np.ones(len(uv)))) - T_base_cam[:3, 3]
@@ -50,7 +50,7 @@ class RandomPolicy:
         self.rng = np.random.default_rng(seed)
 
     def _candidates(self, frame: Frame, bin_box: Box, T_base_cam: np.ndarray):
-        cam = CameraModel.from_intrinsics(frame.intrinsics)
+        cam = frame.intrinsics
         h, w = frame.depth.shape
         uv = self.rng.uniform([0, 0], [w - 1, h - 1], size=(self.tries, 2))
         d = frame.depth[np.round(uv[:, 1]).astype(int), np.round(uv[:, 0]).astype(int)]
@@ -102,7 +102,7 @@ class UncertaintyPolicy(RandomPolicy):
             h, w = frame.depth.shape
             uu, vv = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
             uv = np.stack([uu.ravel(), vv.ravel()], 1)
-            cam = CameraModel.from_intrinsics(frame.intrinsics)
+            cam = frame.intrinsics
             self._rays = (key, transform_points(T_base_cam, cam.deproject(uv, np.ones(len(uv)))) - T_base_cam[:3, 3])
         return self._rays[1]
 
@@ -148,7 +148,7 @@ class EmptyBinDetector:
         """Pixels whose ray meets the floor inside the bin (cached per bin and camera)."""
         key = (tuple(bin_box.lo), tuple(bin_box.hi), bin_box.yaw, frame.depth.shape, T_base_cam.tobytes(), frame.intrinsics)
         if key not in self._masks:
-            cam = CameraModel.from_intrinsics(frame.intrinsics)
+            cam = frame.intrinsics
             h, w = frame.depth.shape
             uu, vv = np.meshgrid(np.arange(w), np.arange(h))
             uv = np.stack([uu.ravel(), vv.ravel()], 1).astype(float)
@@ -165,7 +165,7 @@ class EmptyBinDetector:
         ok = np.isfinite(d) & (d > 0)
         if not ok.any():
             return 0.0
-        cam = CameraModel.from_intrinsics(frame.intrinsics)
+        cam = frame.intrinsics
         pts, _ = deproject_pixels(np.stack([uu[ok], vv[ok]], 1).astype(float), d[ok], cam, T_base_cam, 0.0)
         return float(np.mean(pts[:, 2] > bin_box.lo[2] + self.tol))
 

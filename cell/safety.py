@@ -366,9 +366,9 @@ def _check_camera_view(cfg: Config, n: int = 9) -> list[str]:
     c = cfg.camera
     if getattr(c, "intrinsics", None) is None:
         return []  # a real camera reports its intrinsics only once connected (its section has none)
-    from kinematics import CameraModel
+    from kinematics import Intrinsics
     i = c.intrinsics
-    cam = CameraModel(c.width, c.height, i.fx, i.fy, i.ppx, i.ppy, model=i.model, coeffs=tuple(i.coeffs))
+    cam = Intrinsics(c.width, c.height, i.fx, i.fy, i.ppx, i.ppy, model=i.model, coeffs=tuple(i.coeffs))
     T_cam_base = np.linalg.inv(c.T_base_cam.matrix())
     margin = max(cfg.policy.wall_margin, cfg.gripper.cup_diameter / 2)
     problems = []

@@ -12,7 +12,6 @@ from drivers.base import (
                           EndOfRecording,
                           Frame,
                           Gripper,
-                          Intrinsics,
                           ProtectiveStop,
                           RecordingError,
                           SafetyViolation,
@@ -20,5 +19,5 @@ from drivers.base import (
 )
 
 __all__ = ["Arm", "Camera", "CameraTimeout", "ContactResult", "Disconnected", "DriverError",
-           "DriverTimeout", "EndOfRecording", "Frame", "Gripper", "Intrinsics", "ProtectiveStop", "RecordingError",
+           "DriverTimeout", "EndOfRecording", "Frame", "Gripper", "ProtectiveStop", "RecordingError",
            "SafetyViolation", "StopReason"]

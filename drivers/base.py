@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from kinematics.camera import Intrinsics  # the one camera model: kinematics owns it, frames carry it
+
 
 # --------------------------------------------------------------------------------------------- errors
 class DriverError(RuntimeError):
@@ -68,34 +70,6 @@ class RecordingDamaged(RecordingError):
 
 
 # ------------------------------------------------------------------------------------------ dataclasses
-@dataclass(frozen=True)
-class Intrinsics:
-    """Pinhole intrinsics with Brown-Conrady distortion, as librealsense and OpenCV define them."""
-
-    width: int
-    height: int
-    fx: float
-    fy: float
-    ppx: float
-    ppy: float
-    model: str = "brown_conrady"
-    coeffs: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)  # k1, k2, p1, p2, k3
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"width": self.width, "height": self.height, "fx": self.fx, "fy": self.fy,
-                "ppx": self.ppx, "ppy": self.ppy, "model": self.model, "coeffs": list(self.coeffs)}
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> Intrinsics:
-        return cls(int(d["width"]), int(d["height"]), float(d["fx"]), float(d["fy"]),
-                   float(d["ppx"]), float(d["ppy"]), str(d.get("model", "brown_conrady")),
-                   tuple(float(c) for c in d.get("coeffs", (0.0,) * 5)))
-
-    @property
-    def K(self) -> np.ndarray:
-        return np.array([[self.fx, 0.0, self.ppx], [0.0, self.fy, self.ppy], [0.0, 0.0, 1.0]])
-
-
 @dataclass
 class Frame:
     """One capture: RGB and depth aligned to RGB (same pixel grid, same intrinsics)."""

@@ -31,7 +31,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from drivers.base import Camera, CameraTimeout, Disconnected, DriverError, Frame, Intrinsics
+from drivers.base import Camera, CameraTimeout, Disconnected, DriverError, Frame
+from kinematics.camera import Intrinsics
 
 if TYPE_CHECKING:
     from drivers.config import OakCameraSection

@@ -39,7 +39,6 @@ from drivers.base import (
     DriverError,
     EndOfRecording,
     Frame,
-    Intrinsics,
     RecordingError,
 )
 from drivers.realsense_device import (  # noqa: F401  (re-exported: the driver's names for them)
@@ -54,6 +53,7 @@ from drivers.realsense_device import (  # noqa: F401  (re-exported: the driver's
     stream_profiles,
 )
 from drivers.realsense_playback import Playback, compose_frameset  # noqa: F401  (compose_frameset: re-exported)
+from kinematics.camera import Intrinsics
 
 if TYPE_CHECKING:
     from drivers.config import RealSenseCameraSection

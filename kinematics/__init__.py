@@ -1,6 +1,6 @@
 """Kinematics: robot models on Pinocchio (tooltip FK / IK), camera geometry and hand-eye
 calibration. Frames and units follow DESIGN.md: T_a_b maps points in b to a, metres."""
-from .camera import CameraModel, contact_to_pixel
+from .camera import Intrinsics, contact_to_pixel
 from .dh import UR_DH, DHParams, dh_fk
 from .handeye import (
     ChessboardSpec,
@@ -31,7 +31,7 @@ from .transforms import (
 )
 
 __all__ = [
-    "CameraModel",
+    "Intrinsics",
     "ChessboardSpec",
     "DHParams",
     "HandEyeResidual",

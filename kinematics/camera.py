@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -26,7 +27,7 @@ from .transforms import (  # re-exported: the camera geometry API in one place
 )
 
 __all__ = [
-    "CameraModel",
+    "Intrinsics",
     "contact_to_pixel",
     "invert_transform",
     "make_transform",
@@ -84,9 +85,12 @@ def _undistort(xd: np.ndarray, yd: np.ndarray, c: np.ndarray, iters: int = 30, t
     return x, y
 
 
-@dataclass
-class CameraModel:
-    """Intrinsics of one stream (pixels). coeffs follow OpenCV's order (see module doc)."""
+@dataclass(frozen=True)
+class Intrinsics:
+    """One stream's intrinsics (pixels) and its projection. coeffs follow OpenCV's order (see module doc).
+
+    The one camera model: drivers report it (librealsense and OpenCV define the fields), frames and
+    records carry it (`to_dict` / `from_dict`), the loop and the calibration project with it."""
 
     width: int
     height: int
@@ -95,26 +99,27 @@ class CameraModel:
     ppx: float
     ppy: float
     model: str = "brown_conrady"
-    coeffs: tuple = (0.0, 0.0, 0.0, 0.0, 0.0)
+    coeffs: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)  # k1, k2, p1, p2, k3 (up to 12)
     _grid: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         # Accept enums too (e.g. an SDK's distortion.brown_conrady): use the last dotted part.
-        self.model = str(getattr(self.model, "name", self.model)).rsplit(".", 1)[-1].lower()
-        if self.model not in _MODELS:
-            raise ValueError(f"distortion model {self.model!r} not supported; expected one of {_MODELS}")
-        self.coeffs = tuple(float(v) for v in self.coeffs)
+        model = str(getattr(self.model, "name", self.model)).rsplit(".", 1)[-1].lower()
+        if model not in _MODELS:
+            raise ValueError(f"distortion model {model!r} not supported; expected one of {_MODELS}")
+        object.__setattr__(self, "model", model)  # frozen: normalised once, here
+        object.__setattr__(self, "coeffs", tuple(float(v) for v in self.coeffs))
         _coeffs12(self.coeffs)  # validate now, not on first use
 
+    def to_dict(self) -> dict[str, Any]:
+        return {"width": self.width, "height": self.height, "fx": self.fx, "fy": self.fy,
+                "ppx": self.ppx, "ppy": self.ppy, "model": self.model, "coeffs": list(self.coeffs)}
+
     @classmethod
-    def from_intrinsics(cls, obj) -> CameraModel:
-        """From any object with width, height, fx, fy, ppx, ppy (+ optional model, coeffs)."""
-        kw = {k: getattr(obj, k) for k in ("width", "height", "fx", "fy", "ppx", "ppy")}
-        if getattr(obj, "model", None) is not None:
-            kw["model"] = obj.model
-        if getattr(obj, "coeffs", None) is not None:
-            kw["coeffs"] = tuple(obj.coeffs)
-        return cls(**kw)
+    def from_dict(cls, d: dict[str, Any]) -> Intrinsics:
+        return cls(int(d["width"]), int(d["height"]), float(d["fx"]), float(d["fy"]),
+                   float(d["ppx"]), float(d["ppy"]), str(d.get("model", "brown_conrady")),
+                   tuple(float(c) for c in d.get("coeffs", (0.0,) * 5)))
 
     @property
     def K(self) -> np.ndarray:
@@ -174,15 +179,15 @@ class CameraModel:
         h, w = depth.shape
         key = (h, w, self.fx, self.fy, self.ppx, self.ppy, self.model, self.coeffs)
         if self._grid is None or self._grid[0] != key:
-            # The per-pixel rays are fixed for given intrinsics: undistort the grid once.
+            # The per-pixel rays are fixed for given intrinsics: undistort the grid once (a cache, not state).
             v, u = np.mgrid[0:h, 0:w].astype(float)
             r = self.rays(np.stack([u.ravel(), v.ravel()], axis=1))
-            self._grid = (key, r[:, 0].reshape(h, w), r[:, 1].reshape(h, w))
+            object.__setattr__(self, "_grid", (key, r[:, 0].reshape(h, w), r[:, 1].reshape(h, w)))
         _, rx, ry = self._grid
         return np.stack([rx * depth, ry * depth, depth], axis=-1)
 
 
-def contact_to_pixel(p_base: np.ndarray, T_base_cam: np.ndarray, camera: CameraModel):
+def contact_to_pixel(p_base: np.ndarray, T_base_cam: np.ndarray, camera: Intrinsics):
     """A base-frame point (the FK contact) -> (uv (2,), depth along the optical axis, m)."""
     p_cam = transform_points(invert_transform(T_base_cam), np.asarray(p_base, dtype=float).reshape(3))
     uv = camera.project(p_cam[None, :])[0]

@@ -16,7 +16,7 @@ from functools import cached_property
 
 import numpy as np
 
-from .camera import CameraModel
+from .camera import Intrinsics
 from .transforms import make_transform
 
 DEFAULT_DICTIONARY = "DICT_4X4_50"
@@ -103,7 +103,7 @@ class BoardView:
     reprojection_px: float  # rms distance between detected and reprojected corners
 
 
-def solve_pnp(object_points: np.ndarray, pixels: np.ndarray, camera: CameraModel) -> tuple[np.ndarray, float]:
+def solve_pnp(object_points: np.ndarray, pixels: np.ndarray, camera: Intrinsics) -> tuple[np.ndarray, float]:
     """T_cam_obj from 3D points (N >= 4, any frame `obj`) and their pixels, by cv2.solvePnP on the ideal
     (undistorted) image plane, refined by Levenberg-Marquardt; returns it with the rms reprojection (px).
     Undistorting with our own model first covers librealsense's inverse model too."""
@@ -125,7 +125,7 @@ def solve_pnp(object_points: np.ndarray, pixels: np.ndarray, camera: CameraModel
     return T, reprojection_rms(T, obj, uv, camera)
 
 
-def reprojection_rms(T_cam_obj: np.ndarray, object_points: np.ndarray, pixels: np.ndarray, camera: CameraModel) -> float:
+def reprojection_rms(T_cam_obj: np.ndarray, object_points: np.ndarray, pixels: np.ndarray, camera: Intrinsics) -> float:
     """rms pixel distance between `pixels` and `object_points` projected through T_cam_obj."""
     pc = np.asarray(object_points, float) @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
     return float(np.sqrt(np.mean(np.sum((camera.project(pc) - pixels) ** 2, axis=1))))
@@ -142,7 +142,7 @@ def fit_rigid(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return make_transform(R, mb - R @ ma)
 
 
-def board_view(spec: CharucoSpec, image: np.ndarray, camera: CameraModel, min_corners: int = 6) -> BoardView | None:
+def board_view(spec: CharucoSpec, image: np.ndarray, camera: Intrinsics, min_corners: int = 6) -> BoardView | None:
     """The board's pose in an image (T_cam_board), or None when fewer than `min_corners` corners are seen or
     they lie on one line (no pose from a single row of corners)."""
     ids, px = spec.detect(image)

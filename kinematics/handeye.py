@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .camera import CameraModel
+from .camera import Intrinsics
 from .transforms import invert_transform, make_transform, matrix_to_rotvec
 
 _METHODS = ("tsai", "park", "horaud", "andreff", "daniilidis")
@@ -119,7 +119,7 @@ class RefinedHandEye:
     per_station_px: np.ndarray  # rms of each station
 
 
-def _chain_pixels(T_base_cam, T_tool_target, T_base_tool_list, object_points, camera: CameraModel) -> list[np.ndarray]:
+def _chain_pixels(T_base_cam, T_tool_target, T_base_tool_list, object_points, camera: Intrinsics) -> list[np.ndarray]:
     T_cam_base = invert_transform(T_base_cam)
     out = []
     for Tbt, obj in zip(T_base_tool_list, object_points):
@@ -135,7 +135,7 @@ def _perturbed(T: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 
 def refine_eye_to_hand(T_base_tool_list: Sequence[np.ndarray], object_points: Sequence[np.ndarray],
-                       pixels: Sequence[np.ndarray], camera: CameraModel, T_base_cam: np.ndarray,
+                       pixels: Sequence[np.ndarray], camera: Intrinsics, T_base_cam: np.ndarray,
                        T_tool_target: np.ndarray) -> RefinedHandEye:
     """Both unknowns of the eye-to-hand chain refined together by least squares on the pixel reprojection of
     every detected corner (object_points[i]: (N_i, 3) in the target frame, pixels[i]: (N_i, 2) where station
@@ -186,7 +186,7 @@ class ChessboardSpec:
         return np.stack([j.ravel(), i.ravel(), np.zeros(j.size)], axis=1) * self.square
 
 
-def estimate_target_pose(image: np.ndarray, board_spec: ChessboardSpec, camera: CameraModel) -> np.ndarray | None:
+def estimate_target_pose(image: np.ndarray, board_spec: ChessboardSpec, camera: Intrinsics) -> np.ndarray | None:
     """T_cam_target of a chessboard in an image (gray or BGR/RGB), or None if not found."""
     import cv2
 

@@ -17,10 +17,10 @@ from drivers.base import (
     ContactResult,
     Frame,
     Gripper,
-    Intrinsics,
     ProtectiveStop,
     StopReason,
 )
+from kinematics.camera import Intrinsics
 from sim_drivers.config import InstantArmSection, InstantCameraSection, InstantGripperSection
 
 

@@ -26,10 +26,10 @@ def _rays_base(key, R_bytes: bytes) -> tuple[np.ndarray, np.ndarray]:
 
 @lru_cache(maxsize=8)
 def _rays_cam(key) -> tuple[np.ndarray, np.ndarray]:
-    from kinematics.camera import CameraModel
+    from kinematics.camera import Intrinsics
 
     w, h, fx, fy, ppx, ppy, model, coeffs = key
-    cam = CameraModel(w, h, fx, fy, ppx, ppy, model, coeffs)
+    cam = Intrinsics(w, h, fx, fy, ppx, ppy, model, coeffs)
     v, u = np.mgrid[0:h, 0:w].astype(float)
     r = cam.rays(np.column_stack([u.ravel(), v.ravel()]))
     norm = np.linalg.norm(r, axis=1)

@@ -35,10 +35,10 @@ from drivers.base import (
     EndOfRecording,
     Frame,
     Gripper,
-    Intrinsics,
     RecordingError,
     StopReason,
 )
+from kinematics.camera import Intrinsics
 from kinematics.robot import IKError
 from sim_drivers.config import ReplayArmSection, ReplayCameraSection, ReplayGripperSection
 from store import DB_NAME, FrameMismatch, FrameMissing, StoreError, StoreReader, read_frame

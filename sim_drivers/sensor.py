@@ -146,7 +146,7 @@ def _board_pixels(board: BoardPlane, camera, T_base_cam: np.ndarray, idx: np.nda
 
 def trace_scene(world: BinWorld, camera, T_base_cam: np.ndarray, arm=(), board: BoardPlane | None = None) -> Trace:
     """Cast the camera's rays: primary hits, see-through rays at transparent pixels, and reflected rays
-    at mirror and shiny pixels. `camera` is a kinematics.camera.CameraModel; `arm` the arm's capsules
+    at mirror and shiny pixels. `camera` is a kinematics.camera.Intrinsics; `arm` the arm's capsules
     (kinematics.arm_view.arm_capsules), seen as a diffuse surface with segmentation ARM_SEGMENTATION_ID;
     `board` a calibration board (diffuse, segmentation -1 like the table), drawn where nothing is nearer."""
     origin = np.asarray(T_base_cam, float)[:3, 3].copy()

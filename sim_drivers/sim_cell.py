@@ -13,10 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.base import Camera, CameraTimeout, Frame, Intrinsics
+from drivers.base import Camera, CameraTimeout, Frame
 from kinematics import RobotModel
 from kinematics.arm_view import arm_capsules
-from kinematics.camera import CameraModel, pose_from_xyz_rpy
+from kinematics.camera import Intrinsics, pose_from_xyz_rpy
 from settings.errors import ConfigError
 from sim_drivers.config import SensorParams, SimArmSection, SimGripperSection, SimSection, SimulatedCamera
 from sim_drivers.scene import Bin
@@ -46,7 +46,7 @@ class SimCamera(Camera):
                  params: SensorParams | None = None, serial: str = "sim-camera", fps: float = 30.0):
         self.world = world
         self._intrinsics = intrinsics
-        self.model = CameraModel.from_intrinsics(intrinsics)
+        self.model = intrinsics
         self.T_base_cam = np.asarray(T_base_cam, dtype=float)
         self.params = params or SensorParams()
         self.serial = serial

@@ -405,7 +405,7 @@ class BinWorld:
 
     def true_depth_image(self, camera, T_base_cam: np.ndarray):
         """Exact depth along the optical axis (float32 m) and segmentation (int16 item index, -1 for
-        bins/table) for a `kinematics.camera.CameraModel` at `T_base_cam`."""
+        bins/table) for a `kinematics.camera.Intrinsics` at `T_base_cam`."""
         dirs, zfac = camera_rays(camera, T_base_cam)
         dist, geom, _ = self.cast_from(T_base_cam[:3, 3], dirs)
         depth = (dist * zfac).reshape(camera.height, camera.width).astype(np.float32)

@@ -20,7 +20,7 @@ from cell.config import load_config
 from conftest import ROOT, emulator_fixtures
 from conftest import printed_number as _num
 from conftest import printed_vector as _vec
-from kinematics import CameraModel, build_robot, contact_to_pixel, invert_transform, matrix_to_rotvec, pose_from_xyz_rpy, transform_points
+from kinematics import build_robot, contact_to_pixel, invert_transform, matrix_to_rotvec, pose_from_xyz_rpy, transform_points
 from kinematics.handeye import pose_to_xyz_rpy
 from settings.yaml_edit import edited_text
 
@@ -105,7 +105,7 @@ def test_a_jog_out_of_the_workspace_is_refused_in_one_line_and_nothing_moves(emu
 # ------------------------------------------------------------------------------------------- poke
 def floor_pixel(cfg) -> np.ndarray:
     """The pixel that truly sees the middle of the place bin's floor."""
-    cam = CameraModel.from_intrinsics(sim_intrinsics(cfg))
+    cam = sim_intrinsics(cfg)
     return contact_to_pixel(PLACE_FLOOR, true_T_base_cam(cfg), cam)[0]
 
 
@@ -123,7 +123,7 @@ def test_a_poke_at_a_pixel_prints_its_label(emu, cfg, calibrated, home, capsys):
     # The cup pressed into the floor, no deeper than the loop descends (the cup's compression below the floor).
     assert -cfg.gripper.compression - 5e-4 < contact[2] < 0
     # The label is the FK contact through the (calibrated) camera: its pixel and its depth along the optical axis.
-    cam = CameraModel.from_intrinsics(sim_intrinsics(cfg))
+    cam = sim_intrinsics(cfg)
     g, z_cam = contact_to_pixel(contact, true_T_base_cam(cfg), cam)
     assert _vec("label: g =", out) == pytest.approx(g, abs=0.1)
     assert _num(r"z_cam = ([.\d]+) m", out) == pytest.approx(z_cam, abs=2e-4)
@@ -205,7 +205,7 @@ def test_the_emulators_camera_shows_a_board_only_while_attached_where_it_truly_l
         T = np.asarray(reply["T_base_board"])
         assert reply["held"] is False and 0 < pose_error(T, asked)[0] < 10 and T[2, 3] == pytest.approx(1e-5)
         ids, px = spec.detect(cam.read().rgb)
-        truth = CameraModel.from_intrinsics(cam.intrinsics).project(
+        truth = cam.intrinsics.project(
             transform_points(invert_transform(true_T_base_cam(cfg)) @ T, spec.corners[ids]))
         assert len(ids) >= 12 and np.abs(px - truth).max() < 0.5
         assert emu.admin("board", detach=True)["board"] is None

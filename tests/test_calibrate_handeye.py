@@ -17,7 +17,7 @@ import pytest
 
 from cell.cli import main
 from cell.config import load_config
-from kinematics import CameraModel, contact_to_pixel, matrix_to_rotvec, pose_from_xyz_rpy
+from kinematics import contact_to_pixel, matrix_to_rotvec, pose_from_xyz_rpy
 from kinematics.handeye import pose_to_xyz_rpy
 from settings.yaml_edit import edited_text
 
@@ -104,7 +104,7 @@ def _floor_label_errors(path: Path, tmp: Path) -> np.ndarray:
         hw.connect()
         frame = loop.capture()
         truth = frame.ground_truth["depth"]
-        cam = CameraModel.from_intrinsics(frame.intrinsics)
+        cam = frame.intrinsics
         loop.state.pick_bin = "B"
         errors = []
         for dx, dy in [(-0.08, -0.1), (0.08, -0.1), (0.08, 0.1), (-0.08, 0.1)]:

@@ -20,9 +20,10 @@ from cell.hardware import Hardware
 from cell.loop import TOOL_DOWN, CameraFault, PickLoop
 from cell.safety import SafetyLimits, check_config
 from conftest import sim_dict, write_config
-from drivers.base import Camera, Intrinsics, ProtectiveStop
+from drivers.base import Camera, ProtectiveStop
 from kinematics import build_robot
 from kinematics.arm_view import ARM_SEGMENTATION_ID, arm_hides_bin, bin_corners
+from kinematics.camera import Intrinsics
 from sim_drivers.build import build_instant_cell, build_sim_cell
 from store import Store
 
@@ -38,11 +39,10 @@ def sim_config(tmp_path, **arm):
 def bin_mask(frame, cfg, bin_name: str) -> np.ndarray:
     """Pixels of a bin's image region: its inner volume's corners projected, filled (pixel geometry,
     independent of the loop's own view test)."""
-    from kinematics import CameraModel
     b = cfg.bins.pick if bin_name == "A" else cfg.bins.place
     T_cam_base = np.linalg.inv(cfg.camera.T_base_cam.matrix())
     pc = bin_corners(b.pose.matrix(), b.size) @ T_cam_base[:3, :3].T + T_cam_base[:3, 3]
-    uv = CameraModel.from_intrinsics(frame.intrinsics).project(pc)
+    uv = frame.intrinsics.project(pc)
     mask = np.zeros(frame.depth.shape, np.uint8)
     cv2.fillConvexPoly(mask, np.round(cv2.convexHull(uv.astype(np.float32))[:, 0]).astype(np.int32), 1)
     return mask.astype(bool)

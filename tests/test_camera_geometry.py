@@ -1,4 +1,6 @@
 """Camera model against OpenCV, round trips, point clouds and the base <-> pixel chain."""
+import dataclasses
+import json
 from types import SimpleNamespace
 
 import cv2
@@ -6,7 +8,7 @@ import numpy as np
 import pytest
 
 from kinematics import (
-    CameraModel,
+    Intrinsics,
     contact_to_pixel,
     invert_transform,
     make_transform,
@@ -26,7 +28,7 @@ COEFFS = {
 
 
 def camera(n=5, model="brown_conrady"):
-    return CameraModel(640, 480, 615.3, 614.9, 322.1, 241.7, model=model, coeffs=COEFFS[n] if n else (0,) * 5)
+    return Intrinsics(640, 480, 615.3, 614.9, 322.1, 241.7, model=model, coeffs=COEFFS[n] if n else (0,) * 5)
 
 
 def points_in_view(rng, n=500, max_angle=0.55):
@@ -96,10 +98,13 @@ def test_deproject_image(n):
         np.testing.assert_allclose(cloud[v, u], cam.deproject([[u, v]], [depth[v, u]])[0], atol=1e-12)
     np.testing.assert_array_equal(cloud[10, 20], [0.0, 0.0, 0.0])
     assert np.isnan(cloud[30, 40, 2])
-    # The cached grid is reused, and refreshed when the intrinsics change.
+    # The cached grid cannot go stale: intrinsics are frozen, and a changed copy starts without the cache.
     assert cam.deproject_image(depth) is not cloud
-    cam.fx *= 1.1
-    np.testing.assert_allclose(cam.deproject_image(depth)[100, 500], cam.deproject([[500, 100]], [depth[100, 500]])[0])
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cam.fx *= 1.1
+    wider = dataclasses.replace(cam, fx=cam.fx * 1.1)
+    np.testing.assert_allclose(wider.deproject_image(depth)[100, 500], wider.deproject([[500, 100]], [depth[100, 500]])[0])
+    assert not np.allclose(wider.deproject_image(depth)[100, 500], cloud[100, 500])
 
 
 def test_project_behind_camera_is_nan():
@@ -108,15 +113,30 @@ def test_project_behind_camera_is_nan():
     np.testing.assert_allclose(uv[1], [322.1, 241.7])
 
 
-def test_from_intrinsics_duck_typed():
-    obj = SimpleNamespace(width=1280, height=720, fx=900.0, fy=901.0, ppx=640.5, ppy=360.5, model="brown_conrady", coeffs=[0.1, 0, 0, 0, 0])
-    cam = CameraModel.from_intrinsics(obj)
-    assert (cam.width, cam.height, cam.coeffs) == (1280, 720, (0.1, 0.0, 0.0, 0.0, 0.0))
+def test_an_sdk_model_enum_and_list_coeffs_are_normalised():
+    sdk_model = SimpleNamespace(name="inverse_brown_conrady")  # e.g. pyrealsense2's rs.distortion member
+    cam = Intrinsics(1280, 720, 900.0, 901.0, 640.5, 360.5, sdk_model, [0.1, 0, 0, 0, 0])
+    assert (cam.model, cam.coeffs) == ("inverse_brown_conrady", (0.1, 0.0, 0.0, 0.0, 0.0))
     np.testing.assert_array_equal(cam.K, [[900.0, 0, 640.5], [0, 901.0, 360.5], [0, 0, 1]])
-    bare = CameraModel.from_intrinsics(SimpleNamespace(width=2, height=2, fx=1, fy=1, ppx=1, ppy=1))
+    bare = Intrinsics(2, 2, 1, 1, 1, 1)
     assert bare.model == "brown_conrady" and not bare.distorted
-    with pytest.raises(ValueError):
-        CameraModel(2, 2, 1, 1, 1, 1, model="kannala_brandt")
+
+
+def test_an_unsupported_distortion_model_is_refused():
+    with pytest.raises(ValueError, match="kannala_brandt"):
+        Intrinsics(2, 2, 1, 1, 1, 1, model="kannala_brandt")
+
+
+def test_intrinsics_survive_the_record_round_trip():
+    cam = camera(8)
+    row = json.loads(json.dumps(cam.to_dict()))  # as a stored record holds them
+    back = Intrinsics.from_dict(row)
+    assert back == cam and hash(back) == hash(cam)
+    pts = np.array([[0.1, -0.05, 0.8], [-0.2, 0.15, 1.1]])
+    np.testing.assert_array_equal(back.project(pts), cam.project(pts))
+    # An older record without model or coeffs reads as an undistorted pinhole.
+    old = Intrinsics.from_dict({k: row[k] for k in ("width", "height", "fx", "fy", "ppx", "ppy")})
+    assert old.model == "brown_conrady" and not old.distorted
 
 
 def test_pose_helpers():

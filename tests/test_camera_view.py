@@ -20,7 +20,6 @@ from cell.config import load_config
 from cell.hardware import build_camera
 from cell.safety import SafetyLimits
 from conftest import ROOT, sim_dict, write_config
-from kinematics import CameraModel
 from kinematics.arm_view import ARM_SEGMENTATION_ID
 from store import Poke, Store
 
@@ -41,7 +40,7 @@ def inner_rim_distance(frame, cfg, name):
     ground truth: a wall-top pixel (at the rim's height) next to one lower down inside the bin's footprint.
     Also the pixels near the arm, where the rim cannot be seen."""
     box = SafetyLimits(cfg).bins[name]
-    model = CameraModel.from_intrinsics(frame.intrinsics)
+    model = frame.intrinsics
     T = cfg.camera.T_base_cam.matrix()  # the sim camera is where the config says: the truth
     pc = model.deproject_image(frame.ground_truth["depth"]).reshape(-1, 3)
     pb = (pc @ T[:3, :3].T + T[:3, 3]).reshape(SIZE, SIZE, 3)

@@ -21,7 +21,7 @@ from cell.policy import Grasp, deproject_pixels
 from cell.safety import SafeArm, SafetyLimits, check_config
 from conftest import emulator_fixtures, sim_dict, sim_ur_dict, write_config
 from drivers.base import ContactResult, ProtectiveStop, SafetyViolation, StopReason
-from kinematics import CameraModel, build_robot
+from kinematics import build_robot
 from sim_drivers.build import build_sim_cell
 from store import Store
 
@@ -79,7 +79,7 @@ def candidates(lp: PickLoop, frame, wall=(0.06, 1.0), min_height: float = -1.0, 
     vv, uu = np.mgrid[0:h, 0:w]
     uv = np.column_stack([uu.ravel(), vv.ravel()]).astype(float)
     d = frame.depth.ravel()
-    cam = CameraModel.from_intrinsics(frame.intrinsics)
+    cam = frame.intrinsics
     pts, valid = deproject_pixels(uv, d, cam, lp.T_base_cam, float(b.lo[2]))
     contact, _ = deproject_pixels(uv, z.ravel(), cam, lp.T_base_cam, float(b.lo[2]))
     dist = np.min(b.half_xy - np.abs(b.local_xy(pts)), axis=1)
@@ -99,7 +99,7 @@ class PixelPolicy:
 
     def choose(self, frame, bin_box, T_base_cam, prediction=None) -> Grasp:
         u, v = self.select(frame)
-        cam = CameraModel.from_intrinsics(frame.intrinsics)
+        cam = frame.intrinsics
         d = np.array([frame.depth[int(v), int(u)]])
         pts, valid = deproject_pixels(np.array([[u, v]], float), d, cam, T_base_cam, float(bin_box.lo[2]))
         if self.edit is not None:  # after the target: it stays where the pixel was chosen, clear of the walls
@@ -423,7 +423,7 @@ def test_a_guided_poke_goes_down_where_the_ray_meets_the_predicted_surface(tmp_p
                 u, v = on_a_tall_item(frame)
                 _hole(frame, int(u), int(v))
                 pts, valid = deproject_pixels(np.array([[u, v]], float), np.array([np.nan]),
-                                              CameraModel.from_intrinsics(frame.intrinsics), T_base_cam, float(bin_box.lo[2]))
+                                              frame.intrinsics, T_base_cam, float(bin_box.lo[2]))
                 chosen["grasp"] = Grasp((float(u), float(v)), pts[0], bool(valid[0]), "test")
                 return chosen["grasp"]
         lp.policy = HoleFirst()
@@ -431,7 +431,7 @@ def test_a_guided_poke_goes_down_where_the_ray_meets_the_predicted_surface(tmp_p
         (rec,) = records(lp)
         a, grasp = rec.extra["approach"], chosen["grasp"]
         assert a["guided"] and not a["overshoot"] and not grasp.from_sensor
-        frame_cam = CameraModel.from_intrinsics(lp.tap.frame.intrinsics)
+        frame_cam = lp.tap.frame.intrinsics
         on_ray, _ = deproject_pixels(np.array([chosen["uv"]], float), np.array([chosen["z"]]), frame_cam, lp.T_base_cam, 0.0)
         apart = float(np.linalg.norm(on_ray[0, :2] - grasp.target[:2]))
         assert apart > 0.01, f"the floor point is only {apart * 1000:.1f} mm from the item's: no test"
@@ -467,7 +467,7 @@ def test_beside_an_item_the_sensors_nearest_reading_around_the_cup_bounds_the_mo
             h, w = gt.shape
             vv, uu = np.mgrid[0:h, 0:w]
             uv = np.column_stack([uu.ravel(), vv.ravel()]).astype(float)
-            cam = CameraModel.from_intrinsics(frame.intrinsics)
+            cam = frame.intrinsics
             pts, valid = deproject_pixels(uv, frame.depth.ravel(), cam, lp.T_base_cam, float(b.lo[2]))
             dist = np.min(b.half_xy - np.abs(b.local_xy(pts)), axis=1)
             with np.errstate(invalid="ignore"):
@@ -498,7 +498,7 @@ def test_the_sim_arm_protective_stops_a_contact_over_its_force_limit_as_the_real
     try:
         frame = lp.capture()
         u, v = candidates(lp, frame, min_height=0.03)[0]
-        cam = CameraModel.from_intrinsics(frame.intrinsics)
+        cam = frame.intrinsics
         b = lp.limits.bins[lp.state.pick_bin]
         top, _ = deproject_pixels(np.array([[u, v]], float), np.array([frame.depth[int(v), int(u)]]), cam,
                                   lp.T_base_cam, float(b.lo[2]))

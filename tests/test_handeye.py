@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from kinematics import (
-    CameraModel,
     ChessboardSpec,
+    Intrinsics,
     calibrate_eye_to_hand,
     estimate_target_pose,
     invert_transform,
@@ -81,7 +81,7 @@ def test_input_validation():
         calibrate_eye_to_hand(Tbt, Tct, method="magic")
 
 
-def render_chessboard(cam: CameraModel, spec: ChessboardSpec, T_cam_target, ss=2):
+def render_chessboard(cam: Intrinsics, spec: ChessboardSpec, T_cam_target, ss=2):
     """Ray-cast a chessboard (white margin of one square) through the camera model, with
     ss x ss supersampling so corners land with sub-pixel accuracy."""
     h, w = cam.height, cam.width
@@ -105,7 +105,7 @@ def render_chessboard(cam: CameraModel, spec: ChessboardSpec, T_cam_target, ss=2
 
 @pytest.mark.parametrize("coeffs", [(0.0,) * 5, (-0.12, 0.03, 5e-4, -3e-4, 0.0)])
 def test_estimate_target_pose_from_rendered_board(coeffs):
-    cam = CameraModel(640, 480, 600.0, 600.0, 320.0, 240.0, coeffs=coeffs)
+    cam = Intrinsics(640, 480, 600.0, 600.0, 320.0, 240.0, coeffs=coeffs)
     spec = ChessboardSpec(cols=7, rows=6, square=0.03)
     T_cam_target = pose_from_xyz_rpy([-0.09, -0.07, 0.6], [0.25, -0.2, 0.1])
     img = render_chessboard(cam, spec, T_cam_target)
@@ -116,5 +116,5 @@ def test_estimate_target_pose_from_rendered_board(coeffs):
 
 
 def test_estimate_target_pose_none_without_board():
-    cam = CameraModel(320, 240, 300.0, 300.0, 160.0, 120.0)
+    cam = Intrinsics(320, 240, 300.0, 300.0, 160.0, 120.0)
     assert estimate_target_pose(np.full((240, 320), 128, np.uint8), ChessboardSpec(7, 6, 0.03), cam) is None

@@ -7,7 +7,7 @@ from cell.loop import CameraFault
 from cell.policy import AboveFloorPolicy, RandomPolicy
 from cell.safety import SafetyLimits
 from drivers.base import ProtectiveStop
-from kinematics import CameraModel, invert_transform, transform_points
+from kinematics import Intrinsics, invert_transform, transform_points
 
 
 def test_labels_come_from_fk_of_the_contact_joint_angles(loop):
@@ -20,7 +20,7 @@ def test_labels_come_from_fk_of_the_contact_joint_angles(loop):
     for r in recs:
         contact = loop.robot.tooltip_position(np.asarray(r.q))
         assert np.allclose(contact, r.contact) and abs(contact[2] - r.z) < 1e-12
-        cam = CameraModel.from_intrinsics(type("I", (), r.intrinsics)())
+        cam = Intrinsics.from_dict(r.intrinsics)
         p_cam = transform_points(T_cam_base, contact)
         assert abs(p_cam[2] - r.z_cam) < 1e-9
         assert np.allclose(cam.project(p_cam[None])[0], r.g, atol=1e-6)

@@ -13,8 +13,9 @@ import yaml
 from cell.config import ConfigError, parse_config
 from cell.hardware import Hardware, build_arm, build_gripper, build_hardware
 from cell.loop import PickLoop
-from drivers.base import EndOfRecording, Intrinsics, RecordingError, StopReason
+from drivers.base import EndOfRecording, RecordingError, StopReason
 from kinematics import build_robot
+from kinematics.camera import Intrinsics
 from sim_drivers.build import build_instant_cell
 from sim_drivers.replay import ReplayArm, ReplayCamera
 from store import Store

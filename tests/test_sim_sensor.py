@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from cell.config import ConfigError, load_config
-from kinematics.camera import CameraModel
+from kinematics.camera import Intrinsics
 from sim_drivers.build import bin_world
 from sim_drivers.items import ItemType, load_library
 from sim_drivers.scene import CEILING_Z
@@ -27,7 +27,7 @@ def cfg():
 
 def cam(size=128):
     s = size / 128
-    return CameraModel(size, size, 135 * s, 135 * s, (size - 1) / 2, (size - 1) / 2)
+    return Intrinsics(size, size, 135 * s, 135 * s, (size - 1) / 2, (size - 1) / 2)
 
 
 def down_from(xyz):

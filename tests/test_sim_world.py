@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from cell.config import load_config
-from kinematics.camera import CameraModel, contact_to_pixel
+from kinematics.camera import Intrinsics, contact_to_pixel
 from sim_drivers.build import bin_world
 from sim_drivers.items import ItemType
 from sim_drivers.sim_robot import disc_samples
@@ -61,7 +61,7 @@ def test_bin_geometry_and_true_depth(cfg):
     np.testing.assert_allclose(centre, np.array(cfg.bins.place.pose.xyz) + [0, 0, size[2] / 2])
     np.testing.assert_allclose(w.bin_pose("A"), cfg.bins.pick.pose.matrix())
     i = cfg.camera.intrinsics
-    cam = CameraModel(cfg.camera.width, cfg.camera.height, i.fx, i.fy, i.ppx, i.ppy)
+    cam = Intrinsics(cfg.camera.width, cfg.camera.height, i.fx, i.fy, i.ppx, i.ppy)
     T = cfg.camera.T_base_cam.matrix()
     depth, seg = w.true_depth_image(cam, T)
     assert depth.dtype == np.float32 and seg.dtype == np.int16 and depth.shape == (128, 128)

@@ -35,11 +35,10 @@ def scene(tmp_path_factory):
 def bin_pixels(frame, box, T, margin):
     """(H, W) mask of the pixels whose sensor-depth deprojection lies in the bin, `margin` clear of its walls."""
     from cell.policy import deproject_pixels
-    from kinematics import CameraModel
     h, w = frame.depth.shape
     uu, vv = np.meshgrid(np.arange(w), np.arange(h))
     uv = np.stack([uu.ravel(), vv.ravel()], 1).astype(float)
-    pts, _ = deproject_pixels(uv, frame.depth.ravel(), CameraModel.from_intrinsics(frame.intrinsics), T, float(box.lo[2]))
+    pts, _ = deproject_pixels(uv, frame.depth.ravel(), frame.intrinsics, T, float(box.lo[2]))
     return box.inside_xy(pts, margin).reshape(h, w)
 
 

@@ -61,12 +61,11 @@ def grasp_at_pixel(frame, uv, limits, margin: float, T_base_cam: np.ndarray):
     """(Grasp, bin key) for a pixel: its deprojection by the sensor's depth, or where its ray meets the floor
     of the bin it falls in."""
     from cell.policy import Grasp, deproject_pixels
-    from kinematics import CameraModel
 
     h, w = frame.depth.shape
     if not (0 <= uv[0] <= w - 1 and 0 <= uv[1] <= h - 1):
         raise UserError(f"--pixel {uv[0]:g} {uv[1]:g}: outside the {w} x {h} image")
-    cam = CameraModel.from_intrinsics(frame.intrinsics)
+    cam = frame.intrinsics
     d = _depth_at(frame, uv)
     for key, box in limits.bins.items():
         pts, valid = deproject_pixels(np.array([uv], float), np.array([d]), cam, T_base_cam, float(box.lo[2]))
@@ -80,13 +79,13 @@ def grasp_at_point(frame, xy, limits, margin: float, T_base_cam: np.ndarray):
     """(Grasp, bin key) for a base-frame point: the pixel that sees the sensed surface straight under it
     (followed from the floor up: a raised surface is seen through another pixel than the floor under it)."""
     from cell.policy import Grasp, deproject_pixels
-    from kinematics import CameraModel, contact_to_pixel
+    from kinematics import contact_to_pixel
 
     key = _bin_of(limits, margin, xy)
     if key is None:
         raise UserError(f"--point {xy[0]:g} {xy[1]:g}: not inside a bin clear of its walls (policy.wall_margin {margin} m)")
     floor = float(limits.bins[key].lo[2])
-    cam = CameraModel.from_intrinsics(frame.intrinsics)
+    cam = frame.intrinsics
     z, from_sensor, uv = floor, False, None
     for _ in range(8):
         uv, _ = contact_to_pixel([xy[0], xy[1], z], T_base_cam, cam)

@@ -31,10 +31,8 @@ class HandEyeSession(Session):
 
     @cached_property
     def camera(self):
-        """The camera's model (kinematics.CameraModel) from the connected driver's intrinsics."""
-        from kinematics import CameraModel
-
-        return CameraModel.from_intrinsics(self.hw.camera.intrinsics)
+        """The camera's model (kinematics.Intrinsics), as the connected driver reports it."""
+        return self.hw.camera.intrinsics
 
     def tip(self) -> np.ndarray:
         return self.arm.tcp_pose()[:3, 3]

@@ -12,7 +12,8 @@ import cv2
 import numpy as np
 
 from cell.camera_view import POKE, PokeMark, auto_scale, colour_depth, render_view
-from drivers.base import Frame, Intrinsics
+from drivers.base import Frame
+from kinematics.camera import Intrinsics
 from store import StoreReader, read_frame
 
 NEWEST_RING = (255, 255, 255)  # the latest poke's mark gets a white ring

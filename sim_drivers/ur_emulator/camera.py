@@ -11,7 +11,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from drivers.base import Camera, CameraTimeout, Frame, Intrinsics
+from drivers.base import Camera, CameraTimeout, Frame
+from kinematics.camera import Intrinsics
 from sim_drivers.ur_emulator.admin import AdminClient, AdminError
 
 
