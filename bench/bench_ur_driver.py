@@ -96,7 +96,7 @@ def poke_phases(config: str, speeds: str, n: int, tmp: Path) -> None:
     d, fast = yaml.safe_load(Path(config).read_text()), yaml.safe_load(Path(speeds).read_text())
     for key in ("max_speed", "max_acceleration", "max_joint_speed", "max_descent_speed"):
         d["safety"][key] = fast["safety"][key]
-    d["policy"]["descent_speed"] = fast["policy"]["descent_speed"]
+    d["descent"]["speed"] = fast["descent"]["speed"]
     d["gripper"]["seal_wait_s"] = fast["gripper"]["seal_wait_s"]
     d["cell"]["data_dir"] = str(tmp / "poke_data")
     d["retrain"]["enabled"] = False
@@ -157,7 +157,7 @@ def poke_phases(config: str, speeds: str, n: int, tmp: Path) -> None:
             hw.close()
     total = [sum(spent[p][i] for p in PHASES) for i in range(n)]
     print(f"whole pokes at {Path(speeds).name}'s speeds (tool {cfg.safety.max_speed} m/s, {cfg.safety.max_acceleration} "
-          f"m/s^2; descent {cfg.policy.descent_speed} m/s; seal wait {cfg.gripper.seal_wait_s} s), n={n}:")
+          f"m/s^2; descent {cfg.descent.speed} m/s; seal wait {cfg.gripper.seal_wait_s} s), n={n}:")
     print("  " + "  ".join(f"{p} {statistics.median(spent[p]):.2f}" for p in PHASES)
           + f"  = {statistics.median(total):.2f} s per poke (medians; total median of sums)")
 
@@ -177,7 +177,7 @@ def measure(arm, grip, em, cfg, robot, top, n):
               f"seal (box top), back-dated {SEAL_RISE_S * 1000:.0f} ms": [], "force (floor)": []}
     cases = [(label, x, surface, latency, threshold) for (label, x, surface, latency, threshold) in (
         (list(errors)[0], 0.45, top, 0.0, 40.0), (list(errors)[1], 0.45, top, SEAL_RISE_S, 40.0),
-        ("force (floor)", 0.33, 0.0, 0.0, cfg.policy.force_threshold))]
+        ("force (floor)", 0.33, 0.0, 0.0, cfg.descent.force_threshold))]
     for label, x, surface, latency, threshold in cases:
         grip.seal_latency_s = latency
         for _ in range(n):
@@ -200,7 +200,7 @@ def report(cfg, connect_s, read_s, tcp_s, blocking_s, valve_s, errors):
     speed = LABEL_SPEED
     f = cfg.arm.frequency_hz
     print(f"UR driver vs emulator, RTDE at {f:g} Hz, descent {speed} m/s, "
-          f"force threshold {cfg.policy.force_threshold} N")
+          f"force threshold {cfg.descent.force_threshold} N")
     print(f"  connect (dashboard, receive, control + script upload, IO, setTcp): {connect_s * 1000:.0f} ms")
     print(f"  getActualQ: {read_s * 1e6:.0f} us   tcp_pose(): {tcp_s * 1e6:.0f} us (median)")
     print(f"  a blocking control command (setTcp, ready/done handshake): {blocking_s * 1000:.1f} ms (median)")

@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
         for way in ("slow", "guided"):
             data = fresh_dir(args.out / f"{name}_{way}")
             cfg = sim_loop_config(m, item_file(name), data, args.sim_seed, guided=way == "guided",
-                                  overrides={"policy.empty_source": "sensor"})
+                                  overrides={"empty_bin.source": "sensor"})
             want = m.slow_pokes if way == "slow" else m.max_guided_run
             stop = None if way == "slow" else (lambda pokes: guided_count(pokes) >= m.guided_pokes)
             t0 = time.monotonic()

@@ -2,7 +2,7 @@
 the probe, where the prediction is to be trusted, or else the slow descent from travel height, with the reason.
 
 The pick loop (`cell.loop.PickLoop._poke`) acts on the plan and stores it with the record as poke.extra["approach"],
-so that reaching a surface early or late is auditable; the settings are `policy.approach` (cell.config).
+so that reaching a surface early or late is auditable; the settings are `descent.approach` (cell.config).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ class Approach:
 
     guided: bool  # fast to the stand-off, then the probe; False: the slow descent from travel height
     fallback: str | None  # why not guided: disabled, no_frame, wall, no_model, hole, mirror, bad_prediction, sigma, disagreement, no_gain
-    source: str | None  # whose depth: "model" (the promoted model's z-hat) or "sensor" (with policy.approach.sensor_sigma)
+    source: str | None  # whose depth: "model" (the promoted model's z-hat) or "sensor" (with descent.approach.sensor_sigma)
     model: str | None  # the model's registry version
     z_hat_cam: float | None  # the depth acted on at the commanded pixel (m, camera frame)
     sigma: float | None  # its sigma (m)
@@ -45,12 +45,12 @@ class Approach:
         return {k: None if isinstance(v, float) and not np.isfinite(v) else v for k, v in asdict(self).items()}
 
 
-def plan_approach(frame: Frame, grasp: Grasp, pred: Prediction | None, policy, b, T_base_cam: np.ndarray,
+def plan_approach(frame: Frame, grasp: Grasp, pred: Prediction | None, descent, b, T_base_cam: np.ndarray,
                   travel_z: float, cup_diameter: float) -> Approach:
-    """The plan at `grasp`'s pixel in pick bin `b` (cell.safety's bin limits) under `policy` (the config's policy
+    """The plan at `grasp`'s pixel in pick bin `b` (cell.safety's bin limits) under `descent` (the config's descent
     section). The prediction is the promoted model's (z-hat, sigma) there, or without one the sensor's depth with
-    policy.approach.sensor_sigma: a hole, or a mirror's reading from below the floor, gives no shortcut."""
-    a = policy.approach
+    descent.approach.sensor_sigma: a hole, or a mirror's reading from below the floor, gives no shortcut."""
+    a = descent.approach
     u, v = grasp.pixel
     h, w = frame.depth.shape
     d = float(frame.depth[int(np.clip(round(v), 0, h - 1)), int(np.clip(round(u), 0, w - 1))])
@@ -70,14 +70,14 @@ def plan_approach(frame: Frame, grasp: Grasp, pred: Prediction | None, policy, b
     else:
         z_hat, sigma, source = (d, a.sensor_sigma, "sensor") if trusted else (None, None, "sensor")
     plan = Approach(False, None, source, pred.model if pred is not None else None, z_hat, sigma, None,
-                    contact_speed=float(policy.descent_speed))
+                    contact_speed=float(descent.speed))
     wall = float(np.min(b.half_xy - np.abs(b.local_xy(np.asarray(grasp.target, float))[0])))
     if not a.guided:
         plan.fallback = "disabled"
     elif wall < a.wall_distance:
         plan.fallback = "wall"  # the cup's rim could catch the wall, where no prediction looks
     elif pred is None and not a.sensor_guided:
-        plan.fallback = "no_model"  # policy.approach.sensor_guided is off: the slow descent until a model is promoted
+        plan.fallback = "no_model"  # descent.approach.sensor_guided is off: the slow descent until a model is promoted
     elif z_hat is None:
         plan.fallback = "mirror" if sensed else "hole"
     elif not (np.isfinite(z_hat) and np.isfinite(sigma) and z_hat > 0):
@@ -112,11 +112,11 @@ def nearest_under_cup(frame: Frame, pred: Prediction | None, u: float, v: float,
                       a, cup_diameter: float) -> float:
     """The nearest camera depth the cup may meet when centred on (u, v), never farther than `at_pixel` (z-hat - k
     sigma at the pixel): also the sensor's nearest reading over the cup's footprint widened by
-    policy.approach.footprint_margin (a disc at the nearest depth it holds, plus a pixel for rounding; holes
+    descent.approach.footprint_margin (a disc at the nearest depth it holds, plus a pixel for rounding; holes
     skipped), less k sensor_sigma where the sensor alone guides. The cup stops on the first point its rim touches,
     the arm's xy is only as good as the calibration, and at an item's edge the model, like the pixel, may see the
     floor beside it: a reading of the item bounds the stand-off wherever the sensor sees it. `a` is
-    policy.approach."""
+    descent.approach."""
     fx = frame.intrinsics.fx
 
     def disc(z: float) -> np.ndarray:

@@ -4,8 +4,8 @@ motion through `SafeArm`, the guarded touch that finds the surface under the cup
 to travel height, home, the camera-clear pose, a frame taken once the arm stands still), and the fits of what
 the touches found (a floor plane, a bin's rectangle).
 
-A touch is the pick loop's descent without the vacuum: straight down at `policy.descent_speed` until
-`policy.force_threshold`, as deep as the safety rules allow at that place; the contact height is the FK of
+A touch is the pick loop's descent without the vacuum: straight down at `descent.speed` until
+`descent.force_threshold`, as deep as the safety rules allow at that place; the contact height is the FK of
 the joints at the stop (robot.tool_offset's tooltip, like every label), so a touch sees what a label sees.
 """
 
@@ -154,10 +154,10 @@ class Session:
     def touch(self, x: float, y: float) -> ContactResult:
         """A guarded poke with the vacuum off at (x, y): from just over the rims straight down until the
         force threshold (or as deep as the rules allow), then back up to where it started."""
-        p = self.cfg.policy
+        p = self.cfg.descent
         z0 = self.approach_z
         self.go_above(x, y, z0)
-        result = self.arm.descend_until_contact(p.descent_speed, z0 - self.deepest_at(x, y), p.force_threshold, None)
+        result = self.arm.descend_until_contact(p.speed, z0 - self.deepest_at(x, y), p.force_threshold, None)
         self.arm.move_to(tool_down(x, y, z0), self.speed, self.accel)
         return result
 

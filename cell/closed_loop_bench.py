@@ -1,7 +1,7 @@
 """Issue 15's measurements of the closed loop (bench/closed_loop.py prints them as one table).
 
 1. Cell time per poke on the simulated cell at config/ur5e_realsense.yaml's speeds and accelerations, the slow
-   descent (policy.approach.guided false) against the depth-guided approach, per item set, with a model trained on
+   descent (descent.approach.guided false) against the depth-guided approach, per item set, with a model trained on
    random pokes of that set: the median simulated seconds per poke each way and their ratio, and over the guided
    pokes the overshoots (contacts above the stand-off at fast speed, as the loop counts them and as the labels
    show them), the fallbacks by reason and the labels' RMSE against the sim's ground truth (`gt_z_cam`). Both
@@ -52,7 +52,7 @@ REAL_CELL = ROOT / "config" / "ur5e_realsense.yaml"
 UR_EMULATOR_CONFIG = ROOT / "config" / "sim_ur.yaml"
 # What the real cell's file sets about how fast the cell moves (dotted paths; those it does not set keep sim.yaml's).
 SPEED_KEYS = ("safety.max_speed", "safety.max_acceleration", "safety.max_joint_speed", "safety.max_descent_speed",
-              "safety.max_approach_speed", "policy.descent_speed", "policy.approach.speed", "gripper.seal_wait_s")
+              "safety.max_approach_speed", "descent.speed", "descent.approach.speed", "gripper.seal_wait_s")
 SETS = ("consumer", "adversarial")
 
 
@@ -110,7 +110,7 @@ def loop_dict(d: dict, *, guided: bool, kind: str = "random", speeds: bool = Tru
     if speeds:
         for k, v in real_speeds().items():
             set_dotted(d, k, v)
-    set_dotted(d, "policy.approach.guided", bool(guided))
+    set_dotted(d, "descent.approach.guided", bool(guided))
     set_dotted(d, "policy.kind", kind)
     set_dotted(d, "retrain.enabled", False)
     return d
@@ -222,7 +222,7 @@ class ClosedLoopBench:
             # The sensor's empty-bin check in both: the approach alone differs (the model's check is measured in 4.,
             # and a poorly trained model's calls every bin empty).
             cfg = sim_loop_config(m, item_file(name), data, self.seed + 11, guided=way == "guided",
-                                  overrides={"policy.empty_source": "sensor"})
+                                  overrides={"empty_bin.source": "sensor"})
             want = m.slow_pokes if way == "slow" else m.max_guided_run
             stop = None if way == "slow" else (lambda pokes: guided_count(pokes) >= m.guided_pokes)
             self.log(f"[{name} {way}] {'up to ' if stop else ''}{want} pokes on the simulated cell"
@@ -270,7 +270,7 @@ class ClosedLoopBench:
             for n in m.stages:
                 # The same empty-bin check for both (the sensor's): the policies alone differ.
                 cfg = sim_loop_config(m, items, store, self.seed + _held(store), guided=False, kind=kind, speeds=False,
-                                      overrides={"policy.empty_source": "sensor"})
+                                      overrides={"empty_bin.source": "sensor"})
                 if _held(store) < n:
                     self.log(f"[curve {kind}] collecting to {n} pokes" + (" with the last stage's model" if model else ""))
                     run_sim_loop(cfg, store, n, model, f"stage-{points[-1]['pokes']}" if model else None, self.log,
@@ -343,7 +343,7 @@ def run_emulator(data_dir: Path, pokes: int, predictor, version: str, say: Calla
     for way in ("slow", "guided"):
         d = loop_dict(read_yaml(UR_EMULATOR_CONFIG), guided=way == "guided")
         d["cell"]["data_dir"] = str(data_dir / "store")
-        d["policy"]["empty_source"] = "sensor"  # as in the sim's timing runs: the approach alone differs
+        d["empty_bin"]["source"] = "sensor"  # as in the sim's timing runs: the approach alone differs
         path = data_dir / f"{way}.yaml"
         path.write_text(yaml.safe_dump(d))
         cfgs[way] = load_config(path)
@@ -474,7 +474,7 @@ def table(r: dict) -> str:
                      f"{_pct(f['false_empty'])} [{_pct(lo)}, {_pct(hi)}] ({f['false_empty_n']}/{fe['n_full']})", ""))
     head = (f"closed loop, {r['mode']['name']} mode, seed {r['seed']}: cell time at ur5e_realsense.yaml's speeds "
             f"(tool {sp.get('safety.max_speed')} m/s, {sp.get('safety.max_acceleration')} m/s^2, joints "
-            f"{sp.get('safety.max_joint_speed')} rad/s, descent {sp.get('policy.descent_speed')} m/s)")
+            f"{sp.get('safety.max_joint_speed')} rad/s, descent {sp.get('descent.speed')} m/s)")
     cols = ("measure", *SETS, "target")
     widths = [max(len(str(x[i])) for x in [cols, *rows]) for i in range(4)]
     line = lambda x: "  ".join(str(v).ljust(w) for v, w in zip(x, widths, strict=True)).rstrip()  # noqa: E731

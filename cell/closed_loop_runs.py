@@ -111,7 +111,7 @@ def drive(loop, hw, want: int, say: Callable[[str], None], label: str, stop: Cal
         swaps = 0 if len(pokes) > n else swaps + 1
         if swaps >= max_swaps:
             raise RuntimeError(f"{label} {swaps} attempts in a row without a poke: the empty-bin check calls every "
-                               f"bin empty (policy.empty_source {loop.cfg.policy.empty_source}, model {loop.model_version})")
+                               f"bin empty (empty_bin.source {loop.cfg.empty_bin.source}, model {loop.model_version})")
         if time.monotonic() - last_say > 30:
             last_say = time.monotonic()
             say(f"{label}   {len(pokes)}/{want} pokes ({time.monotonic() - w_start:.0f} s)")

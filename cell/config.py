@@ -114,7 +114,7 @@ class SafetySection(Section):
 class ApproachSection(Section):
     """The depth-guided approach (cell/approach.py `plan_approach`): fast (guarded) down to a stand-off k * sigma +
     margin over the contact the promoted model predicts (or the sensor's depth with `sensor_sigma`), then the probe
-    at policy.descent_speed; the slow descent from travel height wherever the prediction is not to be trusted.
+    at descent.speed; the slow descent from travel height wherever the prediction is not to be trusted.
     k and margin may be written negative so that `cell check-config` can say why that is unsafe."""
 
     guided: bool = True
@@ -140,6 +140,8 @@ class ApproachSection(Section):
 
 
 class PolicySection(Section):
+    """Where to poke: which pixel of the pick bin the next attempt goes to (cell/policy.py `make_policy`)."""
+
     kind: Literal["random", "above_floor", "uncertainty"] = "random"
     # uncertainty: pixels drawn with odds (1 - mix) * uniform + mix * the model's variance (plus the floor),
     # so mix 0 is the paper's random policy; without a promoted model it is the random policy.
@@ -147,18 +149,28 @@ class PolicySection(Section):
     variance_floor: float = Field(default=0.005 ** 2, gt=0, le=1.0)  # m^2 added to every pixel's variance
     wall_margin: float = Field(default=0.03, ge=0, le=0.5)  # keep this far from bin walls (m)
     floor_margin: float = Field(default=0.01, ge=0, le=0.5)  # above_floor: min height over the floor (m)
-    descent_speed: float = Field(default=0.03, gt=0)
-    force_threshold: float = Field(default=15.0, gt=0)  # N
-    empty_after_failures: int = Field(default=8, ge=1)  # consecutive failures that mean "bin empty"
-    empty_depth_tolerance: float = Field(default=0.01, ge=0)  # m; bin region within this of the floor = empty
-    empty_detection: Literal["failures", "depth", "any"] = "any"  # any: either criterion
+    seed: Seed = 0
+
+
+class DescentSection(Section):
+    """How to descend at the chosen pixel: the probe's speed and force, and the depth-guided approach before it."""
+
+    speed: float = Field(default=0.03, gt=0)  # m/s of the probe (<= safety.max_descent_speed)
+    force_threshold: float = Field(default=15.0, gt=0)  # N: the probe stops at this TCP force
+    approach: ApproachSection = ApproachSection()  # the depth-guided approach
+
+
+class EmptyBinSection(Section):
+    """When the pick bin is empty, and the bins swap roles (cell/loop.py `PickLoop.check_empty`)."""
+
+    after_failures: int = Field(default=8, ge=1)  # consecutive failures that mean "bin empty"
+    depth_tolerance: float = Field(default=0.01, ge=0)  # m; bin region within this of the floor = empty
+    detection: Literal["failures", "depth", "any"] = "any"  # any: either criterion
     # Whose depth the "depth" criterion reads: the promoted model's z-hat sees the transparent and mirrored
     # items the sensor misses. auto: empty only when the promoted model's depth and the sensor's both say so (the
     # model vetoes the sensor, a poor model cannot empty a bin the sensor sees items in), else the sensor alone;
     # model: the model's alone.
-    empty_source: Literal["auto", "sensor", "model"] = "auto"
-    seed: Seed = 0
-    approach: ApproachSection = ApproachSection()  # the depth-guided approach
+    source: Literal["auto", "sensor", "model"] = "auto"
 
 
 class RetrainSection(Section):
@@ -175,9 +187,15 @@ class RetrainSection(Section):
     nice: int = Field(default=10, ge=0, le=19)
 
 
-# Keys that moved from training: to retrain: (a file written before the move names them).
-_MOVED_TO_RETRAIN = {"retrain_every": "every", "enabled": "enabled", "command": "command",
-                     "retrain_threads": "threads", "retrain_nice": "nice"}
+# Keys that moved (a file written before the move names them): the old dotted path -> the new one.
+_MOVED = {
+    **{f"training.{old}": f"retrain.{new}" for old, new in (("retrain_every", "every"), ("enabled", "enabled"),
+                                                             ("command", "command"), ("retrain_threads", "threads"),
+                                                             ("retrain_nice", "nice"))},
+    "policy.descent_speed": "descent.speed", "policy.force_threshold": "descent.force_threshold",
+    "policy.approach": "descent.approach",
+    **{f"policy.empty_{key}": f"empty_bin.{key}" for key in ("after_failures", "depth_tolerance", "detection", "source")},
+}
 
 
 class Config(Section):
@@ -189,6 +207,8 @@ class Config(Section):
     bins: BinsSection
     safety: SafetySection
     policy: PolicySection = PolicySection()
+    descent: DescentSection = DescentSection()
+    empty_bin: EmptyBinSection = EmptyBinSection()
     training: TrainConfig = TrainConfig()
     retrain: RetrainSection = RetrainSection()
     sim: SimSection = SimSection()
@@ -231,8 +251,8 @@ def _describe(err: dict[str, Any]) -> str:
     path = ".".join(parts) or "(top level)"
     kind = err["type"]
     if kind in ("extra_forbidden", "unexpected_keyword_argument"):
-        if len(parts) == 2 and parts[0] == "training" and parts[1] in _MOVED_TO_RETRAIN:
-            return f"{path}: unknown key (moved to retrain.{_MOVED_TO_RETRAIN[parts[1]]})"
+        if path in _MOVED:
+            return f"{path}: unknown key (moved to {_MOVED[path]})"
         return f"{path}: unknown key"
     if kind == "missing":
         return f"{path}: required field is missing"
@@ -267,7 +287,7 @@ def parse_config(data: Any, source: str = "<config>") -> Config:
 
 
 def set_dotted(d: dict, dotted: str, value) -> None:
-    """Set `value` at a dotted path (e.g. policy.approach.k) of a config as a dict, making missing mappings; a
+    """Set `value` at a dotted path (e.g. descent.approach.k) of a config as a dict, making missing mappings; a
     list on the way takes an integer key. TypeError names where the path runs into anything else."""
     *parents, leaf = dotted.split(".")
     node = d

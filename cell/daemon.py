@@ -528,8 +528,8 @@ class Daemon:
         if self._swaps_in_a_row >= MAX_SWAPS_IN_A_ROW:  # both bins look empty: swapping on would spin for ever
             self._swaps_in_a_row = 0
             self._await_reset(f"both bins look empty ({MAX_SWAPS_IN_A_ROW} bin swaps in a row without a poke, "
-                              f"policy.empty_detection {self.cfg.policy.empty_detection}, empty_source "
-                              f"{self.cfg.policy.empty_source}): refill the pick bin (A), then confirm with "
+                              f"empty_bin.detection {self.cfg.empty_bin.detection}, empty_bin.source "
+                              f"{self.cfg.empty_bin.source}): refill the pick bin (A), then confirm with "
                               "`cell reset-bins --confirm`")
 
     def _shutdown(self, server: ControlServer) -> None:

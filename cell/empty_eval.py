@@ -48,7 +48,7 @@ def false_empty_rates(cfg, predictor, n_bins: int, items_per_bin: int, seed: int
     cell = build_sim_cell(cfg)
     cell.camera.joints = None  # the arm is not drawn: parked out of view, the check sees the bins alone
     world, box, T = cell.world, SafetyLimits(cfg).bins["A"], cfg.camera.T_base_cam.matrix()
-    detector = EmptyBinDetector(cfg.policy.empty_depth_tolerance, cfg.policy.wall_margin)
+    detector = EmptyBinDetector(cfg.empty_bin.depth_tolerance, cfg.policy.wall_margin)
     calls = {"sensor": {"empty_full": 0, "full_empty": 0}, "model": {"empty_full": 0, "full_empty": 0}}
     n_full = n_empty = 0
     counts = [items_per_bin] * n_bins + [0] * (n_bins if empty_bins is None else empty_bins)

@@ -93,7 +93,7 @@ class PickLoop:
         self.limits = SafetyLimits(cfg)
         self.arm = SafeArm(hw.arm, self.limits, self.robot)
         self.policy = make_policy(cfg.policy)
-        self.empty = EmptyBinDetector(cfg.policy.empty_depth_tolerance, cfg.policy.wall_margin)
+        self.empty = EmptyBinDetector(cfg.empty_bin.depth_tolerance, cfg.policy.wall_margin)
         self._empty_source: str | None = None  # whose depth the last empty-bin check read (logged when it changes)
         self._empty_fallback_logged = False  # empty_source "model" without a prediction: said once
         self.T_base_cam = cfg.camera.T_base_cam.matrix()
@@ -275,18 +275,18 @@ class PickLoop:
         return pred
 
     def check_empty(self, frame: Frame) -> bool:
-        """Is the pick bin empty, by `policy.empty_detection`: failures in a row, or (the "depth" criterion) next
-        to nothing above its floor in the depth map `policy.empty_source` names (`_empty_depth`); with "auto" and
+        """Is the pick bin empty, by `empty_bin.detection`: failures in a row, or (the "depth" criterion) next
+        to nothing above its floor in the depth map `empty_bin.source` names (`_empty_depth`); with "auto" and
         a model, in the model's depth and the sensor's both."""
-        p = self.cfg.policy
-        by_failures = self.state.consecutive_failures >= p.empty_after_failures
+        p = self.cfg.empty_bin
+        by_failures = self.state.consecutive_failures >= p.after_failures
         by_depth, source, raised = False, None, None
-        if p.empty_detection != "failures":
+        if p.detection != "failures":
             bin_box = self.limits.bins[self.state.pick_bin]
             depth, source = self._empty_depth(frame)
             raised = self.empty.raised_fraction(depth, frame, bin_box, self.T_base_cam)
             by_depth = raised < self.empty.max_fraction
-            if by_depth and source == "model" and p.empty_source == "auto":
+            if by_depth and source == "model" and p.source == "auto":
                 # auto: the model may only veto "empty" (it sees the glass and mirrors the sensor misses); a bin the
                 # sensor sees items in is not empty whatever the model says, so a poor model cannot swap for ever.
                 sensed = self.empty.raised_fraction(frame.depth, frame, bin_box, self.T_base_cam)
@@ -295,7 +295,7 @@ class PickLoop:
             if source != self._empty_source:
                 self._empty_source = source
                 self.log("empty_source", source=source, model=self.model_version if source == "model" else None)
-        empty = {"failures": by_failures, "depth": by_depth, "any": by_failures or by_depth}[p.empty_detection]
+        empty = {"failures": by_failures, "depth": by_depth, "any": by_failures or by_depth}[p.detection]
         if empty:
             self.log("bin_empty", bin=self.state.pick_bin, by_failures=by_failures, by_depth=by_depth, source=source,
                      raised_fraction=None if raised is None else round(raised, 4))
@@ -303,16 +303,16 @@ class PickLoop:
 
     def _empty_depth(self, frame: Frame) -> tuple[np.ndarray, str]:
         """(depth map, "model" or "sensor") for the empty-bin check: the promoted model's z-hat, which sees the
-        transparent and mirrored items the sensor misses, unless `policy.empty_source` says sensor or there
+        transparent and mirrored items the sensor misses, unless `empty_bin.source` says sensor or there
         is no prediction for the frame."""
-        wanted = self.cfg.policy.empty_source
+        wanted = self.cfg.empty_bin.source
         pred = None if wanted == "sensor" else self.prediction(frame)
         if pred is not None:
             self._empty_fallback_logged = False
             return pred.z, "model"
         if wanted == "model" and not self._empty_fallback_logged:
             self._empty_fallback_logged = True
-            self.log("empty_source_fallback", note="policy.empty_source is model, but there is no model prediction: "
+            self.log("empty_source_fallback", note="empty_bin.source is model, but there is no model prediction: "
                      "the sensor's depth decides until there is")
         return frame.depth, "sensor"
 
@@ -447,15 +447,15 @@ class PickLoop:
 
     def _plan_approach(self, frame: Frame, grasp: Grasp) -> Approach:
         """How to go down at the commanded pixel (cell.approach.plan_approach) with the promoted model's prediction."""
-        return plan_approach(frame, grasp, self.prediction(frame), self.cfg.policy, self.limits.bins[self.state.pick_bin],
+        return plan_approach(frame, grasp, self.prediction(frame), self.cfg.descent, self.limits.bins[self.state.pick_bin],
                              self.T_base_cam, self.limits.travel_z, self.cfg.gripper.cup_diameter)
 
     def _fast_approach(self, plan: Approach, name: str):
-        """The guided approach's fast part: a guarded descent at policy.approach.speed from travel height to the
+        """The guided approach's fast part: a guarded descent at descent.approach.speed from travel height to the
         stand-off (SafeArm.approach_until_contact; the seal is not watched, the force is). Ending at the stand-off
         the cup is in free air: a seal read there pauses the cell. A contact on the way is an overshoot (the
         surface was above the stand-off): its label stands, and it is counted, logged and recorded."""
-        a, p, g = self.cfg.policy.approach, self.cfg.policy, self.hw.gripper
+        a, p, g = self.cfg.descent.approach, self.cfg.descent, self.hw.gripper
         travel = self.arm.tcp_pose()[2, 3] - plan.standoff_z
         fast = self.arm.approach_until_contact(a.speed, travel, p.force_threshold)
         plan.fast_travel = float(fast.travel)
@@ -480,13 +480,13 @@ class PickLoop:
         contact pose after up to `gripper.seal_wait_s`, not at the instant the descent stopped. A seal read
         with the cup in free air is never a label: at travel height, at the rim or at the stand-off it pauses
         the cell (VacuumFault); on the way down to the rim (or fast to the stand-off) it is not watched at all."""
-        p, g, gc = self.cfg.policy, self.hw.gripper, self.cfg.gripper
+        p, g, gc = self.cfg.descent, self.hw.gripper, self.cfg.gripper
         name = self.state.pick_bin
         b = self.limits.bins[name]
         if frame is not None:
             plan = self._plan_approach(frame, grasp)
         else:
-            plan = Approach(False, "no_frame", None, None, None, None, None, contact_speed=float(p.descent_speed))
+            plan = Approach(False, "no_frame", None, None, None, None, None, contact_speed=float(p.speed))
         self._approach = plan
         self._rise_and_go(*(plan.xy if plan.guided else grasp.target[:2]))
         g.vacuum_on()
@@ -502,7 +502,7 @@ class PickLoop:
         if plan.guided:
             first = self._fast_approach(plan, name)
         elif above > 1e-4:
-            first = self.arm.descend_until_contact(p.descent_speed, above, p.force_threshold, None)
+            first = self.arm.descend_until_contact(p.speed, above, p.force_threshold, None)
             if first.reason == StopReason.TRAVEL_LIMIT and g.has_seal():
                 g.vacuum_off()
                 raise VacuumFault(f"the vacuum reads a seal with the cup in free air at the rim of bin {name} (an item "
@@ -512,7 +512,7 @@ class PickLoop:
             # Probe down to just under the floor (from the rim, or the stand-off): the cup's compliance absorbs the
             # last millimetres.
             travel = self.arm.tcp_pose()[2, 3] - b.lo[2] + gc.compression
-            result = self.arm.descend_until_contact(p.descent_speed, travel, p.force_threshold, g)
+            result = self.arm.descend_until_contact(p.speed, travel, p.force_threshold, g)
             if first is not None:
                 result.travel += first.travel
         else:

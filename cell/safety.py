@@ -260,11 +260,11 @@ def check_config(cfg: Config, robot=None) -> list[str]:
                             f"leaves the workspace")
     if limits.travel_z > ws.hi[2]:
         problems.append(f"safety.clearance: travel height {limits.travel_z:.3f} m is above the workspace top {ws.hi[2]}")
-    if cfg.policy.descent_speed > cfg.safety.max_descent_speed:
-        problems.append(f"policy.descent_speed: {cfg.policy.descent_speed} exceeds safety.max_descent_speed "
+    if cfg.descent.speed > cfg.safety.max_descent_speed:
+        problems.append(f"descent.speed: {cfg.descent.speed} exceeds safety.max_descent_speed "
                         f"{cfg.safety.max_descent_speed}")
-    if cfg.policy.force_threshold > cfg.safety.max_force:
-        problems.append(f"policy.force_threshold: {cfg.policy.force_threshold} N exceeds safety.max_force")
+    if cfg.descent.force_threshold > cfg.safety.max_force:
+        problems.append(f"descent.force_threshold: {cfg.descent.force_threshold} N exceeds safety.max_force")
     problems += _check_approach(cfg)
     pick, place = bin_box(cfg.bins.pick), bin_box(cfg.bins.place)
     if pick.overlaps_xy(place):
@@ -282,18 +282,18 @@ def check_config(cfg: Config, robot=None) -> list[str]:
 
 
 def _check_approach(cfg: Config) -> list[str]:
-    """The depth-guided approach (policy.approach): its fast part within its limit, and a stand-off that is over
+    """The depth-guided approach (descent.approach): its fast part within its limit, and a stand-off that is over
     the predicted surface, not under it (a negative k or margin aims the fast part into what it predicts)."""
-    a, s = cfg.policy.approach, cfg.safety
+    a, s = cfg.descent.approach, cfg.safety
     problems = []
     if a.speed > s.max_approach_speed:
-        problems.append(f"policy.approach.speed: {a.speed} m/s exceeds safety.max_approach_speed {s.max_approach_speed}")
+        problems.append(f"descent.approach.speed: {a.speed} m/s exceeds safety.max_approach_speed {s.max_approach_speed}")
     if s.max_approach_speed > s.max_speed:
         problems.append(f"safety.max_approach_speed: {s.max_approach_speed} m/s exceeds safety.max_speed {s.max_speed}")
     if a.k < 0:
-        problems.append(f"policy.approach.k: {a.k} is negative: the stand-off would be below the predicted surface")
+        problems.append(f"descent.approach.k: {a.k} is negative: the stand-off would be below the predicted surface")
     if a.margin < 0:
-        problems.append(f"policy.approach.margin: {a.margin} m is negative: the stand-off would be below the predicted "
+        problems.append(f"descent.approach.margin: {a.margin} m is negative: the stand-off would be below the predicted "
                         "surface")
     return problems
 
@@ -393,7 +393,8 @@ def _check_camera_view(cfg: Config, n: int = 9) -> list[str]:
 # ---------------------------------------------------------------------------------------- preflight
 # Where a driver-construction error that names no field comes from, by the module that raised it.
 _DRIVER_FIELDS = {"sim_drivers.items": "sim.items", "sim_drivers.sensor": "camera.sensor", "sim_drivers.world": "sim"}
-_SECTIONS = ("cell", "camera", "arm", "gripper", "robot", "bins", "safety", "policy", "training", "retrain", "sim")
+_SECTIONS = ("cell", "camera", "arm", "gripper", "robot", "bins", "safety", "policy", "descent", "empty_bin", "training", "retrain",
+             "sim")
 
 
 def _why(exc: BaseException) -> str:

@@ -55,16 +55,20 @@ safety:
   clearance: 0.08
   max_force: 60.0
 
-policy:
+policy:  # where to poke
   kind: random  # or uncertainty: poke where the promoted model is unsure (uncertainty_mix: 0.7, variance_floor: 2.5e-05)
   wall_margin: 0.03
-  descent_speed: 0.05
+
+descent:  # how to descend there
+  speed: 0.05
   force_threshold: 15.0
-  empty_after_failures: 20
-  empty_detection: any
-  empty_source: auto  # the depth criterion: the promoted model's depth and the sensor's must both say empty
   # fast to k sigmas + margin over the predicted surface, then the probe (config/ur5e_realsense.yaml has each field)
   approach: {guided: true, k: 3.0, margin: 0.01, speed: 0.25}
+
+empty_bin:  # when the pick bin is empty
+  after_failures: 20
+  detection: any
+  source: auto  # the depth criterion: the promoted model's depth and the sensor's must both say empty
 
 retrain:
   every: 500

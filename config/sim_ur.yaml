@@ -73,13 +73,17 @@ safety:
   clearance: 0.2  # travel 0.32 m up: the emulated arm really sweeps through what stands in its way
   max_force: 60.0
 
-policy:
+policy:  # where to poke
   kind: random
   wall_margin: 0.03
-  descent_speed: 0.1
+
+descent:  # how to descend there
+  speed: 0.1
   force_threshold: 15.0
-  empty_after_failures: 8
-  empty_detection: any
+
+empty_bin:  # when the pick bin is empty
+  after_failures: 8
+  detection: any
 
 retrain:
   every: 500

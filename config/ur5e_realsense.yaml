@@ -87,20 +87,18 @@ safety:                       # enforced in one place (cell/safety.py) before an
   max_force: 60.0             # the highest contact force threshold allowed (N)
   max_approach_speed: 0.25    # speed limit of the depth-guided approach's fast part, a guarded descent (m/s)
 
-policy:
+policy:                       # where to poke (the pixel of the pick bin)
   kind: random                # random (the paper's) | above_floor (favours pixels the sensor sees above the floor)
                               # | uncertainty (favours pixels where the promoted model is unsure; random until one is)
   uncertainty_mix: 0.7        # uncertainty: odds (1 - mix) * uniform + mix * the model's variance; 0 is random
   variance_floor: 2.5e-05     # uncertainty: added to every pixel's variance (m^2; (5 mm)^2): every pixel keeps some odds
   wall_margin: 0.03           # keep grasps this far from the bin walls
   floor_margin: 0.01          # above_floor: minimum height over the floor
-  descent_speed: 0.03         # probing speed (must be <= safety.max_descent_speed)
-  force_threshold: 15.0       # stop the descent at this TCP force (N)
-  empty_after_failures: 8     # this many failures in a row mean the pick bin is empty
-  empty_depth_tolerance: 0.01 # or: the bin region within this of the floor depth means empty
-  empty_detection: any        # failures | depth | any
-  empty_source: auto          # depth criterion by: auto (model and sensor both; no model: the sensor) | sensor | model
   seed: 0                     # random seed of the policy
+
+descent:                      # how to descend at the chosen pixel
+  speed: 0.03                 # probing speed (must be <= safety.max_descent_speed)
+  force_threshold: 15.0       # stop the descent at this TCP force (N)
   approach:                   # depth-guided: fast to a stand-off over the predicted surface, then the probe
     guided: true              # false: always the slow descent from travel height
     k: 3.0                    # the stand-off is k sigmas (of the promoted model's prediction) plus margin over it
@@ -112,6 +110,12 @@ policy:
     sensor_guided: false      # no model yet: true guides by the sensor's depth (it overshot on items it misreads)
     sensor_sigma: 0.02        # sensor_guided: the sensor's depth with this sigma (m); a hole or a mirror: the slow descent
     footprint_margin: 0.02    # m around the cup where the sensor's nearest reading also bounds the stand-off (model or sensor)
+
+empty_bin:                    # when the pick bin is empty (then the bins swap roles)
+  after_failures: 8           # this many failures in a row mean the pick bin is empty
+  depth_tolerance: 0.01       # or: the bin region within this of the floor depth means empty
+  detection: any              # failures | depth | any
+  source: auto                # depth criterion by: auto (model and sensor both; no model: the sensor) | sensor | model
 
 retrain:                      # when the daemon retrains (in its own process, beside the pick loop)
   enabled: true

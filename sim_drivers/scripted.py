@@ -35,7 +35,7 @@ def poke(cell: SimCell, xy, vacuum: bool = True, speed: float = 0.05) -> Contact
     floor = min(cell.world.bin_pose(n)[2, 3] for n in cell.world.bin_names)
     return arm.descend_until_contact(min(speed, cfg.safety.max_descent_speed),
                                      z0 - floor + cfg.gripper.compression + 0.001,
-                                     cfg.policy.force_threshold, cell.gripper)
+                                     cfg.descent.force_threshold, cell.gripper)
 
 
 def best_spot(cell: SimCell, item: int, rng: np.random.Generator, tries: int = 30) -> tuple[np.ndarray, float]:

@@ -187,7 +187,7 @@ def sim_ur_dict(data_dir: Path, **arm) -> dict:
     # late host that much worse. At 0.1 m/s and 3x, a host ~20 ms late (a loaded 2-core CI box) lets the cup press
     # 6 mm on, past the emulator's 150 N force limit: a protective stop, as a real arm gives. (The real cell
     # probes at 0.03 m/s in real time.)
-    d["policy"]["descent_speed"] = 0.05
+    d["descent"]["speed"] = 0.05
     return d
 
 

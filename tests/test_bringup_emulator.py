@@ -161,11 +161,11 @@ def test_calibrate_tcp_fits_the_emulated_cups_effective_length(emu, cfg, calibra
     less that."""
     from sim_drivers.ur_emulator.arm import K_HARD, K_SOFT
 
-    path = edited(calibrated, calibrated.with_name("tcp.yaml"), {"policy.descent_speed": PROBE_SPEED})
+    path = edited(calibrated, calibrated.with_name("tcp.yaml"), {"descent.speed": PROBE_SPEED})
     before = path.read_text()
     assert main(["calibrate", "tcp", "--config", str(path), "--points", "5", "--yes"]) == 0
     out = capsys.readouterr().out
-    comp, threshold = cfg.gripper.compression, cfg.policy.force_threshold
+    comp, threshold = cfg.gripper.compression, cfg.descent.force_threshold
     touches = re.findall(r"tooltip \[([^\]]+)\] m\s+force\s+([.\d]+) N", out)
     assert len(touches) == 5
     depths = []

@@ -78,7 +78,7 @@ def test_sim_picks_per_cell_hour_is_picks_over_simulated_seconds(paused_sim_daem
 def test_guided_share_and_overshoots_in_status_and_cell_status(paused_sim_daemon, capsys):
     d, _ = paused_sim_daemon
     s, st = status(d), d.loop.state
-    # No model yet: the slow descent (policy.approach.sensor_guided is off), or the sensor's guidance where it is on.
+    # No model yet: the slow descent (descent.approach.sensor_guided is off), or the sensor's guidance where it is on.
     assert (s["guided"], s["overshoots"], s["model_loaded"]) == (st.guided, st.overshoots, None)
     assert s["guided_share"] == pytest.approx(st.guided / st.picks)
     assert cell_main(["status", "--data", str(d.data_dir)]) == 0

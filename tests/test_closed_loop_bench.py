@@ -21,7 +21,7 @@ pytest.importorskip("mujoco")
 
 TINY = Mode("test", camera_px=64, n_items=(12, 16))
 # Pokes on items (above_floor), none refused for the wall: the fast part then has a surface to meet.
-ON_ITEMS = {"policy.approach.wall_distance": 0.03}
+ON_ITEMS = {"descent.approach.wall_distance": 0.03}
 
 
 def run(tmp_path, name, guided, oracle, pokes, seed=5):
@@ -43,7 +43,7 @@ def test_an_oracle_that_puts_the_surface_too_low_overshoots_and_every_overshoot_
     audit = standoff_audit_figure({"biased": tmp_path / "biased"}, tmp_path / "audit.png", "test")["biased"]
     assert audit["guided"] == s["guided"] and audit["overshoots"] == s["overshoots"] and audit["min_clearance_mm"] < 0
     assert (tmp_path / "audit.png").stat().st_size > 10_000
-    assert s["overshoot_speeds"] == [cfg.policy.approach.speed] and s["overshoot_above_standoff_mm_max"] > 0
+    assert s["overshoot_speeds"] == [cfg.descent.approach.speed] and s["overshoot_above_standoff_mm_max"] > 0
     assert not loop_run.errors  # at 0.25 m/s the arm presses ~90 N into the item: under its 150 N force limit
     # (Over it, at 0.5 m/s, the sim arm protective-stops: tests/test_guided_approach.py::test_the_sim_arm_...)
 
@@ -51,14 +51,14 @@ def test_an_oracle_that_puts_the_surface_too_low_overshoots_and_every_overshoot_
 def test_cell_seconds_per_poke_are_simulated_time_and_the_guided_approach_takes_less(tmp_path):
     speeds = real_speeds()
     cfg, slow = run(tmp_path, "slow", False, GroundTruthOracle(), 4)
-    assert cfg.safety.max_speed == speeds["safety.max_speed"] and cfg.policy.descent_speed == speeds["policy.descent_speed"]
+    assert cfg.safety.max_speed == speeds["safety.max_speed"] and cfg.descent.speed == speeds["descent.speed"]
     _, guided = run(tmp_path, "guided", True, GroundTruthOracle(sigma=0.002), 4)
     s, g = summarise(slow), summarise(guided)
     for r in (slow, guided):  # every second of the sim clock is a poke's or a bin swap's
         assert sum(p["cell_s"] for p in r.pokes) + r.swap_seconds == pytest.approx(r.clock_span, abs=1e-9)
     # A slow descent crawls from travel height down to the rim at descent speed: in simulated seconds at least
     # clearance / descent speed per poke, far more than the wall time this host takes to simulate it.
-    crawl = cfg.safety.clearance / cfg.policy.descent_speed
+    crawl = cfg.safety.clearance / cfg.descent.speed
     assert min(p["cell_s"] for p in slow.pokes) > crawl > 2 * max(p["wall_s"] for p in slow.pokes)
     # (The oracle knows the surface at the pixel, not where the cup's rim first meets it: at an item's edge it can
     # overshoot, which the records and the labels must then agree on.)

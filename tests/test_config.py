@@ -36,15 +36,41 @@ def test_bad_field_is_named_by_dotted_path(tmp_path, mutate, expected):
     assert expected in str(err.value)
 
 
+@pytest.mark.parametrize("section, key, moved_to, value", [
+    ("policy", "descent_speed", "descent.speed", 0.03),
+    ("policy", "force_threshold", "descent.force_threshold", 15.0),
+    ("policy", "approach", "descent.approach", {"guided": False}),
+    ("policy", "empty_after_failures", "empty_bin.after_failures", 8),
+    ("policy", "empty_depth_tolerance", "empty_bin.depth_tolerance", 0.01),
+    ("policy", "empty_detection", "empty_bin.detection", "any"),
+    ("policy", "empty_source", "empty_bin.source", "auto"),
+    ("training", "retrain_every", "retrain.every", 500),
+])
+def test_a_key_that_moved_is_named_with_where_it_went(tmp_path, section, key, moved_to, value):
+    d = sim_dict()
+    d[section][key] = value  # as a file written before the move has it
+    with pytest.raises(ConfigError) as err:
+        load_config(write_config(tmp_path, d))
+    assert str(err.value).splitlines() == [f"{tmp_path / 'cfg.yaml'}: {section}.{key}: unknown key (moved to {moved_to})"]
+
+
+def test_a_key_unknown_in_its_new_section_is_only_unknown(tmp_path):
+    d = sim_dict()
+    d["descent"]["descent_speed"] = 0.03  # half-moved: the old name under the new section moved nowhere
+    with pytest.raises(ConfigError) as err:
+        load_config(write_config(tmp_path, d))
+    assert str(err.value).endswith("descent.descent_speed: unknown key")
+
+
 def test_check_config_cli_exit_codes(tmp_path):
     ok = run_cli("check-config", "config/sim.yaml")
     assert ok.returncode == 0, ok.stderr
     assert "kind: sim" in ok.stdout and "valid" in ok.stdout
     d = sim_dict()
-    d["policy"]["descent_speed"] = "fast"
+    d["descent"]["speed"] = "fast"
     bad = run_cli("check-config", str(write_config(tmp_path, d)))
     assert bad.returncode == 2
-    assert "policy.descent_speed" in bad.stderr and "Traceback" not in bad.stderr
+    assert "descent.speed" in bad.stderr and "Traceback" not in bad.stderr
     broken = tmp_path / "broken.yaml"
     broken.write_text("cell: [unclosed\n")
     res = run_cli("check-config", str(broken))

@@ -95,7 +95,7 @@ def _replay_missing(d):
 PREFLIGHT_CASES = {
     "bin_outside_workspace": (_bins_outside, "bins.pick"),
     "home_outside_workspace": (_home_outside, "arm.home_q"),
-    "descent_faster_than_limit": (lambda d: d["policy"].update(descent_speed=0.2), "policy.descent_speed"),
+    "descent_faster_than_limit": (lambda d: d["descent"].update(speed=0.2), "descent.speed"),
     "unknown_robot": (lambda d: d["robot"].update(model="ur99"), "robot.model"),
     "missing_urdf": (lambda d: d["robot"].update(model="/nonexistent/arm.urdf"), "robot.model"),
     "missing_calibration": (lambda d: d["robot"].update(calibration="/nonexistent/calibration.conf"),
@@ -171,13 +171,14 @@ def test_missing_sdk_is_a_note_not_a_verdict_on_the_file(capsys, monkeypatch):
 
 def test_every_problem_is_reported_one_line_each(tmp_path, capsys):
     d = base(tmp_path)
-    d["policy"].update(descent_speed=0.2, wall_margin=0.2)
+    d["descent"].update(speed=0.2)
+    d["policy"].update(wall_margin=0.2)
     d["sim"]["items"] = ["/nonexistent/items.yaml"]
     d["training"]["backbone"] = "resnet9"
     rc, _, err = check(capsys, write_config(tmp_path, d))
     assert rc == 2
     lines = problem_lines(err)
-    for field in ("policy.descent_speed", "policy.wall_margin", "sim.items", "training.backbone"):
+    for field in ("descent.speed", "policy.wall_margin", "sim.items", "training.backbone"):
         assert any(line.startswith(field) for line in lines), err
     assert err.startswith("cell: ") and len(err.splitlines()) == 1 + len(lines)
 
@@ -201,8 +202,8 @@ NONFINITE_FIELDS = [
     "camera.T_base_cam.xyz.0", "camera.T_base_cam.rpy.2", "camera.intrinsics.fx", "camera.intrinsics.ppy",
     "camera.intrinsics.coeffs.0", "robot.tool_offset.2", "bins.pick.pose.xyz.1", "bins.place.size.0",
     "safety.workspace.min.2", "safety.workspace.max.0", "arm.home_q.3", "safety.max_speed", "safety.clearance",
-    "policy.descent_speed", "policy.force_threshold", "gripper.cup_diameter", "training.lr", "sim.timestep",
-    "policy.empty_depth_tolerance", "training.depth_scale",
+    "descent.speed", "descent.force_threshold", "gripper.cup_diameter", "training.lr", "sim.timestep",
+    "empty_bin.depth_tolerance", "training.depth_scale",
 ]
 
 

@@ -160,11 +160,11 @@ def test_sigterm_stops_gracefully(tmp_path):
 
 def test_unsafe_config_refuses_to_start(tmp_path):
     d = instant_dict(tmp_path / "data")
-    d["policy"]["descent_speed"] = 0.5
+    d["descent"]["speed"] = 0.5
     p = start(write_config(tmp_path, d), tmp_path / "data")
     assert p.wait(30) == 2
     err = p.stderr.read().decode()
-    assert "unsafe configuration" in err and "policy.descent_speed" in err and "Traceback" not in err
+    assert "unsafe configuration" in err and "descent.speed" in err and "Traceback" not in err
 
 
 TRAINER = textwrap.dedent("""
@@ -218,7 +218,7 @@ def test_both_bins_empty_waits_for_a_person_instead_of_swapping_for_ever(in_proc
     real = d.loop.check_empty
     d.loop.check_empty = lambda frame: True
     s = wait_for(lambda: (st := status(d.data_dir))["state"] == "awaiting_reset" and st, what="awaiting reset")
-    assert "both bins look empty" in s["reason"] and "empty_source" in s["reason"]
+    assert "both bins look empty" in s["reason"] and "empty_bin.source" in s["reason"]
     assert s["swaps"] - swaps == MAX_SWAPS_IN_A_ROW  # then it stopped swapping
     d.loop.check_empty = real
     n = s["picks"]

@@ -117,7 +117,7 @@ def test_without_yes_and_no_terminal_nothing_is_written(tmp_path, monkeypatch, c
 def test_bad_arguments_and_kinds_are_refused_in_one_line(tmp_path, capsys):
     path = sim_cfg(tmp_path, rise=0.15)
     assert main(["gripper", "check", "--config", str(path), "--contact-force", "20"]) == 2
-    assert "--contact-force 20: must be above 0 and below policy.force_threshold (15 N)" in capsys.readouterr().err
+    assert "--contact-force 20: must be above 0 and below descent.force_threshold (15 N)" in capsys.readouterr().err
     assert main(["gripper", "check", "--config", str(path), "--at", "0.9", "0.0"]) == 2
     assert "not inside a bin" in capsys.readouterr().err
     d = yaml.safe_load(path.read_text())

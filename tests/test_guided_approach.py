@@ -1,5 +1,5 @@
 """The depth-guided approach (issue 15): with a prediction to trust, the cup goes fast (a guarded descent at
-policy.approach.speed) to a stand-off k * sigma + margin over the predicted contact and probes from there; a
+descent.approach.speed) to a stand-off k * sigma + margin over the predicted contact and probes from there; a
 contact during the fast part is an overshoot, counted, logged and stored; where the prediction is not to be
 trusted the slow descent from travel height runs as before, and every record says which it was and why.
 
@@ -160,7 +160,7 @@ def spy_descents(lp: PickLoop) -> list[tuple[str, float]]:
 def test_a_guided_poke_is_faster_than_the_slow_descent_and_lands_the_same_label(tmp_path, where):
     """Two identical cells (same seed, same frames), one guided by the oracle, one with the slow descent, poke
     the same pixel: the guided poke takes less simulated time, and its label is the slow one's within 2 mm."""
-    guided, slow = sim_loop(tmp_path, "guided"), sim_loop(tmp_path, "slow", **{"policy.approach.guided": False})
+    guided, slow = sim_loop(tmp_path, "guided"), sim_loop(tmp_path, "slow", **{"descent.approach.guided": False})
     try:
         fg, fs = guided.capture(), slow.capture()
         assert np.array_equal(fg.depth, fs.depth, equal_nan=True)
@@ -184,7 +184,7 @@ def test_a_guided_poke_is_faster_than_the_slow_descent_and_lands_the_same_label(
         assert labels["guided"][2:4] == labels["slow"][2:4]  # the same seal, the same carry: the same rest of the poke
         assert times["guided"] < times["slow"] - 0.1, times
         print(f"\n{where}: simulated s per poke: slow {times['slow']:.2f}, guided {times['guided']:.2f} "
-              f"(fast part {plan.fast_travel * 1000:.0f} mm at {guided.cfg.policy.approach.speed} m/s)")
+              f"(fast part {plan.fast_travel * 1000:.0f} mm at {guided.cfg.descent.approach.speed} m/s)")
     finally:
         close(guided, slow)
 
@@ -210,11 +210,11 @@ def test_an_overshoot_is_counted_logged_and_stored(tmp_path):
         (rec,) = records(lp)
         a = rec.extra["approach"]
         assert a["guided"] and a["overshoot"] and a["source"] == "model" and a["model"] == "too-deep"
-        assert a["contact_speed"] == lp.cfg.policy.approach.speed and a["fallback"] is None
+        assert a["contact_speed"] == lp.cfg.descent.approach.speed and a["fallback"] is None
         assert rec.reason == StopReason.FORCE.value and a["fast_travel"] == pytest.approx(rec.extra["travel"])
         assert lp.state.overshoots == 1 and lp.state.guided == 1
         (ev,) = [k for e, k in lp.events if e == "overshoot"]
-        assert ev["speed"] == lp.cfg.policy.approach.speed
+        assert ev["speed"] == lp.cfg.descent.approach.speed
         # 5 cm too deep, minus the stand-off's 3 sigma + margin (1.9 cm): the item was ~3 cm above the stand-off.
         assert 0.02 < ev["above_standoff"] < 0.04 and rec.contact[2] - a["standoff_z"] == pytest.approx(ev["above_standoff"], abs=1e-4)
         assert abs(rec.z_cam - chosen["z_cam"]) < 0.002  # the label is where the cup really stopped
@@ -247,8 +247,8 @@ FALLBACKS = {  # reason: (oracle sigma, oracle bias or None for no model, wall d
 def test_each_fallback_takes_the_slow_path_and_is_recorded(tmp_path):
     """A large sigma, a model far from the sensor, a target near a wall, and with no model a sensor hole or a
     mirror's reading from under the floor: each takes the slow descent from travel height (no fast part, every
-    descent at policy.descent_speed), and the record names the reason. Then one guided poke on the same loop,
-    guided by the sensor alone (policy.approach.sensor_guided, off by default: then no_model)."""
+    descent at descent.speed), and the record names the reason. Then one guided poke on the same loop,
+    guided by the sensor alone (descent.approach.sensor_guided, off by default: then no_model)."""
     off = sim_loop(tmp_path, "off")
     try:
         off.policy = PixelPolicy(off, lambda f: candidates(off, f, max_height=0.05)[0])
@@ -259,10 +259,10 @@ def test_each_fallback_takes_the_slow_path_and_is_recorded(tmp_path):
         close(off)
     # (The sensor's footprint without its margin: in a pile the widened disc, less k sensor sigmas, mostly leaves
     # no gain; the margin's own test is test_beside_an_item_the_sensors_nearest_reading_around_the_cup_bounds_...)
-    lp = sim_loop(tmp_path, **{"policy.approach.sensor_guided": True, "policy.approach.footprint_margin": 0.0})
+    lp = sim_loop(tmp_path, **{"descent.approach.sensor_guided": True, "descent.approach.footprint_margin": 0.0})
     try:
         seen = spy_descents(lp)
-        slow = lp.cfg.policy.descent_speed
+        slow = lp.cfg.descent.speed
         for reason, (sigma, bias, wall, edit) in FALLBACKS.items():
             lp.use_model(None if bias is None else Oracle(lp.cfg, lp.tap, bias, sigma), reason)
             lp.policy = PixelPolicy(lp, lambda f, wall=wall: candidates(lp, f, wall=wall)[0], edit)
@@ -276,14 +276,14 @@ def test_each_fallback_takes_the_slow_path_and_is_recorded(tmp_path):
                 assert a["source"] == "sensor" and a["z_hat_cam"] is None and a["model"] is None
             else:
                 assert a["source"] == "model" and a["sigma"] == pytest.approx(sigma) and a["model"] == reason
-        # the sensor alone (no model, a depth it can trust): guided with policy.approach.sensor_sigma
+        # the sensor alone (no model, a depth it can trust): guided with descent.approach.sensor_sigma
         lp.use_model(None, None)
         lp.policy = PixelPolicy(lp, lambda f: candidates(lp, f, max_height=0.05)[0])
         seen.clear()
         lp.attempt()
         a = records(lp)[-1].extra["approach"]
-        assert a["guided"] and a["source"] == "sensor" and a["sigma"] == lp.cfg.policy.approach.sensor_sigma, a
-        assert seen[0] == ("fast", lp.cfg.policy.approach.speed) and all(s == ("slow", slow) for s in seen[1:])
+        assert a["guided"] and a["source"] == "sensor" and a["sigma"] == lp.cfg.descent.approach.sensor_sigma, a
+        assert seen[0] == ("fast", lp.cfg.descent.approach.speed) and all(s == ("slow", slow) for s in seen[1:])
         assert lp.state.guided == 1 and lp.state.overshoots == 0 and not a["overshoot"]
     finally:
         close(lp)
@@ -293,17 +293,17 @@ def test_each_fallback_takes_the_slow_path_and_is_recorded(tmp_path):
 def _config(tmp_path, **policy_approach):
     d = sim_dict()
     d["cell"]["data_dir"] = str(tmp_path / "data")
-    d["policy"]["approach"] = {**d["policy"].get("approach", {}), **policy_approach}
+    d["descent"]["approach"] = {**d["descent"].get("approach", {}), **policy_approach}
     return load_config(write_config(tmp_path, d))
 
 
 def test_check_config_flags_an_approach_faster_than_its_limit_and_a_stand_off_below_the_prediction(tmp_path):
     assert not [p for p in check_config(_config(tmp_path)) if "approach" in p]
     problems = check_config(_config(tmp_path, speed=0.3))
-    assert any(p.startswith("policy.approach.speed:") and "safety.max_approach_speed 0.25" in p for p in problems), problems
+    assert any(p.startswith("descent.approach.speed:") and "safety.max_approach_speed 0.25" in p for p in problems), problems
     problems = check_config(_config(tmp_path, k=-1.0, margin=-0.01))
-    assert any(p.startswith("policy.approach.k:") for p in problems), problems
-    assert any(p.startswith("policy.approach.margin:") for p in problems), problems
+    assert any(p.startswith("descent.approach.k:") for p in problems), problems
+    assert any(p.startswith("descent.approach.margin:") for p in problems), problems
 
 
 class SpyArm:
@@ -358,7 +358,7 @@ def cfg_path(tmp_path_factory):
     d["sim"]["early_retract_fraction"] = 0.0
     # The cup's own footprint bounds the stand-off, not a wider disc that may hold a taller neighbour: the stand-off
     # is then 3 sigma + 1 cm over the contact, which the test checks.
-    d.setdefault("policy", {}).setdefault("approach", {})["footprint_margin"] = 0.0
+    d.setdefault("descent", {}).setdefault("approach", {})["footprint_margin"] = 0.0
     path = tmp_path_factory.mktemp("cfg") / "ur.yaml"
     path.write_text(yaml.safe_dump(d))
     return path
@@ -396,7 +396,7 @@ def test_guided_pokes_through_ur_rtde_and_the_emulator_reach_the_stand_off_witho
     for r in recs:
         a = r.extra["approach"]
         assert a["guided"] and not a["overshoot"] and a["source"] == "model" and a["model"] == "oracle"
-        assert a["contact_speed"] == cfg.policy.descent_speed and r.reason != "travel_limit", (a, r.contact, r.reason, r.extra["travel"], r.cmd, r.g)
+        assert a["contact_speed"] == cfg.descent.speed and r.reason != "travel_limit", (a, r.contact, r.reason, r.extra["travel"], r.cmd, r.g)
         # The fast part ended at the stand-off (3 sigma + 1 cm over the predicted contact), the probe below it.
         assert a["fast_travel"] == pytest.approx(lp.limits.travel_z - a["standoff_z"], abs=0.002)
         assert 0.01 < a["standoff_z"] - r.contact[2] < 0.04, (a, r.contact)

@@ -47,8 +47,8 @@ def test_bins_swap_when_the_pick_bin_is_empty_and_items_move(loop):
 
 
 def test_empty_by_consecutive_failures(loop, instant_config):
-    loop.cfg = instant_config.model_copy(update={"policy": instant_config.policy.model_copy(
-        update={"empty_detection": "failures", "empty_after_failures": 3})})
+    loop.cfg = instant_config.model_copy(update={"empty_bin": instant_config.empty_bin.model_copy(
+        update={"detection": "failures", "after_failures": 3})})
     loop.hw.arm.world.items["A"] = []  # nothing to pick: every attempt fails on the floor
     results = [loop.attempt() for _ in range(4)]
     assert [r is None for r in results] == [False, False, False, True]

@@ -62,31 +62,31 @@ class Flat:
         return depth + self.offset, np.full(depth.shape, 1e-6)
 
 
-def with_policy(loop, **policy):
-    loop.cfg = loop.cfg.model_copy(update={"policy": loop.cfg.policy.model_copy(update=policy)})
+def with_empty_bin(loop, **empty_bin):
+    loop.cfg = loop.cfg.model_copy(update={"empty_bin": loop.cfg.empty_bin.model_copy(update=empty_bin)})
 
 
 def test_the_loop_decides_by_the_model_when_one_is_promoted(loop):
     loop.hw.arm.world.items["A"] = []  # the sensor sees an empty pick bin
     events = loop.events
-    with_policy(loop, empty_detection="depth")  # auto source
+    with_empty_bin(loop, detection="depth")  # auto source
     assert loop.check_empty(loop.capture())  # no model: the sensor decides
     loop.use_model(Flat(-0.05), "v7")  # the model sees something 5 cm above the floor everywhere
     assert not loop.check_empty(loop.capture())
     assert [k["source"] for e, k in events if e == "empty_source"] == ["sensor", "model"]
     assert [k for e, k in events if e == "empty_source"][-1]["model"] == "v7"
-    with_policy(loop, empty_detection="depth", empty_source="sensor")
+    with_empty_bin(loop, detection="depth", source="sensor")
     assert loop.check_empty(loop.capture())
     empties = [k for e, k in events if e == "bin_empty"]
     assert [k["source"] for k in empties] == ["sensor", "sensor"] and empties[0]["raised_fraction"] == 0.0
-    with_policy(loop, empty_detection="depth", empty_source="model")
+    with_empty_bin(loop, detection="depth", source="model")
     loop.use_model(Flat(0.0), "v8")  # the model agrees the bin is empty
     assert loop.check_empty(loop.capture()) and events[-1][1]["source"] == "model"
 
 
 def test_with_auto_a_poor_model_cannot_empty_a_bin_the_sensor_sees_items_in(loop):
     """A model that puts everything on the floor (a poorly trained one) over a full bin: with auto the sensor's
-    items veto its "empty", so the loop does not swap bins for ever; with empty_source model it decides alone."""
+    items veto its "empty", so the loop does not swap bins for ever; with empty_bin.source model it decides alone."""
     class Floor:
         def __init__(self, frame_depth):
             self.floor = float(np.nanmax(frame_depth))
@@ -95,17 +95,17 @@ def test_with_auto_a_poor_model_cannot_empty_a_bin_the_sensor_sees_items_in(loop
             return np.full(depth.shape, self.floor, np.float32), np.full(depth.shape, 1e-6, np.float32)
 
     frame = loop.capture()
-    with_policy(loop, empty_detection="depth")
+    with_empty_bin(loop, detection="depth")
     assert not loop.check_empty(frame)  # the sensor sees the items
     loop.use_model(Floor(frame.depth), "poor")
     assert not loop.check_empty(loop.capture())
-    with_policy(loop, empty_detection="depth", empty_source="model")
+    with_empty_bin(loop, detection="depth", source="model")
     assert loop.check_empty(loop.capture())
 
 
 def test_empty_source_model_without_a_model_falls_back_to_the_sensor_and_says_so_once(loop):
     loop.hw.arm.world.items["A"] = []
-    with_policy(loop, empty_detection="depth", empty_source="model")
+    with_empty_bin(loop, detection="depth", source="model")
     assert loop.check_empty(loop.capture()) and loop.check_empty(loop.capture())
     assert [e for e, _ in loop.events].count("empty_source_fallback") == 1
     assert [k["source"] for e, k in loop.events if e == "bin_empty"] == ["sensor", "sensor"]
@@ -117,14 +117,14 @@ def test_failures_alone_never_asks_the_model(loop):
             raise AssertionError("the failures criterion needs no depth")
 
     loop.use_model(Refuses(), "v1")
-    with_policy(loop, empty_detection="failures")
+    with_empty_bin(loop, detection="failures")
     assert not loop.check_empty(loop.capture())
     assert not any(e == "model_predict_failed" for e, _ in loop.events)
 
 
 def test_empty_source_is_validated(tmp_path):
     d = instant_dict(tmp_path / "data")
-    assert parse_config(d, "defaults").policy.empty_source == "auto"
-    assert parse_config({**d, "policy": {**d["policy"], "empty_source": "model"}}, "ok").policy.empty_source == "model"
-    with pytest.raises(ConfigError, match="policy.empty_source"):
-        parse_config({**d, "policy": {**d["policy"], "empty_source": "camera"}}, "bad")
+    assert parse_config(d, "defaults").empty_bin.source == "auto"
+    assert parse_config({**d, "empty_bin": {**d["empty_bin"], "source": "model"}}, "ok").empty_bin.source == "model"
+    with pytest.raises(ConfigError, match="empty_bin.source"):
+        parse_config({**d, "empty_bin": {**d["empty_bin"], "source": "camera"}}, "bad")

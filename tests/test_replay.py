@@ -192,14 +192,14 @@ def test_the_loop_runs_on_a_recording_and_rebuilds_its_labels(tmp_path):
     d = copy.deepcopy(sim_dict())
     for section in ("camera", "arm", "gripper"):
         d[section]["kind"] = "instant"
-    d["policy"].update(empty_detection="depth")  # a failure streak must not swap bins mid-recording
+    d["empty_bin"].update(detection="depth")  # a failure streak must not swap bins mid-recording
     cfg = parse_config(d)
     robot = build_robot(cfg.robot)
     cam, arm, grip, reset = build_instant_cell(cfg, robot, seed=3, n_items=12)
     original, orig_arrays = run_loop(cfg, Hardware(cam, arm, grip, reset), tmp_path / "orig", 6, robot)
     assert len(original) == 6 and {r.y for r in original} == {0, 1}  # seals (after the seal wait) and misses
 
-    rcfg = replay_config(tmp_path / "orig", policy={"empty_detection": "depth"})
+    rcfg = replay_config(tmp_path / "orig", empty_bin={"detection": "depth"})
     hw = build_hardware(rcfg)
     assert isinstance(hw.camera, ReplayCamera) and isinstance(hw.arm, ReplayArm)
     hw.connect()
@@ -225,7 +225,7 @@ def test_a_sim_recording_replays_with_every_label_it_recorded(tmp_path):
     end. The replay took each such contact for one beyond its reach: a travel_limit labelled at the travel
     height (the joint angles of where the descent began), where the recording had a force contact."""
     d = copy.deepcopy(sim_dict())
-    d["policy"].update(empty_detection="depth")
+    d["empty_bin"].update(detection="depth")
     cfg = parse_config(d)
     hw = build_hardware(cfg)
     hw.connect()
@@ -235,7 +235,7 @@ def test_a_sim_recording_replays_with_every_label_it_recorded(tmp_path):
         hw.close()
     floor = cfg.bins.pick.pose.xyz[2] - cfg.gripper.compression  # where the probe's travel ends
     assert any(r.reason == "force" and r.z < floor for r in original)  # contacts just past the travel end
-    rcfg = replay_config(tmp_path / "orig", policy={"empty_detection": "depth"})
+    rcfg = replay_config(tmp_path / "orig", empty_bin={"detection": "depth"})
     hw = build_hardware(rcfg)
     hw.connect()
     try:

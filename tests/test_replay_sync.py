@@ -32,7 +32,7 @@ def source(tmp_path_factory) -> Path:
     d = copy.deepcopy(sim_dict())
     for section in ("camera", "arm", "gripper"):
         d[section]["kind"] = "instant"
-    d["policy"].update(empty_detection="depth")  # a failure streak must not swap bins mid-recording
+    d["empty_bin"].update(detection="depth")  # a failure streak must not swap bins mid-recording
     cfg = parse_config(d)
     robot = build_robot(cfg.robot)
     cam, arm, grip, reset = build_instant_cell(cfg, robot, seed=5, n_items=12)
@@ -63,7 +63,7 @@ class DroppingCamera:
 def replay_with_resume(source_root: Path, out: Path, how: str):
     """Replays `source_root` through the pick loop; a driver error pauses the attempt and the loop goes on
     after parking, as the daemon does on `cell resume`."""
-    rcfg = replay_config(source_root, policy={"empty_detection": "depth"})
+    rcfg = replay_config(source_root, empty_bin={"detection": "depth"})
     hw = build_hardware(rcfg)
     if how == "missing_file":
         with Store.open(source_root, readonly=True) as s:  # the frame file of record SKIP is gone

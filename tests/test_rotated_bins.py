@@ -110,7 +110,7 @@ def test_empty_bin_check_looks_inside_the_turned_bin(cfg):
     robot = build_robot(cfg.robot)
     cam, arm, _, _ = build_instant_cell(cfg, robot, seed=1)
     world, box, T = arm.world, SafetyLimits(cfg).bins["A"], cfg.camera.T_base_cam.matrix()
-    det = EmptyBinDetector(cfg.policy.empty_depth_tolerance, cfg.policy.wall_margin)
+    det = EmptyBinDetector(cfg.empty_bin.depth_tolerance, cfg.policy.wall_margin)
     assert not det.is_empty(cam.read(), box, T)  # the seeded pile
     # One box in a corner of the turned bin, outside the unturned footprint: the bin is not empty.
     c = to_base(cfg, [SIZE[0] / 2 - 0.05, -(SIZE[1] / 2 - 0.05), 0.0])

@@ -93,8 +93,8 @@ def test_unsafe_configs_are_refused(tmp_path):
     cases = [
         (lambda d: d["bins"]["place"]["pose"].__setitem__("xyz", [0.45, -0.1, 0.0]), "overlap"),
         (lambda d: d["bins"]["pick"]["pose"].__setitem__("xyz", [0.7, -0.2, 0.0]), "leaves the workspace"),
-        (lambda d: d["policy"].__setitem__("descent_speed", 0.5), "policy.descent_speed"),
-        (lambda d: d["policy"].__setitem__("force_threshold", 100.0), "policy.force_threshold"),
+        (lambda d: d["descent"].__setitem__("speed", 0.5), "descent.speed"),
+        (lambda d: d["descent"].__setitem__("force_threshold", 100.0), "descent.force_threshold"),
         (lambda d: d["camera"]["T_base_cam"].__setitem__("xyz", [0.45, 0.0, 0.4]), "camera"),
         (lambda d: d["safety"].__setitem__("clearance", 0.6), "travel height"),
         (lambda d: d["arm"].__setitem__("home_q", [0, -1.57, 1.57, -1.57, -1.57, 0]), "arm.home_q"),

@@ -63,7 +63,7 @@ def test_contact_height_is_the_surface_minus_compression(cell):
         gt = res.ground_truth
         if gt["early_retract"]:
             continue
-        assert res.reason == StopReason.FORCE and res.force >= cell.config.policy.force_threshold
+        assert res.reason == StopReason.FORCE and res.force >= cell.config.descent.force_threshold
         assert robot.tooltip_z(res.q) == pytest.approx(gt["contact_z"] - comp, abs=2e-4)
         assert np.linalg.norm(robot.tooltip_position(res.q)[:2] - xy) < 2e-4
         assert res.travel > 0 and res.tcp_pose[2, 3] == pytest.approx(robot.tooltip_z(res.q))

@@ -127,7 +127,7 @@ def test_a_host_killed_at_contact_leaves_the_arm_within_the_bound(fresh, cfg_pat
     """The worst moment: the host dies in the cycle that sees the cup touch, before the force threshold
     stops it. The watchdog stops the program; the cup presses no deeper than the bound, the force stays
     under safety.max_force, no protective stop, never past the travel limit."""
-    v, z0 = cfg.policy.descent_speed, 0.15
+    v, z0 = cfg.descent.speed, 0.15
     travel = z0 - 0.0 + cfg.gripper.compression  # the loop's probe: just under the floor
     p = child(cfg_path, "contact", 0.45, -0.2, z0, v, travel)
     assert p.wait(30) == -signal.SIGKILL
@@ -141,7 +141,7 @@ def test_a_host_killed_at_contact_leaves_the_arm_within_the_bound(fresh, cfg_pat
 
 
 def test_a_host_killed_in_the_air_stops_the_arm_within_the_bound(fresh, cfg_path, cfg, robot):
-    v, z0 = cfg.policy.descent_speed, 0.30
+    v, z0 = cfg.descent.speed, 0.30
     travel = z0 + cfg.gripper.compression
     p = child(cfg_path, "air", 0.30, 0.0, z0, v, travel)
     assert p.wait(30) == -signal.SIGKILL
@@ -155,7 +155,7 @@ def test_a_host_killed_in_the_air_stops_the_arm_within_the_bound(fresh, cfg_path
 def test_the_emulator_keeps_a_speedl_running_when_the_host_dies(fresh, cfg_path, cfg):
     """The old descent (speedL watched from the host): nothing on the controller ends it, so the arm
     presses on into the box until the controller's own force limit stops it."""
-    v, z0 = cfg.policy.descent_speed, 0.15
+    v, z0 = cfg.descent.speed, 0.15
     p = child(cfg_path, "speedl", 0.45, -0.2, z0, v, z0)
     assert p.wait(30) == -signal.SIGKILL
     deadline = time.monotonic() + 5.0

@@ -125,15 +125,15 @@ def test_a_change_written_while_the_operator_reads_the_diff_is_not_overwritten(c
 
     theirs = cell_yaml.read_text()
     with pytest.raises(UserError) as err:
-        write_config(cell_yaml, {"policy.descent_speed": 0.02}, interactive=True, ask=ask, out=lambda s: None)
+        write_config(cell_yaml, {"descent.speed": 0.02}, interactive=True, ask=ask, out=lambda s: None)
     assert str(err.value) == f"{cell_yaml} changed on disk since it was read: run again (nothing written)"
     assert err.value.status == 1
     cfg = load_config(cell_yaml)
-    assert cfg.gripper.seal_wait_s == 0.3 and cfg.policy.descent_speed != 0.02  # theirs kept, ours not written
+    assert cfg.gripper.seal_wait_s == 0.3 and cfg.descent.speed != 0.02  # theirs kept, ours not written
     assert (cell_yaml.parent / "my_cell.yaml.bak").read_text() == theirs  # their .bak, not ours
-    assert write_config(cell_yaml, {"policy.descent_speed": 0.02}, yes=True, out=lambda s: None)  # run again
+    assert write_config(cell_yaml, {"descent.speed": 0.02}, yes=True, out=lambda s: None)  # run again
     cfg = load_config(cell_yaml)
-    assert cfg.gripper.seal_wait_s == 0.3 and cfg.policy.descent_speed == 0.02
+    assert cfg.gripper.seal_wait_s == 0.3 and cfg.descent.speed == 0.02
 
 
 def test_the_replace_waits_for_the_lock_of_another_editor(cell_yaml):

@@ -3,7 +3,7 @@ and say which `gripper.seal_wait_s` and `gripper.seal_latency_s` to set, then wr
 YAML (cell.config.write_config: diff shown, asked first, `--yes` for scripts).
 
 Each trial, over the same point, measures
-- the rise: the cup pressed onto the surface with the valve closed (a descent to policy.force_threshold),
+- the rise: the cup pressed onto the surface with the valve closed (a descent to descent.force_threshold),
   then the valve opens: the time to the seal input (ejector, hose and switch; a pressed cup seals at once);
 - the release: the valve closes: the time to the seal reading gone; again with the blow-off, if fitted;
 - the contact latency: two slow descents from the same height, one with the valve closed that stops as the
@@ -39,7 +39,7 @@ class Settings:
     trials: int = 5
     speed: float = 0.02  # m/s of the slow descents
     contact_force: float = 2.5  # N: the force that counts as the cup touching
-    press_force: float = 15.0  # N: the cup pressed for the rise (policy.force_threshold)
+    press_force: float = 15.0  # N: the cup pressed for the rise (descent.force_threshold)
     seal_force: float = 30.0  # N: where a watched descent gives up on the seal and waits for it
     blowoff_s: float | None = None  # the blow-off pulse (gripper.release_s) if one is fitted
 
@@ -104,7 +104,7 @@ class GripperCheck:
         go_home(self.arm, self.cfg.arm.home_q, self.speed, self.cfg.safety.max_joint_speed, self.accel)
         self._up_to(limits.travel_z)
         self.floor_limit = max(self.box.lo[2] - 0.01, limits.workspace.lo[2] + 1e-4)
-        res = self._descend(self.cfg.policy.descent_speed, self.s.press_force)
+        res = self._descend(self.cfg.descent.speed, self.s.press_force)
         if res.reason != StopReason.FORCE:
             raise UserError(f"gripper check: nothing to press on at ({self.xy[0]:.3f}, {self.xy[1]:.3f}) down to "
                             f"z = {self.floor_limit:.3f} m (the descent stopped on {res.reason.value})")
@@ -264,13 +264,13 @@ def measure(cfg, settings: Settings, bin_arg: str = "pick", at=None, log=print) 
 
 def _check(args) -> int:
     cfg = load_config(args.config)
-    g, pol, safety = cfg.gripper, cfg.policy, cfg.safety
+    g, pol, safety = cfg.gripper, cfg.descent, cfg.safety
     speed = args.speed if args.speed is not None else min(0.02, safety.max_descent_speed)
     if not 0 < speed <= safety.max_descent_speed:
         raise UserError(f"--speed {speed:g}: must be within (0, safety.max_descent_speed {safety.max_descent_speed:g}] m/s",
                         status=2)
     if not 0 < args.contact_force < pol.force_threshold:
-        raise UserError(f"--contact-force {args.contact_force:g}: must be above 0 and below policy.force_threshold "
+        raise UserError(f"--contact-force {args.contact_force:g}: must be above 0 and below descent.force_threshold "
                         f"({pol.force_threshold:g} N)", status=2)
     if args.trials < 1:
         raise UserError("--trials: at least 1", status=2)

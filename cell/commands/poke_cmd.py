@@ -141,8 +141,8 @@ def _dry_run(s, grasp, standoff: float) -> None:
     if stop >= travel:
         raise UserError(f"--standoff: {stop:.4f} m above the base is not below travel height ({travel:.4f} m)")
     s.go_above(x, y, travel)
-    p = s.cfg.policy
-    r = s.arm.descend_until_contact(p.descent_speed, travel - stop, p.force_threshold, None)
+    p = s.cfg.descent
+    r = s.arm.descend_until_contact(p.speed, travel - stop, p.force_threshold, None)
     tip = s.contact(r)
     if stopped_on_surface(r):
         s.go_above(x, y, travel)

@@ -83,7 +83,7 @@ def _calibrate_tcp(args) -> int:
         xy = grid_points(box, args.points, margin)
         print(f"touching the floor of bins.{args.bin} at {len(xy)} points (surface height {floor_z:.4f} m"
               f"{' by bins.' + args.bin + '.pose' if args.floor_z is None else ''}), vacuum off, "
-              f"{cfg.policy.descent_speed:g} m/s down to {cfg.policy.force_threshold:g} N")
+              f"{cfg.descent.speed:g} m/s down to {cfg.descent.force_threshold:g} N")
         s.start()
         touched = [_touch(s, p) for p in xy]
         retouched: set[int] = set()

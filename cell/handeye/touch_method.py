@@ -47,11 +47,11 @@ def _touch(c: HandEyeSession, xy_expected: np.ndarray, z_expected: float, corner
     expected), centred by the operator, down until contact. Returns the surface point (base) under the tip."""
     from drivers.base import StopReason
 
-    p, comp = c.cfg.policy, c.cfg.gripper.compression
+    p, comp = c.cfg.descent, c.cfg.gripper.compression
     c.over(xy_expected)
     hover = c.tip()[2] - (z_expected + HOVER_M)
     if hover > 1e-4:
-        r = c.arm.descend_until_contact(p.descent_speed, hover, p.force_threshold, None)
+        r = c.arm.descend_until_contact(p.speed, hover, p.force_threshold, None)
         if r.reason != StopReason.TRAVEL_LIMIT:  # touched already: back up to hover over what it met
             T = c.arm.tcp_pose().copy()
             T[2, 3] += HOVER_M + comp
@@ -65,7 +65,7 @@ def _touch(c: HandEyeSession, xy_expected: np.ndarray, z_expected: float, corner
     for b in c.limits.bins.values():
         if b.inside_xy(c.tip()[None])[0]:
             floor = b.lo[2]
-    r = c.arm.descend_until_contact(p.descent_speed, c.tip()[2] - floor + comp, p.force_threshold, None)
+    r = c.arm.descend_until_contact(p.speed, c.tip()[2] - floor + comp, p.force_threshold, None)
     if r.reason == StopReason.TRAVEL_LIMIT:
         raise UserError(f"corner {corner_id}: the cup found no surface (the board must lie on the bin's floor)")
     T = c.robot.fk(r.q)
