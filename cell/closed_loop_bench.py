@@ -84,7 +84,8 @@ SMOKE_TRAIN = dict(backbone="small", image_size=32, epochs=8, batch_size=32, lr=
 MODES = {
     "full": Mode("full", model_train=dict(num_workers=0, cache="always", lr=3e-3, eval_every=2),
                  curve_train=SMOKE_TRAIN),
-    # Indicative figures in about 40 minutes of 2 cores: half the model's pokes and a fifth of the guided ones.
+    # Indicative figures in a fraction of full's time (docs/measurements.md): half the model's pokes and a fifth of
+    # the guided ones.
     "medium": Mode("medium", model_pokes=1000, model_train=dict(num_workers=0, cache="always", lr=3e-3, epochs=10,
                                                                 eval_every=2),
                    slow_pokes=100, guided_pokes=200, max_guided_run=400, emulator_pokes=20, stages=(125, 250, 500),

@@ -121,9 +121,8 @@ class ApproachSection(Section):
     k: float = Field(default=3.0, ge=-100.0, le=100.0)  # stand-off in sigmas over the predicted contact
     margin: float = Field(default=0.01, ge=-1.0, le=1.0)  # m added to the stand-off
     speed: float = Field(default=0.25, gt=0, le=3.0)  # m/s of the fast part (<= safety.max_approach_speed)
-    # m: a larger sigma takes the slow descent. The variance head under-states its errors on glass: at 0.03, 4 of
-    # 82 guided adversarial pokes met the surface 5 sigmas early; none of 280 predictions at <= 0.02 would have
-    # (bench/closed_loop.py --mode medium, 1,000-poke models).
+    # m: a larger sigma takes the slow descent. The variance head under-states its errors on glass, and a larger
+    # bound let guided pokes meet glass sigmas early (docs/measurements.md).
     max_sigma: float = Field(default=0.02, gt=0, le=1.0)
     max_disagreement: float = Field(default=0.05, gt=0, le=1.0)  # m: |z-hat - sensor depth| beyond this: slow
     wall_distance: float = Field(default=0.05, ge=0, le=1.0)  # m: a target this close to a pick-bin wall: slow
@@ -134,8 +133,8 @@ class ApproachSection(Section):
     sensor_guided: bool = False
     sensor_sigma: float = Field(default=0.02, gt=0, le=1.0)  # m: the sensor's sigma while no model is promoted
     # m around the cup's rim where the sensor's nearest reading also bounds the stand-off, the model's too: at an
-    # item's edge the model, like the pixel, may see the floor beside it (with 0, 8 of 853 guided consumer pokes met
-    # an item 1-32 mm over the stand-off; bench/closed_loop.py --mode full, 2,000-poke models).
+    # item's edge the model, like the pixel, may see the floor beside it (with 0, guided pokes met items over the
+    # stand-off: docs/measurements.md).
     footprint_margin: float = Field(default=0.02, ge=0, le=0.2)
 
 
@@ -182,7 +181,8 @@ class RetrainSection(Section):
     # python -m model.train on this config.
     command: list[str] | None = None
     # The trainer shares the cell's CPU: it gets all cores but one (0) or this many threads, and a lower
-    # priority, so retraining never slows the pick loop (OpenMP threads fighting it for a core run ~9x slower).
+    # priority, so retraining never slows the pick loop (OpenMP threads fighting it for a core run several times
+    # slower: docs/measurements.md).
     threads: int = Field(default=0, ge=0, le=1024)
     nice: int = Field(default=10, ge=0, le=19)
 

@@ -1,5 +1,7 @@
-"""Hardware contracts and the real drivers. Vendor SDKs are imported lazily, inside each driver module,
-so a missing SDK never breaks another driver."""
+"""Hardware contracts (`drivers.base`; the camera model they carry is `kinematics.camera.Intrinsics`), the
+real drivers (RealSense, OAK, UR arm and tool IO), their config sections (`drivers.config`) and the table
+of driver kinds every package registers its drivers in (`drivers.registry`). Vendor SDKs are imported
+lazily, inside each driver module, so a missing SDK never breaks another driver."""
 
 from drivers.base import (
                           Arm,

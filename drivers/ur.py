@@ -74,9 +74,8 @@ MOVE_STOP_DECELERATION = 3.0  # rad/s^2 when a move that timed out is stopped (i
 REACHED_TOL = 1e-3  # m: a finished move must leave the tool this close to its target
 TRAVEL_TOL = 1e-4  # m: the descent's moveL has reached its travel limit
 WATCHDOG_TRAVEL = 0.003  # m the tool may descend between the host's last kick and the controller's stop
-# The watchdog rate's range. Above: slack for host jitter, 50 ms (a Python host was seen to miss a 12 ms
-# watchdog, 83 Hz, at a fast approach's 0.25 m/s, and a 30 ms one on this 2-core machine); probing speeds up to
-# 0.06 m/s stay under it.
+# The watchdog rate's range. Above: slack for host jitter, 50 ms (a Python host was seen to miss shorter
+# watchdogs: docs/measurements.md); probing speeds up to 0.06 m/s stay under it.
 WATCHDOG_HZ = (10.0, 20.0)
 IDLE_WATCHDOG_HZ = 0.01  # after a descent (the script cannot remove a watchdog): 100 s between commands
 MOVE_TIME_FACTOR, MOVE_TIME_MARGIN = 2.0, 2.0  # a move times out after 2 x its nominal duration + 2 s

@@ -1,5 +1,7 @@
-"""Kinematics: robot models on Pinocchio (tooltip FK / IK), camera geometry and hand-eye
-calibration. Frames and units follow DESIGN.md: T_a_b maps points in b to a, metres."""
+"""Kinematics: robot models on Pinocchio (tooltip FK / IK, UR DH calibration), the camera model
+(`Intrinsics`: project / deproject), the cup's footprint in the image, the arm's capsules as the camera
+sees them, ChArUco boards and hand-eye calibration. Frames and units follow DESIGN.md: T_a_b maps points
+in b to a, metres."""
 from .camera import Intrinsics, contact_to_pixel
 from .dh import UR_DH, DHParams, dh_fk
 from .handeye import (

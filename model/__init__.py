@@ -1,8 +1,10 @@
 """The DbP network, losses, dataset reader, training, inference, evaluation.
 
 `import model` stays light (no torch); `model.predict` and `model.Predictor` load `model.inference` on
-first use. Submodules: network, losses, data, train (with train_args, distributed, progress), registry,
-inference, metrics, io, config, synthetic.
+first use. Submodules: network, losses, prior (the cup-footprint input channels), data, train (with
+train_args, distributed, progress, parent_watch), registry, inference, metrics, io, config, synthetic;
+for evaluation baselines, autoencoder, stats, report and report_figures; export (a store for outside
+trainers).
 """
 
 _LAZY = {"Predictor": "model.inference", "predict": "model.inference"}

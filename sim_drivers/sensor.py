@@ -19,14 +19,15 @@ Parameters come from the config's `camera.sensor` section: `SensorParams` (sim_d
 schema, re-exported here) lists every one with its default and meaning (defaults: a RealSense D415-like
 sensor at its native 1280x720 resolution).
 
-What the defaults give over bin piles at ~0.85 m (valid returns against the true surface; holes apart),
-the ranges tests/test_sim_sensor.py holds them to, and typical values (`python bench/sim.py --rmse`):
+What the defaults must give over bin piles at ~0.85 m (valid returns against the true surface; holes apart):
+the ranges tests/test_sim_sensor.py holds them to. Typical values (`python bench/sim.py --rmse`) are in
+docs/measurements.md.
 
-    class        RMSE range     holes range   typical RMSE / holes
-    diffuse      < 5 mm         < 15 %        2 mm / 8 %
-    shiny        5 - 80 mm      2 - 35 %      20 mm / 14 %
-    transparent  30 - 250 mm    20 - 65 %     75-100 mm / 40 %
-    mirror       0.3 - 5 m      15 - 65 %     1.5-2.6 m / 36 %
+    class        RMSE range     holes range
+    diffuse      < 5 mm         < 15 %
+    shiny        5 - 80 mm      2 - 35 %
+    transparent  30 - 250 mm    20 - 65 %
+    mirror       0.3 - 5 m      15 - 65 %
 """
 
 from __future__ import annotations

@@ -198,8 +198,8 @@ class LeRobotWriter:
 
 
 def write_npz(path: Path, **arrays: np.ndarray) -> None:
-    """What `np.savez_compressed` writes (np.load reads it), at zlib level 1: its default level 6 took 4x as long at
-    640 x 480 for 0.4 % less."""
+    """What `np.savez_compressed` writes (np.load reads it), at zlib level 1: its default level 6 took several
+    times as long for next to no saving (docs/measurements.md)."""
     with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as z:
         for name, a in arrays.items():
             with z.open(f"{name}.npy", "w", force_zip64=True) as f:
