@@ -1,6 +1,6 @@
 """Kinematics: robot models on Pinocchio (tooltip FK / IK, UR DH calibration), the camera model
 (`Intrinsics`: project / deproject), the cup's footprint in the image, the arm's capsules as the camera
-sees them, ChArUco boards and hand-eye calibration. Frames and units follow DESIGN.md: T_a_b maps points
+sees them, ChArUco boards and hand-eye calibration. Frames and units follow docs/design.md: T_a_b maps points
 in b to a, metres."""
 from .camera import Intrinsics, contact_to_pixel
 from .dh import UR_DH, DHParams, dh_fk

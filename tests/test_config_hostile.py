@@ -289,7 +289,7 @@ def test_schema_rules_driver_construction_used_to_find(tmp_path):
     with pytest.raises(ConfigError, match=r"arm\.kind: camera, arm and gripper must all be 'instant'"):
         load_config(write_config(tmp_path, d))
     d = yaml.safe_load((ROOT / "config" / "ur5e_realsense.yaml").read_text())
-    d["camera"]["record_to"] = "/tmp/stream.bag"
+    d["camera"]["record_to"] = str(tmp_path / "stream.bag")
     with pytest.raises(ConfigError, match=r"camera\.record_to: .*must end in \.db3"):
         load_config(write_config(tmp_path, d))
 
