@@ -114,16 +114,15 @@ class SafetySection(Section):
 class ApproachSection(Section):
     """The depth-guided approach (cell/approach.py `plan_approach`): fast (guarded) down to a stand-off k * sigma +
     margin over the contact the promoted model predicts (or the sensor's depth with `sensor_sigma`), then the probe
-    at policy.descent_speed; the slow descent from travel height wherever the prediction is not to be trusted.
+    at descent.speed; the slow descent from travel height wherever the prediction is not to be trusted.
     k and margin may be written negative so that `cell check-config` can say why that is unsafe."""
 
     guided: bool = True
     k: float = Field(default=3.0, ge=-100.0, le=100.0)  # stand-off in sigmas over the predicted contact
     margin: float = Field(default=0.01, ge=-1.0, le=1.0)  # m added to the stand-off
     speed: float = Field(default=0.25, gt=0, le=3.0)  # m/s of the fast part (<= safety.max_approach_speed)
-    # m: a larger sigma takes the slow descent. The variance head under-states its errors on glass: at 0.03, 4 of
-    # 82 guided adversarial pokes met the surface 5 sigmas early; none of 280 predictions at <= 0.02 would have
-    # (bench/closed_loop.py --mode medium, 1,000-poke models).
+    # m: a larger sigma takes the slow descent. The variance head under-states its errors on glass, and a larger
+    # bound let guided pokes meet glass sigmas early (docs/measurements.md).
     max_sigma: float = Field(default=0.02, gt=0, le=1.0)
     max_disagreement: float = Field(default=0.05, gt=0, le=1.0)  # m: |z-hat - sensor depth| beyond this: slow
     wall_distance: float = Field(default=0.05, ge=0, le=1.0)  # m: a target this close to a pick-bin wall: slow
@@ -134,12 +133,14 @@ class ApproachSection(Section):
     sensor_guided: bool = False
     sensor_sigma: float = Field(default=0.02, gt=0, le=1.0)  # m: the sensor's sigma while no model is promoted
     # m around the cup's rim where the sensor's nearest reading also bounds the stand-off, the model's too: at an
-    # item's edge the model, like the pixel, may see the floor beside it (with 0, 8 of 853 guided consumer pokes met
-    # an item 1-32 mm over the stand-off; bench/closed_loop.py --mode full, 2,000-poke models).
+    # item's edge the model, like the pixel, may see the floor beside it (with 0, guided pokes met items over the
+    # stand-off: docs/measurements.md).
     footprint_margin: float = Field(default=0.02, ge=0, le=0.2)
 
 
 class PolicySection(Section):
+    """Where to poke: which pixel of the pick bin the next attempt goes to (cell/policy.py `make_policy`)."""
+
     kind: Literal["random", "above_floor", "uncertainty"] = "random"
     # uncertainty: pixels drawn with odds (1 - mix) * uniform + mix * the model's variance (plus the floor),
     # so mix 0 is the paper's random policy; without a promoted model it is the random policy.
@@ -147,18 +148,28 @@ class PolicySection(Section):
     variance_floor: float = Field(default=0.005 ** 2, gt=0, le=1.0)  # m^2 added to every pixel's variance
     wall_margin: float = Field(default=0.03, ge=0, le=0.5)  # keep this far from bin walls (m)
     floor_margin: float = Field(default=0.01, ge=0, le=0.5)  # above_floor: min height over the floor (m)
-    descent_speed: float = Field(default=0.03, gt=0)
-    force_threshold: float = Field(default=15.0, gt=0)  # N
-    empty_after_failures: int = Field(default=8, ge=1)  # consecutive failures that mean "bin empty"
-    empty_depth_tolerance: float = Field(default=0.01, ge=0)  # m; bin region within this of the floor = empty
-    empty_detection: Literal["failures", "depth", "any"] = "any"  # any: either criterion
+    seed: Seed = 0
+
+
+class DescentSection(Section):
+    """How to descend at the chosen pixel: the probe's speed and force, and the depth-guided approach before it."""
+
+    speed: float = Field(default=0.03, gt=0)  # m/s of the probe (<= safety.max_descent_speed)
+    force_threshold: float = Field(default=15.0, gt=0)  # N: the probe stops at this TCP force
+    approach: ApproachSection = ApproachSection()  # the depth-guided approach
+
+
+class EmptyBinSection(Section):
+    """When the pick bin is empty, and the bins swap roles (cell/loop.py `PickLoop.check_empty`)."""
+
+    after_failures: int = Field(default=8, ge=1)  # consecutive failures that mean "bin empty"
+    depth_tolerance: float = Field(default=0.01, ge=0)  # m; bin region within this of the floor = empty
+    detection: Literal["failures", "depth", "any"] = "any"  # any: either criterion
     # Whose depth the "depth" criterion reads: the promoted model's z-hat sees the transparent and mirrored
     # items the sensor misses. auto: empty only when the promoted model's depth and the sensor's both say so (the
     # model vetoes the sensor, a poor model cannot empty a bin the sensor sees items in), else the sensor alone;
     # model: the model's alone.
-    empty_source: Literal["auto", "sensor", "model"] = "auto"
-    seed: Seed = 0
-    approach: ApproachSection = ApproachSection()  # the depth-guided approach
+    source: Literal["auto", "sensor", "model"] = "auto"
 
 
 class RetrainSection(Section):
@@ -170,14 +181,21 @@ class RetrainSection(Section):
     # python -m model.train on this config.
     command: list[str] | None = None
     # The trainer shares the cell's CPU: it gets all cores but one (0) or this many threads, and a lower
-    # priority, so retraining never slows the pick loop (OpenMP threads fighting it for a core run ~9x slower).
+    # priority, so retraining never slows the pick loop (OpenMP threads fighting it for a core run several times
+    # slower: docs/measurements.md).
     threads: int = Field(default=0, ge=0, le=1024)
     nice: int = Field(default=10, ge=0, le=19)
 
 
-# Keys that moved from training: to retrain: (a file written before the move names them).
-_MOVED_TO_RETRAIN = {"retrain_every": "every", "enabled": "enabled", "command": "command",
-                     "retrain_threads": "threads", "retrain_nice": "nice"}
+# Keys that moved (a file written before the move names them): the old dotted path -> the new one.
+_MOVED = {
+    **{f"training.{old}": f"retrain.{new}" for old, new in (("retrain_every", "every"), ("enabled", "enabled"),
+                                                             ("command", "command"), ("retrain_threads", "threads"),
+                                                             ("retrain_nice", "nice"))},
+    "policy.descent_speed": "descent.speed", "policy.force_threshold": "descent.force_threshold",
+    "policy.approach": "descent.approach",
+    **{f"policy.empty_{key}": f"empty_bin.{key}" for key in ("after_failures", "depth_tolerance", "detection", "source")},
+}
 
 
 class Config(Section):
@@ -189,6 +207,8 @@ class Config(Section):
     bins: BinsSection
     safety: SafetySection
     policy: PolicySection = PolicySection()
+    descent: DescentSection = DescentSection()
+    empty_bin: EmptyBinSection = EmptyBinSection()
     training: TrainConfig = TrainConfig()
     retrain: RetrainSection = RetrainSection()
     sim: SimSection = SimSection()
@@ -231,8 +251,8 @@ def _describe(err: dict[str, Any]) -> str:
     path = ".".join(parts) or "(top level)"
     kind = err["type"]
     if kind in ("extra_forbidden", "unexpected_keyword_argument"):
-        if len(parts) == 2 and parts[0] == "training" and parts[1] in _MOVED_TO_RETRAIN:
-            return f"{path}: unknown key (moved to retrain.{_MOVED_TO_RETRAIN[parts[1]]})"
+        if path in _MOVED:
+            return f"{path}: unknown key (moved to {_MOVED[path]})"
         return f"{path}: unknown key"
     if kind == "missing":
         return f"{path}: required field is missing"
@@ -267,7 +287,7 @@ def parse_config(data: Any, source: str = "<config>") -> Config:
 
 
 def set_dotted(d: dict, dotted: str, value) -> None:
-    """Set `value` at a dotted path (e.g. policy.approach.k) of a config as a dict, making missing mappings; a
+    """Set `value` at a dotted path (e.g. descent.approach.k) of a config as a dict, making missing mappings; a
     list on the way takes an integer key. TypeError names where the path runs into anything else."""
     *parents, leaf = dotted.split(".")
     node = d

@@ -2,8 +2,9 @@
 baselines that training and the benchmark share (the benchmark and its reports: cell.evaluation).
 
 `import model` stays light (no torch); `model.predict` and `model.Predictor` load `model.inference` on
-first use. Submodules: network, losses, data, train (with train_args, distributed, progress), registry,
-inference, metrics, stats, baselines, io, config, synthetic, export.
+first use. Submodules: network, losses, prior (the cup-footprint input channels), data, train (with
+train_args, distributed, progress, parent_watch), registry, inference, metrics, stats, baselines, io,
+config, synthetic; export (a store for outside trainers). The benchmark's report lives in cell.evaluation.
 """
 
 _LAZY = {"Predictor": "model.inference", "predict": "model.inference"}

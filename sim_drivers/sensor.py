@@ -19,14 +19,15 @@ Parameters come from the config's `camera.sensor` section: `SensorParams` (sim_d
 schema, re-exported here) lists every one with its default and meaning (defaults: a RealSense D415-like
 sensor at its native 1280x720 resolution).
 
-What the defaults give over bin piles at ~0.85 m (valid returns against the true surface; holes apart),
-the ranges tests/test_sim_sensor.py holds them to, and typical values (`python bench/sim.py --rmse`):
+What the defaults must give over bin piles at ~0.85 m (valid returns against the true surface; holes apart):
+the ranges tests/test_sim_sensor.py holds them to. Typical values (`python bench/sim.py --rmse`) are in
+docs/measurements.md.
 
-    class        RMSE range     holes range   typical RMSE / holes
-    diffuse      < 5 mm         < 15 %        2 mm / 8 %
-    shiny        5 - 80 mm      2 - 35 %      20 mm / 14 %
-    transparent  30 - 250 mm    20 - 65 %     75-100 mm / 40 %
-    mirror       0.3 - 5 m      15 - 65 %     1.5-2.6 m / 36 %
+    class        RMSE range     holes range
+    diffuse      < 5 mm         < 15 %
+    shiny        5 - 80 mm      2 - 35 %
+    transparent  30 - 250 mm    20 - 65 %
+    mirror       0.3 - 5 m      15 - 65 %
 """
 
 from __future__ import annotations
@@ -146,7 +147,7 @@ def _board_pixels(board: BoardPlane, camera, T_base_cam: np.ndarray, idx: np.nda
 
 def trace_scene(world: BinWorld, camera, T_base_cam: np.ndarray, arm=(), board: BoardPlane | None = None) -> Trace:
     """Cast the camera's rays: primary hits, see-through rays at transparent pixels, and reflected rays
-    at mirror and shiny pixels. `camera` is a kinematics.camera.CameraModel; `arm` the arm's capsules
+    at mirror and shiny pixels. `camera` is a kinematics.camera.Intrinsics; `arm` the arm's capsules
     (kinematics.arm_view.arm_capsules), seen as a diffuse surface with segmentation ARM_SEGMENTATION_ID;
     `board` a calibration board (diffuse, segmentation -1 like the table), drawn where nothing is nearer."""
     origin = np.asarray(T_base_cam, float)[:3, 3].copy()

@@ -7,7 +7,7 @@ from cell.loop import CameraFault
 from cell.policy import AboveFloorPolicy, RandomPolicy
 from cell.safety import SafetyLimits
 from drivers.base import ProtectiveStop
-from kinematics import CameraModel, invert_transform, transform_points
+from kinematics import Intrinsics, invert_transform, transform_points
 
 
 def test_labels_come_from_fk_of_the_contact_joint_angles(loop):
@@ -20,7 +20,7 @@ def test_labels_come_from_fk_of_the_contact_joint_angles(loop):
     for r in recs:
         contact = loop.robot.tooltip_position(np.asarray(r.q))
         assert np.allclose(contact, r.contact) and abs(contact[2] - r.z) < 1e-12
-        cam = CameraModel.from_intrinsics(type("I", (), r.intrinsics)())
+        cam = Intrinsics.from_dict(r.intrinsics)
         p_cam = transform_points(T_cam_base, contact)
         assert abs(p_cam[2] - r.z_cam) < 1e-9
         assert np.allclose(cam.project(p_cam[None])[0], r.g, atol=1e-6)
@@ -47,8 +47,8 @@ def test_bins_swap_when_the_pick_bin_is_empty_and_items_move(loop):
 
 
 def test_empty_by_consecutive_failures(loop, instant_config):
-    loop.cfg = instant_config.model_copy(update={"policy": instant_config.policy.model_copy(
-        update={"empty_detection": "failures", "empty_after_failures": 3})})
+    loop.cfg = instant_config.model_copy(update={"empty_bin": instant_config.empty_bin.model_copy(
+        update={"detection": "failures", "after_failures": 3})})
     loop.hw.arm.world.items["A"] = []  # nothing to pick: every attempt fails on the floor
     results = [loop.attempt() for _ in range(4)]
     assert [r is None for r in results] == [False, False, False, True]
