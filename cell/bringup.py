@@ -54,7 +54,8 @@ def go_home(arm: SafeArm, home_q, speed: float, joint_speed: float, accel: float
     turns) for the Cartesian moves that follow, as a UR program's first moveJ. A joint move straight from
     inside a bin could sweep the tool through a wall (SafeArm refuses such a path)."""
     rise_to_travel(arm, speed, accel)
-    arm.move_joints(np.asarray(home_q, float), joint_speed, accel)
+    q = np.asarray(home_q, float)
+    arm.move_joints(q, arm.joint_move_speed(q, joint_speed), arm.limits.s.max_joint_acceleration)
 
 
 @dataclass
@@ -93,6 +94,11 @@ class Session:
     def tcp(self) -> np.ndarray:
         return self.arm.tcp_pose()
 
+    def move_joints(self, q) -> None:
+        """A joint move at safety.max_joint_speed (slower where the tool would pass safety.max_speed)."""
+        q = np.asarray(q, float)
+        self.arm.move_joints(q, self.arm.joint_move_speed(q, self.joint_speed), self.limits.s.max_joint_acceleration)
+
     def rise(self) -> None:
         rise_to_travel(self.arm, self.speed, self.accel)
 
@@ -111,7 +117,7 @@ class Session:
             return
         self.rise()
         if clear.q is not None:
-            self.arm.move_joints(np.asarray(clear.q, float), self.joint_speed, self.accel)
+            self.move_joints(clear.q)
         else:
             self.arm.move_to(clear.pose.matrix(), self.speed, self.accel)
 

@@ -109,6 +109,13 @@ class SafetySection(Section):
     clearance: float = Field(default=0.10, ge=0, le=1.0)  # safe travel height above the bins' rims (m)
     max_force: float = Field(default=60.0, gt=0, le=500.0)  # the highest contact force allowed (N)
     max_approach_speed: float = Field(default=0.25, gt=0, le=1.0)  # the fast guarded approach to a stand-off (m/s)
+    # Joint moves (move_joints): their acceleration (rad/s^2), and how far wrist 3 may turn in one (rad): the hose
+    # and cables on the tool wrap round the wrist. The peak tool speed of a joint move keeps to max_speed.
+    max_joint_acceleration: float = Field(default=3.0, gt=0, le=40.0)
+    max_wrist_turn: float = Field(default=1.5708, gt=0, le=6.2832)
+    # How far (rad) from tool-down arm.home_q and arm.camera_clear may hold the tool: the loop's Cartesian moves
+    # start there and end tool-down, and a half turn is one the controller may take either way.
+    tool_down_tolerance: float = Field(default=0.05, gt=0, le=3.1416)
 
 
 class ApproachSection(Section):

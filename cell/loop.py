@@ -21,13 +21,12 @@ from cell.config import Config
 from cell.depth_model import Prediction, frame_key, predict_frame
 from cell.hardware import Hardware
 from cell.policy import EmptyBinDetector, Grasp, make_policy
-from cell.safety import SafeArm, SafetyLimits
+from cell.safety import TOOL_DOWN, SafeArm, SafetyLimits
 from drivers.base import CameraTimeout, DriverError, Frame, StopReason, VacuumFault
 from kinematics import CameraModel, IKError, build_robot, contact_to_pixel
 from kinematics.arm_view import arm_hides_bin
 from store import AsyncWriter, Poke, PokeExtra, Store
 
-TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # tool z along -base z: the suction cup points at the floor
 STILL_RAD = 2e-4  # joint readings this close, STILL_DT apart, mean the arm has stopped (encoder noise: ~1e-5)
 STILL_DT = 0.02  # s between joint readings while waiting for the arm to stand still
 STILL_RAD_S = 0.01  # rad/s: joint speeds under this mean the arm has stopped (0.6 deg/s; at rest a UR reads ~1e-4)
@@ -98,7 +97,7 @@ class PickLoop:
         self._empty_fallback_logged = False  # empty_source "model" without a prediction: said once
         self.T_base_cam = cfg.camera.T_base_cam.matrix()
         s = cfg.safety
-        self.speed, self.accel = s.max_speed, s.max_acceleration
+        self.speed, self.accel, self.joint_accel = s.max_speed, s.max_acceleration, s.max_joint_acceleration
         self.state = LoopState(**store.get_meta_json("loop_state", {}))
         self.writer = AsyncWriter(store)
         self.homed = False  # the run's first motion (after connect, after a recover) is a joint move home
@@ -181,9 +180,13 @@ class PickLoop:
         if self.homed:
             return
         self._rise()
-        self.arm.move_joints(np.asarray(self.cfg.arm.home_q, float), self.cfg.safety.max_joint_speed, self.accel)
+        self._move_joints(np.asarray(self.cfg.arm.home_q, float))
         self.homed = True
         self.log("home", q=[round(float(v), 4) for v in self.cfg.arm.home_q])
+
+    def _move_joints(self, q: np.ndarray) -> None:
+        """A joint move at safety.max_joint_speed, or slower where the tool would pass safety.max_speed."""
+        self.arm.move_joints(q, self.arm.joint_move_speed(q), self.joint_accel)
 
     def go_clear(self) -> None:
         """To the camera-clear pose (arm.camera_clear), unless the arm is there already."""
@@ -196,7 +199,7 @@ class PickLoop:
             if np.max(np.abs(self.arm.joint_positions() - q)) < AT_CLEAR_RAD:
                 return
             self._rise()
-            self.arm.move_joints(q, self.cfg.safety.max_joint_speed, self.accel)
+            self._move_joints(q)
         else:
             T = clear.pose.matrix()
             if np.linalg.norm(self.arm.tcp_pose()[:3, 3] - T[:3, 3]) < 1e-3:

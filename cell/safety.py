@@ -18,8 +18,20 @@ import numpy as np
 from cell.config import Config
 from drivers.base import Arm, ContactResult, Gripper, SafetyViolation
 
+TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # tool z along -base z: the suction cup points at the floor
 PATH_STEP = 0.01  # m between checked points along a linear move
 FLOOR_SLACK = 0.02  # m the compliant cup may go below a bin's floor (its compression plus braking)
+# m further out (from the base's axis) that a workspace corner must still be reachable tool-down: an arm stretched
+# to its reach is at a singularity, where a controller refuses linear moves (or crawls through them).
+REACH_MARGIN = 0.03
+JOINT_PATH_SAMPLES = 21  # configurations checked along a joint move (its tool path is not a line)
+
+
+def tool_down_angle(R: np.ndarray) -> float:
+    """The rotation (rad) from tool-down (TOOL_DOWN) to the tool orientation R: what a linear move from R to a
+    tool-down pose turns the tool by (pi: a half turn, which a controller may take either way)."""
+    c = (np.trace(TOOL_DOWN.T @ np.asarray(R, float)[:3, :3]) - 1.0) / 2.0
+    return float(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
 @dataclass(frozen=True)
@@ -100,6 +112,8 @@ class SafetyLimits:
         self.rim_z = max(b.hi[2] for b in self.bins.values())
         self.travel_z = self.rim_z + s.clearance
         self.cup_radius = cfg.gripper.cup_diameter / 2
+        self.item_height = cfg.gripper.max_item_height
+        self.holding = False  # an item hangs below the cup (the loop sets it from the lift to the release)
         self.s = s
 
     def check_point(self, p: np.ndarray, what: str) -> None:
@@ -126,6 +140,24 @@ class SafetyLimits:
                 p = pts[np.argmax(wall)]
                 raise SafetyViolation(f"{what}: tooltip {np.round(p, 3).tolist()} m is below the bins' rim "
                                       f"({self.rim_z:.3f} m) but not inside a bin")
+        if self.holding:
+            self._check_held_item(pts, what)
+
+    def _check_held_item(self, pts: np.ndarray, what: str) -> None:
+        """The held item hangs up to gripper.max_item_height below the cup: outside the bins' footprints its
+        bottom must clear the rims (over a bin it is inside the walls it came out of or goes into)."""
+        low = pts[:, 2] - self.item_height < self.rim_z
+        if not low.any():
+            return
+        over = np.zeros(len(pts), bool)
+        for b in self.bins.values():
+            over |= b.inside_xy(pts)
+        bad = low & ~over
+        if bad.any():
+            p = pts[np.argmax(bad)]
+            raise SafetyViolation(f"{what}: the held item (up to gripper.max_item_height {self.item_height} m below the "
+                                  f"cup at {np.round(p, 3).tolist()} m) would pass below the bins' rim "
+                                  f"({self.rim_z:.3f} m) outside a bin")
 
     def _inside_walls(self, b: Box, pts: np.ndarray) -> np.ndarray:
         """Inside the bin's (possibly rotated) walls with the cup's radius to spare, and no deeper than just
@@ -205,15 +237,37 @@ class SafeArm(Arm):
             and np.all(start[:2] <= ws.hi[:2])
         return bool(vertical and just_below)
 
+    def joint_move_speed(self, q: np.ndarray, speed: float | None = None) -> float:
+        """The joint speed (rad/s, at most `speed`, safety.max_joint_speed by default) of a joint move from here to
+        `q` whose tool keeps to safety.max_speed all the way (`move_joints` refuses a faster one)."""
+        s = self.limits.s
+        speed = s.max_joint_speed if speed is None else min(speed, s.max_joint_speed)
+        peak = joint_move_tool_speed(self.robot, self.arm.joint_positions(), np.asarray(q, float), speed)
+        return speed if peak <= s.max_speed else speed * s.max_speed / peak * 0.98  # 2 %: the joints read again
+
     def move_joints(self, q: np.ndarray, speed: float, acceleration: float) -> None:
         q = np.asarray(q, float)
+        s = self.limits.s
         if q.shape != (self.robot.nq,) or not np.all(np.isfinite(q)):
             raise SafetyViolation(f"move_joints: q must be {self.robot.nq} finite angles, got {q}")
-        if not (0 < speed <= self.limits.s.max_joint_speed):
-            raise SafetyViolation(f"move_joints: joint speed {speed} is outside (0, {self.limits.s.max_joint_speed}]")
-        # A joint move's tool path is not a line: check the FK of intermediate configurations.
+        if not self.robot.within_limits(q):
+            raise SafetyViolation(f"move_joints: {np.round(q, 4).tolist()} is outside the robot's joint limits")
+        if not (0 < speed <= s.max_joint_speed):
+            raise SafetyViolation(f"move_joints: joint speed {speed} is outside (0, {s.max_joint_speed}]")
+        if not (0 < acceleration <= s.max_joint_acceleration):
+            raise SafetyViolation(f"move_joints: joint acceleration {acceleration} rad/s^2 is outside "
+                                  f"(0, {s.max_joint_acceleration}] (safety.max_joint_acceleration)")
         q0 = self.arm.joint_positions()
-        path = np.array([self.robot.fk(q0 + t * (q - q0))[:3, 3] for t in np.linspace(0.0, 1.0, 21)])
+        turn = abs(float(q[5] - q0[5]))
+        if turn > s.max_wrist_turn:
+            raise SafetyViolation(f"move_joints: wrist 3 would turn {turn:.3f} rad, more than safety.max_wrist_turn "
+                                  f"{s.max_wrist_turn} (the tool's hose wraps round the wrist)")
+        peak = joint_move_tool_speed(self.robot, q0, q, speed)
+        if peak > s.max_speed:
+            raise SafetyViolation(f"move_joints: at {speed} rad/s the tool would move at {peak:.3f} m/s, over "
+                                  f"safety.max_speed {s.max_speed}")
+        # A joint move's tool path is not a line: check the FK of intermediate configurations.
+        path = np.array([self.robot.fk(q0 + t * (q - q0))[:3, 3] for t in np.linspace(0.0, 1.0, JOINT_PATH_SAMPLES)])
         self.limits.check_points(path, "move_joints")
         self.arm.move_joints(q, speed, acceleration)
 
@@ -245,6 +299,17 @@ class SafeArm(Arm):
         return self.arm.descend_until_contact(speed, max_travel, force_threshold, None)
 
 
+def joint_move_tool_speed(robot, q0: np.ndarray, q1: np.ndarray, speed: float) -> float:
+    """The tool's peak linear speed (m/s) on a joint move from q0 to q1 whose leading joint turns at `speed` rad/s
+    (a UR moveJ: the joints start and arrive together, each at its share of the speed), over the sampled path."""
+    d = np.asarray(q1, float) - np.asarray(q0, float)
+    lead = float(np.max(np.abs(d)))
+    if lead < 1e-3:  # a move of encoder noise (its direction is noise too): over before it gets up to speed
+        return 0.0
+    qd = speed * d / lead
+    return max(float(np.linalg.norm(robot.jacobian(q0 + t * d)[:3] @ qd)) for t in np.linspace(0.0, 1.0, JOINT_PATH_SAMPLES))
+
+
 def check_config(cfg: Config, robot=None) -> list[str]:
     """Reasons this config is unsafe to run (empty when it is fine)."""
     problems: list[str] = []
@@ -272,10 +337,18 @@ def check_config(cfg: Config, robot=None) -> list[str]:
     cam = np.asarray(cfg.camera.T_base_cam.xyz, float)
     if ws.contains(cam):
         problems.append(f"camera.T_base_cam: the camera at {cam.tolist()} is inside the workspace (the arm could hit it)")
+    if limits.s.clearance < cfg.gripper.max_item_height:
+        problems.append(f"safety.clearance: {limits.s.clearance} m over the rims leaves no room for a held item hanging "
+                        f"gripper.max_item_height {cfg.gripper.max_item_height} m below the cup: every carry would be refused")
     if robot is not None:
-        home = robot.fk(np.asarray(cfg.arm.home_q, float))[:3, 3]
-        if not ws.contains(home):
+        q_home = np.asarray(cfg.arm.home_q, float)
+        home = robot.fk(q_home)[:3, 3]
+        if not robot.within_limits(q_home):
+            problems.append(f"arm.home_q: {list(cfg.arm.home_q)} is outside the robot's joint limits")
+        elif not ws.contains(home):
             problems.append(f"arm.home_q: the home pose puts the tooltip at {np.round(home, 3).tolist()}, outside the workspace")
+        problems += _check_tool_down("arm.home_q", robot.fk(q_home), cfg)
+        problems += _check_reach(cfg, limits, robot)
         problems += _check_camera_clear(cfg, limits, robot)
     problems += _check_pokes(cfg, limits)
     return problems
@@ -295,6 +368,52 @@ def _check_approach(cfg: Config) -> list[str]:
     if a.margin < 0:
         problems.append(f"policy.approach.margin: {a.margin} m is negative: the stand-off would be below the predicted "
                         "surface")
+    return problems
+
+
+def _check_tool_down(field: str, T: np.ndarray, cfg: Config) -> list[str]:
+    """The loop's Cartesian moves are tool-down: one starting at `T` turns the tool by its angle from tool-down."""
+    angle, tol = tool_down_angle(T[:3, :3]), cfg.safety.tool_down_tolerance
+    if angle <= tol:
+        return []
+    return [f"{field}: the tool there is {np.degrees(angle):.1f} degrees from tool-down (safety.tool_down_tolerance "
+            f"{tol} rad): the first Cartesian move would turn it that much (a half turn either way, wrapping the hose)"]
+
+
+def _check_reach(cfg: Config, limits: SafetyLimits, robot) -> list[str]:
+    """The robot model must reach the workspace: each corner of the box in some orientation (position IK), and,
+    tool-down, each corner of its part up to travel height, where the loop's Cartesian moves go (IK from
+    arm.home_q, the configuration they start from)."""
+    from kinematics import IKError
+
+    ws, home = limits.workspace, np.asarray(cfg.arm.home_q, float)
+    top = min(limits.travel_z, ws.hi[2])
+    far, down = [], []
+    for corner in ws.corners():
+        try:
+            robot.ik_position(corner, home)
+        except IKError:
+            far.append(corner)
+            continue
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = TOOL_DOWN, (corner[0], corner[1], min(corner[2], top))
+        out = T.copy()
+        out[:2, 3] *= 1 + REACH_MARGIN / max(float(np.linalg.norm(corner[:2])), 1e-6)
+        try:
+            robot.ik(out, robot.ik(T, home))
+        except IKError:
+            down.append(T[:3, 3])
+    problems = []
+    name = robot.name
+    if far:
+        p = max(far, key=lambda c: float(np.linalg.norm(c)))
+        problems.append(f"safety.workspace: {len(far)} of its corners are beyond the {name}'s reach, e.g. "
+                        f"{np.round(p, 3).tolist()} m ({np.linalg.norm(p):.3f} m from the base): shrink the box")
+    if down:
+        p = max(down, key=lambda c: float(np.linalg.norm(c)))
+        problems.append(f"safety.workspace: the {name} cannot reach {len(down)} of its corners with the tool down and "
+                        f"{REACH_MARGIN} m to spare (up to the travel height {top:.3f} m), e.g. {np.round(p, 3).tolist()} m "
+                        f"({np.linalg.norm(p[:2]):.3f} m from the base's axis): shrink the box")
     return problems
 
 
@@ -321,7 +440,11 @@ def _check_camera_clear(cfg: Config, limits: SafetyLimits, robot) -> list[str]:
             return [f"{field}: the robot cannot reach it from arm.home_q ({exc})"]
         a, b = robot.fk(home)[:3, 3], robot.fk(q)[:3, 3]
         path = a + np.linspace(0.0, 1.0, 21)[:, None] * (b - a)
-    problems = []
+    problems = _check_tool_down(field, robot.fk(q), cfg)
+    turn, s = abs(float(q[5] - home[5])), cfg.safety
+    if turn > s.max_wrist_turn:
+        problems.append(f"{field}: the move from arm.home_q turns wrist 3 by {turn:.3f} rad, more than "
+                        f"safety.max_wrist_turn {s.max_wrist_turn} (the tool's hose wraps round the wrist)")
     try:
         limits.check_points(path, "the move from arm.home_q")
     except SafetyViolation as exc:

@@ -20,7 +20,7 @@ camera:
 
 arm:
   kind: sim  # encoder_noise_rad: joint encoder noise (std, rad), 1e-5 by default
-  home_q: [2.8409, -1.6955, 1.9129, -1.7882, -1.5708, 1.2701]  # tool down, 0.25 m above the middle of the bins
+  home_q: [2.8409, -1.6955, 1.9129, -1.7882, -1.5708, -1.8715]  # tool down, 0.25 m above the middle of the bins
   # Every capture is taken here, after the motion ends: tooltip at (0.25, 0, 0.45), folded back over the
   # base, out of the view of the camera above the bins (cell check-config tests it; or {pose: {xyz, rpy}}).
   camera_clear: {q: [2.5792, -2.1569, 1.6714, -1.0853, -1.5708, -2.1332]}
@@ -46,7 +46,7 @@ bins:
     size: [0.30, 0.34, 0.12]
 
 safety:
-  workspace: {min: [0.20, -0.45, -0.005], max: [0.75, 0.45, 0.60]}
+  workspace: {min: [0.20, -0.42, -0.005], max: [0.70, 0.42, 0.60]}
   max_speed: 1.0
   max_acceleration: 3.0
   max_joint_speed: 2.0

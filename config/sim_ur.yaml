@@ -29,7 +29,7 @@ arm:
   payload_kg: 0.4  # the suction tool; the emulator hangs this mass on the flange, the driver sets it after each upload
   payload_cog: [0.0, 0.0, 0.06]  # its centre of gravity in the flange frame (m)
   use_upper_range_registers: false  # true when a fieldbus holds RTDE input registers 0-23
-  home_q: [2.8409, -1.6955, 1.9129, -1.7882, -1.5708, 1.2701]  # tool down, 0.25 m above the middle of the bins
+  home_q: [2.8409, -1.6955, 1.9129, -1.7882, -1.5708, -1.8715]  # tool down, 0.25 m above the middle of the bins
   # Every capture is taken here, after the motion ends: tooltip at (0.25, 0, 0.45), folded back over the
   # base, out of the view of the camera above the bins (cell check-config tests it; or {pose: {xyz, rpy}}).
   camera_clear: {q: [2.5792, -2.1569, 1.6714, -1.0853, -1.5708, -2.1332]}
@@ -65,7 +65,7 @@ bins:
 safety:
   # 20 mm under the bin floors: a real arm stops a few millimetres past its force threshold (RTDE latency
   # plus braking), and the cell must still be allowed to lift it out again.
-  workspace: {min: [0.20, -0.45, -0.02], max: [0.75, 0.45, 0.60]}
+  workspace: {min: [0.20, -0.40, -0.02], max: [0.66, 0.40, 0.60]}
   max_speed: 1.0
   max_acceleration: 3.0
   max_joint_speed: 2.0

@@ -43,7 +43,7 @@ arm:
   payload_kg: 0.4             # the tool's mass (weigh it): set with the TCP after every script upload
   payload_cog: [0.0, 0.0, 0.06]  # the tool's centre of gravity in the flange frame (m)
   use_upper_range_registers: false  # true when EtherNet/IP, PROFINET or MODBUS holds RTDE input registers 0-23
-  home_q: [2.8409, -1.6955, 1.9129, -1.7882, -1.5708, 1.2701]  # a safe configuration above the bins
+  home_q: [2.8409, -1.6955, 1.9129, -1.7882, -1.5708, -1.8715]  # a safe configuration above the bins
   camera_clear: {q: [2.5792, -2.1569, 1.6714, -1.0853, -1.5708, -2.1332]}  # where every capture is taken: tool
                               # folded back over the base, out of the camera's view (or {pose: {xyz, rpy}})
   capture_ahead: true         # capture at the place bin after a carry when the arm is out of the pick bin's view
@@ -78,7 +78,7 @@ bins:                         # inner floor centre and inner size (x, y, z) of e
     size: [0.30, 0.34, 0.12]
 
 safety:                       # enforced in one place (cell/safety.py) before any command reaches the arm
-  workspace: {min: [0.20, -0.45, -0.005], max: [0.75, 0.45, 0.60]}  # box the tooltip must stay inside
+  workspace: {min: [0.20, -0.42, -0.005], max: [0.70, 0.42, 0.60]}  # box the tooltip must stay inside
   max_speed: 0.5              # tool speed limit (m/s)
   max_acceleration: 1.5       # tool acceleration limit (m/s^2)
   max_joint_speed: 1.0        # joint speed limit (rad/s)

@@ -17,7 +17,7 @@ from pydantic import AliasChoices, Field, PlainValidator, model_validator
 from settings.base import JointAngles, Pose, SafePath, Section
 
 MAX_FOCAL_PX = 1e5  # focal lengths above this are not a camera (they size the sensor model's kernels)
-HOME_Q = (2.8409, -1.6955, 1.9129, -1.7882, -1.5708, 1.2701)  # tool down, 0.25 m above the middle of the bins
+HOME_Q = (2.8409, -1.6955, 1.9129, -1.7882, -1.5708, -1.8715)  # tool down, 0.25 m above the middle of the bins
 
 
 class IntrinsicsSection(Section):
@@ -93,6 +93,11 @@ class GripperSection(Section):
     blowoff_output: int | None = Field(default=None, ge=0, le=7)
     release_s: float = Field(default=0.1, ge=0, le=2.0)
     release_timeout_s: float = Field(default=0.5, gt=0, le=5.0)
+    # A held item: how far (m) the tallest one hangs below the cup (the guard keeps it above the bins' rims
+    # outside a bin, so safety.clearance must leave room for it), and its mass (kg), added to the arm's payload
+    # while it is held where the gripper cannot weigh it (a real cup cannot; the simulated one knows its item).
+    max_item_height: float = Field(default=0.06, ge=0, le=1.0)
+    item_mass_kg: float = Field(default=0.5, ge=0, le=10.0)
 
 
 # --------------------------------------------------------------------------------------- RealSense

@@ -220,6 +220,26 @@ class RobotModel:
             q=q,
         )
 
+    def ik_position(self, p_target, q_seed, tol: float = 1e-5, max_iter: int = 300) -> np.ndarray:
+        """Joint angles putting the tooltip at `p_target` (base frame, m) in any orientation, from q_seed (the
+        reach test of a point: damped least squares on the position error alone, inside the joint limits)."""
+        target = np.asarray(p_target, float)
+        q = np.clip(self._q(q_seed).copy(), self.lower, self.upper)
+        err = np.inf
+        for _ in range(max_iter):
+            e = target - self.tooltip_position(q)
+            err = float(np.linalg.norm(e))
+            if err < tol:
+                return q
+            J = self.jacobian(q)[:3]
+            dq = J.T @ np.linalg.solve(J @ J.T + (1e-6 + 1e-3 * min(err, 1.0) ** 2) * np.eye(3), e)
+            step = np.max(np.abs(dq))
+            if step > 0.5:
+                dq *= 0.5 / step
+            q = np.clip(q + dq, self.lower, self.upper)
+        raise IKError(f"{self.name}: position IK did not converge in {max_iter} iterations, residual {err:.3e} m",
+                      residual=err, q=q)
+
 
 def read_ur_calibration(path: str | Path) -> dict[str, list[float]]:
     """Parse a UR controller's calibration.conf: the four DH delta lists of [mounting].

@@ -191,7 +191,8 @@ class GripperCheck:
                 self.log(f"try {tries}: {why}; trying again")
                 self._up_to(self.hover_z)
         self._up_to(self.limits.travel_z)
-        self.arm.move_joints(np.asarray(self.cfg.arm.home_q, float), self.cfg.safety.max_joint_speed, self.accel)
+        q = np.asarray(self.cfg.arm.home_q, float)
+        self.arm.move_joints(q, self.arm.joint_move_speed(q), self.cfg.safety.max_joint_acceleration)
         return m
 
 

@@ -48,7 +48,7 @@ def board_method(args, c: HandEyeSession, spec, out: Path | None) -> dict:
     place_board(c, spec, args.yes, T_tool_board=nominal_board(spec, offset))
     views: list[View] = []
     for i, st in enumerate(stations, 1):
-        c.arm.move_joints(st.q, c.joint_speed, c.accel)
+        c.move_joints(st.q)
         f = c.frame()
         T_base_tool = c.robot.fk(c.arm.joint_positions())  # where the arm is, not where it was sent
         v = board_view(spec, f.rgb, c.camera, MIN_CORNERS)
@@ -57,7 +57,7 @@ def board_method(args, c: HandEyeSession, spec, out: Path | None) -> dict:
             continue
         print(f"station {i}/{len(stations)}: {len(v.ids)} corners, PnP reprojection {v.reprojection_px:.3f} px")
         views.append(View(i, T_base_tool, v, f))
-    c.arm.move_joints(np.asarray(c.cfg.arm.home_q, float), c.joint_speed, c.accel)
+    c.move_joints(c.cfg.arm.home_q)
     if simulated_hand(c.hw.camera) is None:
         print("done with the board: take it off the tool (the arm waits at home)")
     if len(views) < MIN_STATIONS:

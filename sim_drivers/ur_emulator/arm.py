@@ -29,7 +29,7 @@ HISTORY = 2000  # joint positions kept (ticks) for get_actual_joint_positions_hi
 
 
 class EmulatedArm:
-    def __init__(self, model: str = "ur5e", calibration=None, q0=(2.8409, -1.6955, 1.9129, -1.7882, -1.5708, 1.2701),
+    def __init__(self, model: str = "ur5e", calibration=None, q0=(2.8409, -1.6955, 1.9129, -1.7882, -1.5708, -1.8715),
                  world=None, cup_radius: float = 0.017, compression: float = 0.004,
                  vacuum_rise_s: float = VACUUM_RISE_S):
         self.model, self.calibration = model, calibration
