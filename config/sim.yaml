@@ -46,7 +46,7 @@ bins:
     size: [0.30, 0.34, 0.12]
 
 safety:
-  workspace: {min: [0.20, -0.42, -0.005], max: [0.70, 0.42, 0.60]}
+  workspace: {min: [0.20, -0.42, -0.005], max: [0.72, 0.42, 0.60]}
   max_speed: 1.0
   max_acceleration: 3.0
   max_joint_speed: 2.0

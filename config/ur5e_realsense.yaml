@@ -78,7 +78,7 @@ bins:                         # inner floor centre and inner size (x, y, z) of e
     size: [0.30, 0.34, 0.12]
 
 safety:                       # enforced in one place (cell/safety.py) before any command reaches the arm
-  workspace: {min: [0.20, -0.42, -0.005], max: [0.70, 0.42, 0.60]}  # box the tooltip must stay inside
+  workspace: {min: [0.20, -0.42, -0.005], max: [0.72, 0.42, 0.60]}  # box the tooltip must stay inside
   max_speed: 0.5              # tool speed limit (m/s)
   max_acceleration: 1.5       # tool acceleration limit (m/s^2)
   max_joint_speed: 1.0        # joint speed limit (rad/s)

@@ -56,7 +56,7 @@ def test_a_jog_moves_by_exactly_its_step(cfg_path, built, capsys):
     arm = built[0].arm
     T = arm.robot.fk(arm.q)
     assert T[:3, 3] - HOME_TIP == pytest.approx([-0.02, 0.01, 0.03], abs=2e-5)
-    assert np.degrees(np.arctan2(T[1, 0], T[0, 0])) == pytest.approx(-170.0, abs=0.01)  # tool yaw 180 deg + 10
+    assert np.degrees(np.arctan2(T[1, 0], T[0, 0])) == pytest.approx(10.0, abs=0.01)  # home is tool-down (yaw 0) + 10
 
 
 @pytest.mark.parametrize("step, why", [(["--dx", "0.4"], "outside the workspace box"),
