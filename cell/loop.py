@@ -22,7 +22,7 @@ from cell.depth_model import Prediction, frame_key, predict_frame
 from cell.hardware import Hardware
 from cell.policy import EmptyBinDetector, Grasp, make_policy
 from cell.safety import TOOL_DOWN, SafeArm, SafetyLimits
-from drivers.base import CameraTimeout, DriverError, Frame, StopReason, VacuumFault
+from drivers.base import CameraTimeout, DriverError, Frame, ItemHeld, StopReason, VacuumFault
 from kinematics import CameraModel, IKError, build_robot, contact_to_pixel
 from kinematics.arm_view import arm_hides_bin
 from store import AsyncWriter, Poke, PokeExtra, Store
@@ -108,6 +108,7 @@ class PickLoop:
         self.predictor, self.model_version = None, None
         self._prediction: tuple[tuple, Prediction] | None = None  # (frame key, its prediction)
         self._approach: Approach | None = None  # how the last poke went down (_poke)
+        self._dropped = False  # the last carry lost its item on the way (_poke)
 
     def close(self) -> None:
         """Waits until every submitted record is on disk."""
@@ -146,9 +147,42 @@ class PickLoop:
             self.arm.move_to(self.travel_pose(p[0], p[1]), self.speed, self.accel)
         self.arm.move_to(self.travel_pose(x, y), self.speed, self.accel)
 
+    @property
+    def holding(self) -> bool:
+        """An item hangs on the cup: from the lift that brought it out to its release over a bin."""
+        return self.limits.holding
+
+    def put_down(self) -> None:
+        """Let go of a held item over a bin, never between them: where the tool is over a bin, there; else up to
+        travel height and over the place bin, or back over the pick bin. If the arm cannot get over either, the
+        vacuum stays on and ItemHeld says so: a person decides."""
+        if not self.holding:
+            return
+        p = self.arm.tcp_pose()[:3, 3]
+        over = [n for n, b in self.limits.bins.items() if b.inside_xy(p[None, :], self.limits.cup_radius)[0]]
+        errors = []
+        for name in over or [self.state.place_bin, self.state.pick_bin]:
+            try:
+                if name not in over:
+                    self._rise_and_go(*self.bin_centre(name)[:2])
+                self._release(name)
+                self.log("put_down", bin=name)
+                return
+            except VacuumFault:
+                raise  # released over the bin, but the seal still reads: a stuck item, the cup over a bin
+            except DriverError as exc:
+                errors.append(f"over bin {name}: {type(exc).__name__}: {exc}")
+        where = np.round(self.arm.tcp_pose()[:3, 3], 3).tolist()
+        self.log("item_held", at=where, errors=errors)
+        raise ItemHeld(f"an item is held on the cup at {where} m with the vacuum on: the arm could not take it over a "
+                       f"bin ({'; '.join(errors)}). Take it off the cup by hand, or clear the cause and `cell resume` "
+                       "(the cell then puts it down over a bin)")
+
     def park(self) -> None:
         """At the camera-clear pose (out of the camera's view and of the operator's way at the bins), vacuum
-        off: safe to leave for hours. Without a clear pose: above the middle of the bins, at travel height."""
+        off: safe to leave for hours. Without a clear pose: above the middle of the bins, at travel height.
+        A held item is put down over a bin first (`put_down`), never dropped where the arm happens to be."""
+        self.put_down()
         self.hw.gripper.vacuum_off()
         self._ahead = None  # whatever happens while parked (a bin reset, an operator's hand) is not in it
         self.start_motion()
@@ -332,6 +366,7 @@ class PickLoop:
 
     def attempt(self) -> dict[str, Any] | None:
         """One poke. Returns the stored record's summary, or None when the bins were swapped instead."""
+        self.put_down()  # an item still held from an attempt a fault interrupted
         frame = self.capture()
         if self.check_empty(frame):
             self.swap_bins()
@@ -344,7 +379,7 @@ class PickLoop:
             self._store_timed_out(frame, grasp, exc)
             raise
         poke, summary = self._label(frame, grasp, result, success)
-        poke.extra.update(PokeExtra(carried=carried))
+        poke.extra.update(PokeExtra(carried=carried, dropped=self._dropped))
         self._count_approach(poke)
         uid = self.writer.submit(poke)
         s = self.state
@@ -526,30 +561,35 @@ class PickLoop:
         # A seal on the bin floor (or an item too heavy to hold) lets go on the lift: the label is still a
         # success (the cup sealed where it touched), but nothing was picked.
         carried = success and g.has_seal()
+        self._dropped = False
         if carried:
+            self.limits.holding = True  # from here on the guard keeps the item clear of the rims too
             target = self.travel_pose(*self.bin_centre(self.state.place_bin)[:2])
             watch = self._carry_watch(target)
             if watch is None:
                 self.arm.move_to(target, self.speed, self.accel)
             else:
                 self.arm.move_to_while(target, self.speed, self.accel, watch)
-            if not g.has_seal():
-                self.log("dropped", note="item lost its seal on the way to the place bin")
-            self._release()
+            if not g.has_seal():  # the vacuum was lost on the way: the item fell somewhere on the carry
+                self._dropped = True
+                self.log("dropped", note="item lost its seal on the way to the place bin",
+                         at=np.round(self.arm.tcp_pose()[:3, 3], 3).tolist())
+            self._release(self.state.place_bin)
         else:
             g.vacuum_off()
         return result, success, carried
 
-    def _release(self) -> None:
-        """Let go over the place bin: valve off, the blow-off (if fitted) for `gripper.release_s`, and the seal
+    def _release(self, bin_name: str) -> None:
+        """Let go over bin `bin_name`: valve off, the blow-off (if fitted) for `gripper.release_s`, and the seal
         must read gone within `gripper.release_timeout_s` before the arm leaves (VacuumFault otherwise)."""
         g, gc = self.hw.gripper, self.cfg.gripper
         g.vacuum_off()
+        self.limits.holding = False
         if gc.blowoff_output is not None:
             g.blow_off(gc.release_s)
         if not g.wait_seal(gc.release_timeout_s, sealed=False):
             raise VacuumFault(f"the seal still reads {gc.release_timeout_s:g} s after releasing over bin "
-                              f"{self.state.place_bin} (an item stuck on the cup, or the vacuum switch stuck high): "
+                              f"{bin_name} (an item stuck on the cup, or the vacuum switch stuck high): "
                               "check the cup and the switch, then `cell resume`")
 
     def _label(self, frame: Frame, grasp: Grasp, result, success: bool) -> tuple[Poke, dict[str, Any]]:
@@ -590,5 +630,5 @@ class PickLoop:
             poke, summary = self._label(frame, grasp, result, success)
         finally:
             self.state.pick_bin = chosen
-        poke.extra.update(PokeExtra(carried=carried, approach=self._approach.record()))
+        poke.extra.update(PokeExtra(carried=carried, dropped=self._dropped, approach=self._approach.record()))
         return poke, {**summary, "carried": carried}

@@ -54,6 +54,11 @@ class VacuumFault(DriverError):
     stuck high) or will not let go at the place bin: the cell must pause for a person, never label it."""
 
 
+class ItemHeld(DriverError):
+    """An item is held on the cup, the vacuum on, and the arm cannot take it over a bin to let go of it (a driver
+    error, a protective stop): switching the vacuum off would drop it wherever the arm is. A person decides."""
+
+
 class RecordingError(DriverError):
     """A recording to replay is missing, corrupt or of the wrong kind."""
 

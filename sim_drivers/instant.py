@@ -58,6 +58,7 @@ class InstantWorld:
         self.n_items = n_items
         self.bins = {"A": bins["A"], "B": bins["B"]}
         self.items: dict[str, list[BoxItem]] = {"A": [], "B": []}
+        self.fallen: list[BoxItem] = []  # items let go of outside both bins: on the table or the floor, lost
         self.reset_bins("A", seed)
 
     def reset_bins(self, pick_bin: str = "A", seed: int | None = None) -> None:
@@ -268,9 +269,15 @@ class InstantGripper(Gripper):
 
     def vacuum_off(self) -> None:
         if self.arm.held is not None:  # release over whichever bin the tool is above
-            to = self.arm.world.bin_at(*self.arm.pose[:2, 3])
+            world, box = self.arm.world, self.arm.held
+            to = world.bin_at(*self.arm.pose[:2, 3])
             if to:
-                self.arm.world.move_item(self.arm.held, to)
+                world.move_item(box, to)
+            else:  # it falls between the bins: out of both
+                for items in world.items.values():
+                    if box in items:
+                        items.remove(box)
+                world.fallen.append(box)
             self.arm.held = None
         self.on, self.sealed, self._box, self._seal_at = False, False, None, None
 

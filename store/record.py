@@ -43,6 +43,7 @@ class PokeExtra(TypedDict, total=False):
 
     approach: dict[str, Any] | None  # the approach the descent took (`cell.approach.Approach.record()`), or None
     carried: bool  # an item came out of the pick bin
+    dropped: bool  # carried, and its seal was lost before the place bin (it fell between the bins)
     interrupted: str  # the error that stopped the cell after a timed-out descent was labelled
 
 

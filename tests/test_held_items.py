@@ -1,0 +1,124 @@
+"""Held items (issue 25, 4): an item on the cup is let go of only over a bin, and a drop on the carry is recorded."""
+
+import numpy as np
+import pytest
+
+from drivers.base import Disconnected, ItemHeld, SafetyViolation
+
+
+def carrying(loop) -> bool:
+    return loop.hw.gripper.has_seal() and loop.hw.arm.held is not None
+
+
+def fail_mid_carry(loop, fail_after_half: bool, fail_every_move_after: bool = False):
+    """The arm's carry (a sideways move with an item on the cup) stops half way with a driver error; with
+    `fail_every_move_after`, every later motion fails too (the arm cannot move at all)."""
+    arm = loop.hw.arm
+    move_to, move_joints = arm.move_to, arm.move_joints
+    state = {"failed": False}
+
+    def faulty_move_to(pose, speed, acceleration):
+        if state["failed"] and fail_every_move_after:
+            raise Disconnected("the controller is gone")
+        start = arm.pose[:3, 3]
+        sideways = np.linalg.norm(pose[:2, 3] - start[:2]) > 0.05
+        if carrying(loop) and sideways and not state["failed"]:
+            half = pose.copy()
+            half[:3, 3] = (start + pose[:3, 3]) / 2 if fail_after_half else start
+            move_to(half, speed, acceleration)
+            state["failed"] = True
+            raise Disconnected("the network dropped mid-carry")
+        move_to(pose, speed, acceleration)
+
+    def faulty_move_joints(q, speed, acceleration):
+        if state["failed"] and fail_every_move_after:
+            raise Disconnected("the controller is gone")
+        move_joints(q, speed, acceleration)
+
+    arm.move_to, arm.move_joints = faulty_move_to, faulty_move_joints
+    return state
+
+
+def poke_until_the_fault(loop, state):
+    for _ in range(40):
+        try:
+            loop.attempt()
+        except Disconnected:
+            assert state["failed"]
+            return
+    pytest.fail("no carry in 40 pokes")
+
+
+def test_a_driver_error_mid_carry_puts_the_item_down_over_a_bin(loop):
+    world = loop.hw.arm.world
+    n = sum(len(v) for v in world.items.values())
+    state = fail_mid_carry(loop, fail_after_half=True)
+    poke_until_the_fault(loop, state)
+    x, y = loop.hw.arm.pose[:2, 3]
+    assert world.bin_at(x, y) is None and carrying(loop)  # stopped between the bins, the item on the cup
+    loop.park()  # what the daemon does on a driver error
+    assert world.fallen == [] and sum(len(v) for v in world.items.values()) == n  # into a bin, not on the floor
+    assert not loop.hw.gripper.has_seal() and not loop.holding
+    put = [k for e, k in loop.events if e == "put_down"]
+    assert put and put[-1]["bin"] == loop.state.place_bin
+
+
+def test_an_arm_that_cannot_move_keeps_the_vacuum_on_and_says_so(loop):
+    world = loop.hw.arm.world
+    state = fail_mid_carry(loop, fail_after_half=True, fail_every_move_after=True)
+    poke_until_the_fault(loop, state)
+    with pytest.raises(ItemHeld, match="an item is held on the cup .* with the vacuum on"):
+        loop.park()
+    assert carrying(loop) and world.fallen == []  # still on the cup, for a person to take off
+    assert any(e == "item_held" for e, _ in loop.events)
+
+
+def test_a_refused_carry_releases_the_item_back_over_the_pick_bin(loop):
+    """A safety refusal of the carry itself (the guard stopped it before it began): back over the pick bin."""
+    world = loop.hw.arm.world
+    arm = loop.hw.arm
+    move_to = arm.move_to
+
+    def refuse_the_carry(pose, speed, acceleration):
+        if carrying(loop) and world.bin_at(*pose[:2, 3]) == loop.state.place_bin:
+            raise SafetyViolation("move_to: refused")
+        move_to(pose, speed, acceleration)
+
+    arm.move_to = refuse_the_carry
+    for _ in range(40):
+        try:
+            loop.attempt()
+        except SafetyViolation:
+            break
+    else:
+        pytest.fail("no carry in 40 pokes")
+    loop.park()
+    assert world.fallen == [] and not loop.hw.gripper.has_seal()
+    assert [k for e, k in loop.events if e == "put_down"][-1]["bin"] == loop.state.pick_bin
+
+
+def test_a_vacuum_lost_mid_carry_is_recorded_as_a_drop(loop):
+    arm, grip = loop.hw.arm, loop.hw.gripper
+    move_to = arm.move_to
+
+    def leaky(pose, speed, acceleration):
+        sideways = np.linalg.norm(pose[:2, 3] - arm.pose[:2, 3]) > 0.05
+        move_to(pose, speed, acceleration)
+        if carrying(loop) and sideways:  # the seal gives on the way: the item falls off the cup
+            arm.world.fallen.append(arm.held)
+            arm.held, grip.sealed = None, False
+
+    arm.move_to = leaky
+    for _ in range(40):
+        if (rec := loop.attempt()) is not None and rec["carried"]:
+            break
+    loop.writer.flush()
+    last = list(loop.store.records())[-1]
+    assert last.extra["carried"] is True and last.extra["dropped"] is True
+    assert any(e == "dropped" for e, _ in loop.events)
+    arm.move_to = move_to
+    for _ in range(40):
+        if (rec := loop.attempt()) is not None and rec["carried"]:
+            break
+    loop.writer.flush()
+    assert list(loop.store.records())[-1].extra["dropped"] is False  # a carry that arrived
