@@ -564,6 +564,8 @@ class PickLoop:
         self._dropped = False
         if carried:
             self.limits.holding = True  # from here on the guard keeps the item clear of the rims too
+            held = g.held_mass()
+            self.arm.hold_mass(self.cfg.gripper.item_mass_kg if held is None else held)
             target = self.travel_pose(*self.bin_centre(self.state.place_bin)[:2])
             watch = self._carry_watch(target)
             if watch is None:
@@ -584,13 +586,14 @@ class PickLoop:
         must read gone within `gripper.release_timeout_s` before the arm leaves (VacuumFault otherwise)."""
         g, gc = self.hw.gripper, self.cfg.gripper
         g.vacuum_off()
-        self.limits.holding = False
         if gc.blowoff_output is not None:
             g.blow_off(gc.release_s)
-        if not g.wait_seal(gc.release_timeout_s, sealed=False):
+        if not g.wait_seal(gc.release_timeout_s, sealed=False):  # still held, perhaps: the guard keeps minding it
             raise VacuumFault(f"the seal still reads {gc.release_timeout_s:g} s after releasing over bin "
                               f"{bin_name} (an item stuck on the cup, or the vacuum switch stuck high): "
                               "check the cup and the switch, then `cell resume`")
+        self.limits.holding = False
+        self.arm.hold_mass(0.0)
 
     def _label(self, frame: Frame, grasp: Grasp, result, success: bool) -> tuple[Poke, dict[str, Any]]:
         """The paper's tuple, and a summary for the log: FK of the joint angles at contact gives the label,

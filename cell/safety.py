@@ -207,6 +207,13 @@ class SafeArm(Arm):
     def recover(self) -> None:
         self.arm.recover()
 
+    def hold_mass(self, kg: float) -> None:
+        self.arm.hold_mass(kg)
+
+    @property
+    def held_kg(self) -> float:
+        return self.arm.held_kg
+
     def move_to(self, pose: np.ndarray, speed: float, acceleration: float) -> None:
         pose = np.asarray(pose, float)
         if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):

@@ -239,6 +239,14 @@ class Arm(_Device):
         """TCP wrench (Fx, Fy, Fz, Tx, Ty, Tz); arms without a sensor return zeros."""
         return np.zeros(6)
 
+    held_kg: float = 0.0  # the held item's mass, in the payload beside the tool's (hold_mass)
+
+    def hold_mass(self, kg: float) -> None:
+        """A held item of `kg` hangs on the tool: the payload is the tool's plus it, until `hold_mass(0)` after the
+        release (a payload that leaves it out reads as a force, and the controller's limits are off by it). An arm
+        without a payload model (kinematic sims) only remembers it."""
+        self.held_kg = float(kg)
+
 
 class Gripper(_Device):
     seal_latency_s: float = 0.0  # from the cup sealing to has_seal() reading it (config gripper.seal_latency_s)
@@ -258,6 +266,11 @@ class Gripper(_Device):
 
     def force(self) -> float | None:
         """Contact force from a sensor in the tool (N), or None where there is none."""
+        return None
+
+    def held_mass(self) -> float | None:
+        """The mass (kg) of the item the cup holds, where the gripper knows it (a simulated cup); None where it
+        cannot tell (a real cup: the loop takes gripper.item_mass_kg)."""
         return None
 
     def wait_seal(self, timeout: float, sealed: bool = True) -> bool:

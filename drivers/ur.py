@@ -142,6 +142,13 @@ class URArm(Arm):
     def close(self) -> None:
         self._conn.close()
 
+    def hold_mass(self, kg: float) -> None:
+        """The held item's mass into the controller's payload (set again with the tool after every upload)."""
+        super().hold_mass(kg)
+        self._conn.held_kg = self.held_kg
+        self._conn.require("hold_mass", control=True)
+        self._conn.apply_payload()
+
     # ----------------------------------------------------------------------------------- state
     def _recv(self, what: str):
         self._conn.require(what)

@@ -157,6 +157,7 @@ class URConnection:
         self.host, self.frequency, self.retries, self.backoff = host, float(frequency), int(retries), backoff
         self.with_control, self.tcp_offset, self.holdoff = control, tcp_offset, float(holdoff)
         self.payload = payload  # (kg, [cog x y z]) set with the TCP after every upload, or None
+        self.held_kg = 0.0  # a held item's mass, added to the payload's (URArm.hold_mass)
         self.upper_range = bool(upper_range)  # ur_rtde's registers 24-47 instead of 0-23
         self.robot_model = robot_model  # checked against the dashboard's `get robot model` when given
         self.installation_tcp: list[float] | None = None  # what a fresh program started with (read at connect)
@@ -300,10 +301,15 @@ class URConnection:
         read the TCP back."""
         if self.tcp_offset is not None:
             self.call("setTcp", self.control.setTcp, [float(v) for v in self.tcp_offset])
-        if self.payload is not None:
-            mass, cog = self.payload
-            self.call("setPayload", self.control.setPayload, float(mass), [float(v) for v in cog])
+        self.apply_payload()
         self.verify_tool("after setting it")
+
+    def apply_payload(self) -> None:
+        """The tool's payload plus a held item's (`held_kg`, at the tool's centre of gravity: the item hangs
+        under the cup, near the tool's axis), on the running program."""
+        if self.payload is not None or self.held_kg:
+            mass, cog = self.payload if self.payload is not None else (0.0, (0.0, 0.0, 0.0))
+            self.call("setPayload", self.control.setPayload, float(mass) + self.held_kg, [float(v) for v in cog])
 
     def verify_tool(self, when: str = "before a motion", reapply: bool = False) -> None:
         """The program's TCP must be ours: refuse to move otherwise (every pose would be off by the

@@ -201,6 +201,12 @@ class SimGripper(Gripper):
     def force(self) -> float | None:
         return float(self.contact_force)
 
+    def held_mass(self) -> float | None:
+        """The simulated cup knows what it holds."""
+        if self.sealed_on is None or self.sealed_on < 0:
+            return None
+        return float(self.world.items[self.sealed_on].mass)
+
 
 class SimArm(Arm):
     """`safety` is the limits the controller enforces (the cell's `safety:` section: workspace, speeds,

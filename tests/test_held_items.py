@@ -122,3 +122,36 @@ def test_a_vacuum_lost_mid_carry_is_recorded_as_a_drop(loop):
             break
     loop.writer.flush()
     assert list(loop.store.records())[-1].extra["dropped"] is False  # a carry that arrived
+
+
+def test_the_held_items_mass_is_in_the_payload_while_it_is_held(loop):
+    """The instant cup cannot weigh its item: gripper.item_mass_kg goes into the payload from the lift to the release."""
+    arm = loop.hw.arm
+    move_to, seen = arm.move_to, []
+
+    def watch(pose, speed, acceleration):
+        seen.append((carrying(loop), arm.held_kg))
+        move_to(pose, speed, acceleration)
+
+    arm.move_to = watch
+    for _ in range(40):
+        if (rec := loop.attempt()) is not None and rec["carried"]:
+            break
+    assert (True, loop.cfg.gripper.item_mass_kg) in seen  # the carry
+    assert all(kg == 0.0 for held, kg in seen if not held)  # every move without an item: the tool alone
+    assert arm.held_kg == 0.0
+
+
+def test_the_simulated_cup_knows_its_items_mass():
+    from sim_drivers.sim_robot import SimGripper
+
+    class World:
+        items = [type("Item", (), {"mass": 0.37})()]
+
+    g = SimGripper.__new__(SimGripper)
+    g.world, g.sealed_on = World(), None
+    assert g.held_mass() is None
+    g.sealed_on = 0
+    assert g.held_mass() == pytest.approx(0.37)
+    g.sealed_on = -1  # sealed on a bin's floor: nothing held
+    assert g.held_mass() is None
