@@ -327,6 +327,7 @@ class Daemon:
             if self.hw.arm.is_protective_stopped():
                 self.log("recover")
                 self.loop.recover()  # the next motion is a joint move home, the run's first again
+            self.loop.put_down()  # a held item over a bin first: the cell does not run on with it on the cup
             self._park()
         except DriverError as exc:
             self._set_state(DaemonState.PAUSED, f"cannot resume: {exc}")
@@ -341,6 +342,10 @@ class Daemon:
 
     def _set_state(self, state: DaemonState, fault: str | None) -> None:
         state = self._check_transition(state)
+        if state == DaemonState.PAUSED and self.loop.holding and fault and "held on the cup" not in fault:
+            # a fault that stopped a carry (a protective stop, a park that could not put the item down)
+            fault += (". An item is held on the cup with the vacuum on: take it off by hand, or clear the cause "
+                      "and `cell resume` (the cell puts it down over a bin)")
         self.state, self.fault = state, fault
         self.log("state", state=state, reason=fault)
         self._publish(force=True)

@@ -155,3 +155,52 @@ def test_the_simulated_cup_knows_its_items_mass():
     assert g.held_mass() == pytest.approx(0.37)
     g.sealed_on = -1  # sealed on a bin's floor: nothing held
     assert g.held_mass() is None
+
+
+def test_a_protective_stop_mid_carry_holds_the_item_until_a_person_resumes(tmp_path):
+    """Through the daemon: the stop pauses the cell with the item on the cup (vacuum on) and says so; `cell resume`
+    recovers and puts it down over a bin before the cell runs on."""
+    import os
+    import threading
+
+    from cell.config import load_config
+    from cell.control import request
+    from cell.daemon import Daemon
+    from cell.hardware import build_hardware
+    from conftest import instant_dict, wait_for, write_config
+    from drivers.base import ProtectiveStop
+
+    cfg = load_config(write_config(tmp_path, instant_dict(tmp_path / "data")))
+    hw = build_hardware(cfg)
+    arm, world = hw.arm, hw.arm.world
+    move_to, stopped = arm.move_to, []
+
+    def stop_mid_carry(pose, speed, acceleration):
+        start = arm.pose[:3, 3]
+        if hw.gripper.has_seal() and arm.held is not None and np.linalg.norm(pose[:2, 3] - start[:2]) > 0.05 \
+                and not stopped:
+            half = pose.copy()
+            half[:3, 3] = (start + pose[:3, 3]) / 2
+            move_to(half, speed, acceleration)
+            stopped.append(half[:3, 3])
+            arm.stopped = True
+            raise ProtectiveStop("protective stop (injected mid-carry)")
+        move_to(pose, speed, acceleration)
+
+    arm.move_to = stop_mid_carry
+    d = Daemon(cfg, hardware=hw, status_stream=open(os.devnull, "w"))
+    t = threading.Thread(target=d.run, daemon=True)
+    t.start()
+    try:
+        wait_for(lambda: d.state == "paused", what="paused by the stop mid-carry")
+        reason = request(d.data_dir, "status")["reason"]
+        assert "protective stop" in reason and "item is held on the cup with the vacuum on" in reason
+        assert hw.gripper.has_seal() and arm.held is not None and world.fallen == []
+        assert world.bin_at(*stopped[0][:2]) is None  # it stopped between the bins
+        request(d.data_dir, "resume")
+        wait_for(lambda: d.state == "running" and d.session_picks >= 2, what="running again")
+        assert world.fallen == [] and not d.loop.holding
+    finally:
+        request(d.data_dir, "stop")
+        t.join(10)
+    assert world.fallen == []
