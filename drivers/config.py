@@ -245,6 +245,10 @@ class URGripperSection(GripperSection):
     seal_threshold: float = Field(default=0.6, gt=0, le=1)  # vacuum fraction that counts as a seal
     tool_input: bool = True  # vacuum_input is a tool digital input (True) or a standard one (False)
     vacuum_analog_full_scale: float = Field(default=10.0, gt=0, le=30)  # sensor volts at full vacuum
+    # Polarity of the wiring: a valve that opens when its output is low (a normally-open valve on a relay that
+    # inverts), and a vacuum switch whose input is low at seal (a normally-closed contact, PNP/NPN the other way).
+    valve_active_low: bool = False
+    vacuum_input_active_low: bool = False
 
     @model_validator(mode="after")
     def _blowoff_wiring(self) -> URGripperSection:

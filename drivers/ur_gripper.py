@@ -30,7 +30,8 @@ class URGripper(Gripper):
 
     def __init__(self, connection: URConnection, valve_output: int = 0, tool_output: bool = True,
                  vacuum_input: int = 0, tool_input: bool = True, analog_input: int | None = None,
-                 analog_full_scale: float = 10.0, seal_threshold: float = 0.6, blowoff_output: int | None = None):
+                 analog_full_scale: float = 10.0, seal_threshold: float = 0.6, blowoff_output: int | None = None,
+                 valve_active_low: bool = False, input_active_low: bool = False):
         if tool_output and valve_output > 1:
             raise ValueError(f"gripper.valve_output: the tool has digital outputs 0 and 1, got {valve_output}")
         if blowoff_output is not None and (blowoff_output == valve_output or (tool_output and blowoff_output > 1)):
@@ -44,6 +45,7 @@ class URGripper(Gripper):
         self.blowoff_output = blowoff_output
         self._in_bit = vacuum_input + (16 if tool_input else 0)
         self.analog_input, self.full_scale, self.threshold = analog_input, analog_full_scale, seal_threshold
+        self.valve_active_low, self.input_active_low = bool(valve_active_low), bool(input_active_low)
 
     @classmethod
     def from_config(cls, g: URGripperSection, arm: ConnectedArm) -> URGripper:
@@ -51,7 +53,8 @@ class URGripper(Gripper):
         connections to the controller (the tool IO is the arm's)."""
         conn = arm.connection
         grip = cls(conn, g.valve_output, g.tool_output, g.vacuum_input, g.tool_input, g.vacuum_analog_input,
-                   g.vacuum_analog_full_scale, g.seal_threshold, g.blowoff_output)
+                   g.vacuum_analog_full_scale, g.seal_threshold, g.blowoff_output, g.valve_active_low,
+                   g.vacuum_input_active_low)
         grip.seal_latency_s = float(g.seal_latency_s)
         return grip
 
@@ -81,7 +84,11 @@ class URGripper(Gripper):
         raise DriverError(f"the {valve} output did not switch {'on' if on else 'off'} (digital output bit {bit})")
 
     def _set_valve(self, on: bool) -> None:
-        self._set_output(self.valve_output, on, "vacuum_on" if on else "vacuum_off")
+        self._set_output(self.valve_output, on != self.valve_active_low, "vacuum_on" if on else "vacuum_off")
+
+    def _switch(self) -> bool:
+        """The vacuum switch reads a seal (its input high, or low where gripper.vacuum_input_active_low)."""
+        return bool(self._conn.receive.getDigitalInState(self._in_bit)) != self.input_active_low
 
     def vacuum_on(self) -> None:
         self._set_valve(True)
@@ -106,17 +113,17 @@ class URGripper(Gripper):
         c = self._conn
         c.require("vacuum_level")
         if self.analog_input is None:
-            return 1.0 if c.receive.getDigitalInState(self._in_bit) else 0.0
+            return 1.0 if self._switch() else 0.0
         volts = c.receive.getStandardAnalogInput0() if self.analog_input == 0 else c.receive.getStandardAnalogInput1()
         return float(np.clip(volts / self.full_scale, 0.0, 1.0))
 
     def has_seal(self) -> bool:
         if self.analog_input is None:
             self._conn.require("has_seal")
-            return bool(self._conn.receive.getDigitalInState(self._in_bit))
+            return self._switch()
         return self.vacuum_level() >= self.threshold
 
     def valve_open(self) -> bool:
-        """The valve output as the controller reports it (on: the vacuum generator is blowing)."""
+        """The valve as the controller reports its output (open: the vacuum generator is blowing)."""
         self._conn.require("valve_open")
-        return bool(self._conn.receive.getDigitalOutState(self._out_bit))
+        return bool(self._conn.receive.getDigitalOutState(self._out_bit)) != self.valve_active_low

@@ -70,6 +70,7 @@ def build_emulator(cfg=None, host: str = "127.0.0.1", holdoff: float | None = No
     arm = EmulatedArm(cfg.robot.model, factory, a.home_q, world_model, g.cup_diameter / 2,
                       g.compression, vacuum_rise_s=cfg.sim.vacuum_rise_s)
     wiring = VacuumWiring(g.valve_output, g.tool_output, g.vacuum_input, g.tool_input, g.vacuum_analog_input,
-                          g.vacuum_analog_full_scale, g.seal_threshold, g.blowoff_output)
+                          g.vacuum_analog_full_scale, g.seal_threshold, g.blowoff_output, g.valve_active_low,
+                          g.vacuum_input_active_low)
     return emulator(arm, wiring, a.protective_stop_holdoff_s, host=host, holdoff=holdoff, time_scale=time_scale,
                     ports={"admin": a.emulator_port, **(ports or {})})

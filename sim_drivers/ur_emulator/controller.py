@@ -58,6 +58,8 @@ class VacuumWiring:
     analog_full_scale: float = 10.0  # V at full vacuum
     seal_threshold: float = 0.6
     blowoff_output: int | None = None  # a blow-off valve on the suction valve's bank, if fitted
+    valve_active_low: bool = False  # the valve opens with its output low
+    switch_active_low: bool = False  # the vacuum switch's input is low at seal (a normally-closed contact)
 
 
 def dashboard_model(model: str) -> str:
@@ -293,18 +295,20 @@ class Controller:
         return i is not None and bool((self.tool_do if w.tool_output else self.std_do) >> i & 1)
 
     def _valve(self) -> bool:
-        return self._output(self.wiring.valve_output)
+        return self._output(self.wiring.valve_output) != self.wiring.valve_active_low
 
     def _sense(self) -> None:
         w = self.wiring
         # A stuck switch (welded contact, dirt in the sensor port) reads the same whatever the vacuum does;
         # an analog sensor beside it still reads the real vacuum.
-        sealed = self.arm.vacuum >= w.seal_threshold if self.switch_stuck is None else self.switch_stuck
+        sealed = self.arm.vacuum >= w.seal_threshold
+        # the input's level: a stuck switch holds its level (high or low) whatever its polarity
+        high = sealed != w.switch_active_low if self.switch_stuck is None else self.switch_stuck
         bit = 1 << w.vacuum_input
         if w.tool_input:
-            self.tool_di = (self.tool_di | bit) if sealed else (self.tool_di & ~bit)
+            self.tool_di = (self.tool_di | bit) if high else (self.tool_di & ~bit)
         else:
-            self.std_di = (self.std_di | bit) if sealed else (self.std_di & ~bit)
+            self.std_di = (self.std_di | bit) if high else (self.std_di & ~bit)
         if w.analog_input is not None:
             self.analog_in[w.analog_input] = self.arm.vacuum * w.analog_full_scale
 
