@@ -43,7 +43,7 @@ arm:
   payload_kg: 0.4             # the tool's mass (weigh it): set with the TCP after every script upload
   payload_cog: [0.0, 0.0, 0.06]  # the tool's centre of gravity in the flange frame (m)
   use_upper_range_registers: false  # true when EtherNet/IP, PROFINET or MODBUS holds RTDE input registers 0-23
-  home_q: [2.8409, -1.6955, 1.9129, -1.7882, -1.5708, -1.8715]  # a safe configuration above the bins
+  home_q: [2.8409, -1.6955, 1.9129, -1.7882, -1.5708, -1.8715]  # tool down 0.25 m above the middle of the bins
   camera_clear: {q: [2.5792, -2.1569, 1.6714, -1.0853, -1.5708, -2.1332]}  # where every capture is taken: tool
                               # folded back over the base, out of the camera's view (or {pose: {xyz, rpy}})
   capture_ahead: true         # capture at the place bin after a carry when the arm is out of the pick bin's view
@@ -63,6 +63,10 @@ gripper:
   blowoff_output: null        # or: the digital output (same bank as valve_output) of a blow-off valve
   release_s: 0.1              # with a blow-off: how long it blows after the suction valve closes
   release_timeout_s: 0.5      # the seal must read gone this soon after release, or the cell pauses
+  valve_active_low: false     # true: the suction valve opens with its output low (an inverting relay)
+  vacuum_input_active_low: false  # true: the vacuum switch's input is low at seal (a normally-closed contact)
+  max_item_height: 0.06       # the most a held item hangs below the cup (m): the guard keeps it over the rims
+  item_mass_kg: 0.5           # a held item's mass (the heaviest you pick): added to the payload while it is held
 
 robot:
   model: ur5e                 # ur5e | ur10e | ur5 (Universal Robots' DH) or a URDF path
@@ -78,7 +82,7 @@ bins:                         # inner floor centre and inner size (x, y, z) of e
     size: [0.30, 0.34, 0.12]
 
 safety:                       # enforced in one place (cell/safety.py) before any command reaches the arm
-  workspace: {min: [0.20, -0.42, -0.005], max: [0.72, 0.42, 0.60]}  # box the tooltip must stay inside
+  workspace: {min: [0.20, -0.42, -0.005], max: [0.72, 0.42, 0.60]}  # box the tooltip stays in (check-config: within reach)
   max_speed: 0.5              # tool speed limit (m/s)
   max_acceleration: 1.5       # tool acceleration limit (m/s^2)
   max_joint_speed: 1.0        # joint speed limit (rad/s)
@@ -86,6 +90,9 @@ safety:                       # enforced in one place (cell/safety.py) before an
   clearance: 0.08             # travel height above the highest bin rim (m)
   max_force: 60.0             # the highest contact force threshold allowed (N)
   max_approach_speed: 0.25    # speed limit of the depth-guided approach's fast part, a guarded descent (m/s)
+  max_joint_acceleration: 1.5 # joint moves' acceleration limit (rad/s^2); their tool speed keeps to max_speed
+  max_wrist_turn: 1.5708      # the most wrist 3 may turn in one joint move (rad): the hose wraps round the wrist
+  tool_down_tolerance: 0.05   # home_q and camera_clear hold the tool this close to tool-down (rad)
 
 policy:
   kind: random                # random (the paper's) | above_floor (favours pixels the sensor sees above the floor)
