@@ -204,3 +204,20 @@ def test_a_protective_stop_mid_carry_holds_the_item_until_a_person_resumes(tmp_p
         request(d.data_dir, "stop")
         t.join(10)
     assert world.fallen == []
+
+
+def test_the_guard_keeps_a_held_item_over_the_rims(instant_config):
+    """The tooltip alone may cross between the bins just over the rims; with an item hanging gripper.max_item_height
+    below the cup it may not, and over a bin it may go down into it."""
+    from cell.safety import SafetyLimits
+
+    lim = SafetyLimits(instant_config)
+    h = instant_config.gripper.max_item_height
+    low = lim.rim_z + h / 2  # the tooltip over the rim, the item's bottom under it
+    a, b = np.array([0.45, -0.2, low]), np.array([0.45, 0.2, low])
+    lim.check_segment(a, b, "carry")  # nothing held: fine
+    lim.holding = True
+    with pytest.raises(SafetyViolation, match="held item .* below the bins' rim"):
+        lim.check_segment(a, b, "carry")
+    lim.check_segment(np.array([0.45, 0.2, lim.travel_z]), np.array([0.45, 0.2, 0.05]), "into the place bin")
+    lim.check_segment(np.array([0.45, -0.2, lim.travel_z]), np.array([0.45, 0.2, lim.travel_z]), "carry at travel height")
