@@ -223,7 +223,9 @@ def test_hand_eye_finds_where_the_emulators_camera_truly_is(emu, cfg, cfg_path, 
     path = edited(cfg_path, tmp_path / "cell.yaml", {})
     truth = true_T_base_cam(cfg)
     assert pose_error(cfg.camera.T_base_cam.matrix(), truth)[0] > 20  # the configured pose is that far off
-    rc = main(["calibrate", "hand-eye", "--config", str(path), *BOARD, "--stations", "8", "--yes", "--out", str(tmp_path / "r")])
+    # the board beside the tool at home, not beyond it: the far side of home is the edge of the reachable workspace
+    rc = main(["calibrate", "hand-eye", "--config", str(path), *BOARD, "--board-offset", "0", "0.14", "0", "--stations", "8",
+               "--yes", "--out", str(tmp_path / "r")])
     cap = capsys.readouterr()
     print(cap.out, cap.err)
     assert rc == 0

@@ -117,9 +117,10 @@ def board_stations(c: HandEyeSession, spec, offset, n: int, seed: int = 0, tries
     """`n` stations for the tool-held board: board centres spread over the image at three heights above the
     bins, the tool tilted 12-35 deg about base x and y (the signs cycling, so rotations span both axes) and
     turned so that the board sits on the far side of the tool from the robot's base (the arm behind it), each
-    reachable (IK within the joint limits, near the previous station's joints), safe along the joint path
-    from the previous one, in view and facing the camera."""
-    from cell.loop import TOOL_DOWN
+    reachable (IK within the joint limits, near the previous station's joints, wrist 3 within safety.max_wrist_turn
+    of the previous station's and of home's), safe along the joint path from the previous one, in view and facing
+    the camera."""
+    from cell.safety import TOOL_DOWN
     from kinematics import make_transform
     from kinematics.transforms import rpy_to_matrix
 
@@ -154,7 +155,9 @@ def board_stations(c: HandEyeSession, spec, offset, n: int, seed: int = 0, tries
             continue
         seeds = [q_prev] + [q_prev + d * np.eye(6)[5] for d in (np.pi, -np.pi)]
         q = _ik(c.robot, T, seeds)
-        if q is None or not _path_safe(q_prev, q, T_tool_board, spec, c) or not _path_safe(q, home, T_tool_board, spec, c):
+        if q is None or max(abs(q[5] - q_prev[5]), abs(q[5] - home[5])) > lim.s.max_wrist_turn:
+            continue  # unreachable, or a wrist-3 turn SafeArm.move_joints refuses (safety.max_wrist_turn)
+        if not _path_safe(q_prev, q, T_tool_board, spec, c) or not _path_safe(q, home, T_tool_board, spec, c):
             continue
         out.append(Station(q, c.robot.fk(q)))
         q_prev = q
