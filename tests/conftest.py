@@ -213,3 +213,38 @@ def emulator_fixtures(time_scale: float = 2.0, extra: tuple[str, ...] = (), sett
         em.stop()
 
     return cfg, emu
+
+
+# ------------------------------------------------------------------ helpers several test modules share
+def cli(*args, timeout: float = 90):
+    """`python -m cell.cli ARGS` from the repository root, its output captured as text."""
+    return subprocess.run([sys.executable, "-m", "cell.cli", *map(str, args)], capture_output=True, text=True,
+                          cwd=ROOT, timeout=timeout)
+
+
+def daemon_status(data_dir: Path, **kw) -> dict:
+    """The `status` reply of the daemon writing `data_dir`, over its control socket (ControlError if none answers)."""
+    from cell.control import request
+    return request(data_dir, "status", **kw)
+
+
+def mount_tmpfs(tmp_path: Path, size: str):
+    """A small real filesystem of our own (tmpfs of `size`, e.g. "3m") under `tmp_path`, for full-disk and
+    read-only tests (for a fixture to yield from); skipped where this process may not mount (CI and the dev
+    machines run as root and may)."""
+    mnt = tmp_path / "mnt"
+    mnt.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mnt)],
+                      capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a tmpfs here")
+    yield mnt
+    subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
+
+def pose_error(A, B) -> tuple[float, float]:
+    """(mm, deg) between two 4x4 poses."""
+    import numpy as np
+
+    from kinematics import matrix_to_rotvec
+    return (float(np.linalg.norm(A[:3, 3] - B[:3, 3]) * 1e3),
+            float(np.degrees(np.linalg.norm(matrix_to_rotvec(A[:3, :3].T @ B[:3, :3])))))

@@ -17,10 +17,10 @@ import pytest
 
 from cell.cli import main
 from cell.config import load_config
-from conftest import ROOT, emulator_fixtures
+from conftest import ROOT, emulator_fixtures, pose_error
 from conftest import printed_number as _num
 from conftest import printed_vector as _vec
-from kinematics import CameraModel, build_robot, contact_to_pixel, invert_transform, matrix_to_rotvec, pose_from_xyz_rpy, transform_points
+from kinematics import CameraModel, build_robot, contact_to_pixel, invert_transform, pose_from_xyz_rpy, transform_points
 from kinematics.handeye import pose_to_xyz_rpy
 from settings.yaml_edit import edited_text
 
@@ -71,12 +71,6 @@ def home(emu):
     """The emulated arm at arm.home_q, standing still, nothing in the cup, no board."""
     emu.admin("board", detach=True)
     return emu.admin("reset")
-
-
-def pose_error(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:
-    """(mm, deg) between two poses."""
-    return (float(np.linalg.norm(A[:3, 3] - B[:3, 3]) * 1e3),
-            float(np.degrees(np.linalg.norm(matrix_to_rotvec(A[:3, :3].T @ B[:3, :3])))))
 
 
 # -------------------------------------------------------------------------------------------- jog

@@ -13,12 +13,12 @@ from cell.bringup import open_session
 from cell.cli import main
 from cell.commands.jog_cmd import jog_keys, jog_once
 from cell.config import load_config
+from conftest import ROOT
 from conftest import printed_number as _num
 from conftest import printed_vector as _vec
 from drivers.base import SafetyViolation
 from settings.yaml_edit import edited_text
 
-ROOT = Path(__file__).resolve().parents[1]
 HOME_TIP = np.array([0.45, 0.0, 0.25])  # sim.yaml's arm.home_q
 PLACE_CENTRE_PX = (63.5, 33.5)  # the place bin's floor centre (0.45, 0.2, 0) in sim.yaml's camera
 

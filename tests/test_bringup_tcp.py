@@ -11,9 +11,9 @@ import pytest
 from cell.bringup import fit_plane
 from cell.cli import main
 from cell.config import load_config
+from conftest import ROOT
 from settings.yaml_edit import edited_text
 
-ROOT = Path(__file__).resolve().parents[1]
 TRUE_LENGTH = 0.153  # m: the simulated tool, 3 mm longer than the config's 0.15
 COMPRESSION = 0.004  # the config's gripper.compression: the force stop squeezes the cup this much
 

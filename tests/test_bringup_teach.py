@@ -10,11 +10,11 @@ import pytest
 
 from cell.cli import main
 from cell.config import load_config
+from conftest import ROOT
 from kinematics import build_robot, pose_from_xyz_rpy
 from settings.yaml_edit import edited_text
 from sim_drivers.ur_emulator.admin import AdminError
 
-ROOT = Path(__file__).resolve().parents[1]
 R_CUP = 0.017  # the configs' cup_diameter / 2
 
 

@@ -17,11 +17,11 @@ import pytest
 
 from cell.cli import main
 from cell.config import load_config
-from kinematics import CameraModel, contact_to_pixel, matrix_to_rotvec, pose_from_xyz_rpy
+from conftest import ROOT, pose_error
+from kinematics import CameraModel, contact_to_pixel, pose_from_xyz_rpy
 from kinematics.handeye import pose_to_xyz_rpy
 from settings.yaml_edit import edited_text
 
-ROOT = Path(__file__).resolve().parents[1]
 # The camera's mounting error, in its own optical frame: ~27 mm and ~3 deg off its configured pose.
 MOUNT_ERROR = pose_from_xyz_rpy([0.02, -0.015, 0.01], [0.03, -0.02, 0.04])
 BOARD = ["--squares", "6", "5", "--square", "0.04", "--marker", "0.03"]  # 24 x 20 cm, seen from ~0.5 m
@@ -44,12 +44,6 @@ def true_T_base_cam(path: Path) -> np.ndarray:
     """Where the simulated camera of this config truly is: what its SimCamera renders from."""
     from sim_drivers.build import build_sim_cell
     return build_sim_cell(load_config(path)).camera.T_base_cam
-
-
-def pose_error(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:
-    """(mm, deg) between two poses."""
-    return (float(np.linalg.norm(A[:3, 3] - B[:3, 3]) * 1e3),
-            float(np.degrees(np.linalg.norm(matrix_to_rotvec(A[:3, :3].T @ B[:3, :3])))))
 
 
 @pytest.fixture(scope="module")

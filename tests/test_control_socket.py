@@ -7,8 +7,6 @@ instant drivers. Every wait is bounded by a socket timeout, so a jammed server f
 import json
 import os
 import socket
-import subprocess
-import sys
 import threading
 import time
 
@@ -18,7 +16,7 @@ from cell.config import load_config
 from cell.control import ControlError, ControlServer, request, socket_path
 from cell.daemon import Daemon
 from cell.hardware import build_hardware
-from conftest import ROOT, instant_dict, write_config
+from conftest import cli, instant_dict, wait_for, write_config
 
 FAST = 2.0  # a well-behaved client's request must be answered within this, whatever else is connected
 
@@ -260,15 +258,6 @@ def test_the_client_bounds_what_it_reads(tmp_path):
 
 
 # ------------------------------------------------- item 8: the daemon says why it will not obey
-def wait_for(pred, timeout=20.0, what="condition"):
-    end = time.time() + timeout
-    while time.time() < end:
-        if pred():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
 def state(d):
     return request(d.data_dir, "status", timeout=FAST)["state"]
 
@@ -290,11 +279,6 @@ def daemon(tmp_path):
             pass
         t.join(10)
     assert not t.is_alive()
-
-
-def cli(*args):
-    return subprocess.run([sys.executable, "-m", "cell.cli", *args], capture_output=True, text=True, cwd=ROOT,
-                          timeout=60)
 
 
 def test_pause_and_resume_while_awaiting_a_reset_say_why_not(daemon):

@@ -15,22 +15,13 @@ import pytest
 from cell.config import load_config
 from cell.control import ControlError, request
 from cell.daemon import Daemon
-from conftest import ROOT, daemon_with_a_disk_that_fills, instant_dict, sim_dict, wait_for, write_config
+from conftest import ROOT, cli, daemon_status, daemon_with_a_disk_that_fills, instant_dict, mount_tmpfs, sim_dict, wait_for, write_config
 from store import Store
 
 
 def start(cfg_path, data, *extra):
     return subprocess.Popen([sys.executable, "-m", "cell.cli", "run", "--config", str(cfg_path), "--data", str(data),
                              *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT)
-
-
-def cli(*args, timeout=90):
-    return subprocess.run([sys.executable, "-m", "cell.cli", *map(str, args)], capture_output=True, text=True,
-                          cwd=ROOT, timeout=timeout)
-
-
-def status(data):
-    return request(data, "status")
 
 
 def events(data: Path) -> list[dict]:
@@ -85,17 +76,17 @@ def test_stop_on_a_full_disk_is_refused_while_records_wait_in_memory(tmp_path, m
     t = threading.Thread(target=run, daemon=True)
     t.start()
     try:
-        wait_for(lambda: status(d.data_dir)["picks"] >= 3, what="picks")
+        wait_for(lambda: daemon_status(d.data_dir)["picks"] >= 3, what="picks")
         full.set()
-        wait_for(lambda: (s := status(d.data_dir))["state"] == "paused" and s["queued"] >= 1, what="paused, records held")
+        wait_for(lambda: (s := daemon_status(d.data_dir))["state"] == "paused" and s["queued"] >= 1, what="paused, records held")
         out = cli("stop", "--data", d.data_dir)
         assert out.returncode == 1 and out.stdout == ""
         line = one_error_line(out.stderr)
         assert "disk" in line and "full" in line and "records" in line and "free space" in line, line
         time.sleep(0.3)  # nothing was queued behind the refusal
-        assert t.is_alive() and status(d.data_dir)["state"] == "paused"
+        assert t.is_alive() and daemon_status(d.data_dir)["state"] == "paused"
         full.clear()
-        wait_for(lambda: status(d.data_dir)["state"] == "running", what="resumed by itself")
+        wait_for(lambda: daemon_status(d.data_dir)["state"] == "running", what="resumed by itself")
         out = cli("stop", "--data", d.data_dir)
         assert out.returncode == 0, out.stderr
         t.join(30)
@@ -111,14 +102,7 @@ def test_stop_on_a_full_disk_is_refused_while_records_wait_in_memory(tmp_path, m
 
 @pytest.fixture
 def tmpfs(tmp_path):
-    """A small real filesystem of our own, as in test_store_damage.py; skipped where we may not mount."""
-    mnt = tmp_path / "mnt"
-    mnt.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=8m", "tmpfs", str(mnt)],
-                      capture_output=True).returncode != 0:
-        pytest.skip("cannot mount a tmpfs here")
-    yield mnt
-    subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+    yield from mount_tmpfs(tmp_path, "8m")
 
 
 def fill(path: Path) -> None:
@@ -138,15 +122,15 @@ def test_sigterm_on_a_real_full_disk_waits_for_room_and_loses_nothing(tmp_path, 
     cfg = write_config(tmp_path, instant_dict(data))
     p = start(cfg, data)
     try:
-        wait_for(lambda: status(data)["picks"] >= 2, what="picks")
+        wait_for(lambda: daemon_status(data)["picks"] >= 2, what="picks")
         fill(tmpfs / "filler")
-        wait_for(lambda: (s := status(data))["state"] == "paused" and s["queued"] >= 1, timeout=60,
+        wait_for(lambda: (s := daemon_status(data))["state"] == "paused" and s["queued"] >= 1, timeout=60,
                  what="paused with records held")
         p.send_signal(signal.SIGTERM)
         wait_for(lambda: any(e["event"] == "stop_waits_for_room" for e in events(data)), what="the wait said")
         time.sleep(0.5)
         assert p.poll() is None  # holding them
-        held = status(data)
+        held = daemon_status(data)
         (tmpfs / "filler").unlink()
         assert p.wait(60) == 0, p.stderr.read().decode()
     finally:
@@ -164,28 +148,28 @@ def test_a_daemon_killed_while_awaiting_a_reset_awaits_it_again(tmp_path):
     data = tmp_path / "data"
     p = start(cfg, data)
     try:
-        wait_for(lambda: status(data)["picks"] >= 2, what="picks")
+        wait_for(lambda: daemon_status(data)["picks"] >= 2, what="picks")
         request(data, "reset-bins")
-        wait_for(lambda: status(data)["state"] == "awaiting_reset", what="awaiting reset")
+        wait_for(lambda: daemon_status(data)["state"] == "awaiting_reset", what="awaiting reset")
         os.kill(p.pid, signal.SIGKILL)
         p.wait()
         with Store.open(data, readonly=True) as s:
             n = len(s)
         p = start(cfg, data)
-        s = wait_for(lambda: (s := status(data))["state"] != "starting" and s, what="started")
+        s = wait_for(lambda: (s := daemon_status(data))["state"] != "starting" and s, what="started")
         assert s["state"] == "awaiting_reset" and "bin reset" in s["reason"], s
         for _ in range(10):  # it stays parked: no poke before the operator confirms
             time.sleep(0.05)
-            assert status(data)["state"] == "awaiting_reset" and status(data)["picks"] == 0
+            assert daemon_status(data)["state"] == "awaiting_reset" and daemon_status(data)["picks"] == 0
         with Store.open(data, readonly=True) as st:
             assert len(st) == n
         log = events(data)
         restarted = max(i for i, e in enumerate(log) if e["event"] == "start")
         assert not [e for e in log[restarted:] if e["event"] in ("pick", "home")]  # not even a move home
-        ep = status(data)["episode"]
+        ep = daemon_status(data)["episode"]
         request(data, "confirm-reset")
-        wait_for(lambda: status(data)["picks"] >= 1, what="picking after the confirm")
-        assert status(data)["episode"] >= ep + 1
+        wait_for(lambda: daemon_status(data)["picks"] >= 1, what="picking after the confirm")
+        assert daemon_status(data)["episode"] >= ep + 1
     finally:
         stop_and_wait(p, data)
     # Confirmed: the next start pokes at once.
@@ -202,7 +186,7 @@ def test_an_unreadable_record_of_a_pending_reset_is_taken_as_pending(tmp_path):
     t = threading.Thread(target=d.run, daemon=True)
     t.start()
     try:
-        s = wait_for(lambda: (s := status(d.data_dir))["state"] != "starting" and s, what="started")
+        s = wait_for(lambda: (s := daemon_status(d.data_dir))["state"] != "starting" and s, what="started")
         assert s["state"] == "awaiting_reset" and "unreadable" in s["reason"] and s["picks"] == 0
     finally:
         request(d.data_dir, "stop")
@@ -222,7 +206,7 @@ def test_a_command_that_timed_out_is_withdrawn(tmp_path, cmd):
     data = tmp_path / "data"
     p = start(cfg, data)
     try:
-        wait_for(lambda: status(data)["picks"] >= 2, what="picks")
+        wait_for(lambda: daemon_status(data)["picks"] >= 2, what="picks")
         os.kill(p.pid, signal.SIGSTOP)
         wait_for(lambda: stopped(p.pid), what="frozen")
         with pytest.raises(ControlError, match="did not answer within 1 s.*not carried out"):
@@ -230,9 +214,9 @@ def test_a_command_that_timed_out_is_withdrawn(tmp_path, cmd):
         os.kill(p.pid, signal.SIGCONT)
         e = wait_for(lambda: [e for e in events(data) if e["event"] == "request_withdrawn"], what="withdrawn")
         assert e[0]["cmd"] == cmd and e[0]["late_s"] > 0
-        n = status(data)["picks"]
-        wait_for(lambda: status(data)["picks"] > n + 2, what="still picking")
-        assert status(data)["state"] == "running" and p.poll() is None
+        n = daemon_status(data)["picks"]
+        wait_for(lambda: daemon_status(data)["picks"] > n + 2, what="still picking")
+        assert daemon_status(data)["state"] == "running" and p.poll() is None
         assert not [e for e in events(data) if e["event"] == "command" and e["cmd"] == cmd]
     finally:
         os.kill(p.pid, signal.SIGCONT)
@@ -332,7 +316,7 @@ def mapped(fragment: str):
 
 def running(pid, data):
     try:
-        return status(data)["state"] == "running"
+        return daemon_status(data)["state"] == "running"
     except ControlError:
         return False
 

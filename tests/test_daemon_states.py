@@ -5,30 +5,17 @@ as a plain string."""
 import json
 import os
 import threading
-import time
 
 import pytest
 
 from cell.config import load_config
-from cell.control import ControlError, request
+from cell.control import request
 from cell.daemon import COMMANDS, TRANSITIONS, Daemon, DaemonState, IllegalTransition
 from cell.hardware import build_hardware
-from conftest import instant_dict, write_config
+from conftest import instant_dict, wait_for, write_config
 from drivers.base import DriverError
 
 S = DaemonState
-
-
-def wait_for(pred, timeout=20.0, what="condition"):
-    end = time.time() + timeout
-    while time.time() < end:
-        try:
-            if pred():
-                return
-        except ControlError:
-            pass
-        time.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def state(d):

@@ -12,7 +12,6 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-import yaml
 
 from cell.config import load_config, set_dotted
 from cell.hardware import Hardware
@@ -359,9 +358,7 @@ def cfg_path(tmp_path_factory):
     # The cup's own footprint bounds the stand-off, not a wider disc that may hold a taller neighbour: the stand-off
     # is then 3 sigma + 1 cm over the contact, which the test checks.
     d.setdefault("policy", {}).setdefault("approach", {})["footprint_margin"] = 0.0
-    path = tmp_path_factory.mktemp("cfg") / "ur.yaml"
-    path.write_text(yaml.safe_dump(d))
-    return path
+    return write_config(tmp_path_factory.mktemp("cfg"), d, "ur.yaml")
 
 
 # --world bins after emulator_fixtures' --world flat: the MuJoCo bin world, whose frames carry ground truth

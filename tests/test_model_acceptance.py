@@ -9,17 +9,15 @@ item set) and trains on those.
 
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 import yaml
 
+from conftest import ROOT
 from model.config import TrainConfig
 from model.synthetic import write_synthetic_store
 from model.train import train
 from store import Store
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _check(m: dict, ratio: float) -> None:

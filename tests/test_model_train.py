@@ -5,7 +5,6 @@ import os
 import socket
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +12,7 @@ import torch
 
 from cell.cli import main as cell_main
 from cell.config import load_config
+from conftest import ROOT
 from model.config import ConfigError, TrainConfig, load_train_config
 from model.inference import Predictor
 from model.io import load_model
@@ -20,7 +20,6 @@ from model.synthetic import write_synthetic_store
 from model.train import train
 from store import Store
 
-ROOT = Path(__file__).resolve().parents[1]
 SIM = str(ROOT / "config" / "sim.yaml")
 QUICK = dict(image_size=32, epochs=2, batch_size=16, num_workers=0, min_train=8, lr=3e-3)
 

@@ -15,10 +15,10 @@ import pytest
 
 dai = pytest.importorskip("depthai")
 
+from conftest import ROOT
 from drivers.base import CameraTimeout, Disconnected, DriverError  # noqa: E402
 from drivers.oak import DeviceSession, OakCamera, colour_to_rgb, depth_to_metres, intrinsics_from_calibration  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
 S = dai.CameraBoardSocket
 CW, CH = 640, 360  # colour output; the calibration is at 1280x720
 DW, DH = 640, 400  # depth at the right mono camera

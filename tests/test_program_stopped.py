@@ -8,28 +8,12 @@ import threading
 import time
 
 from cell.config import load_config
-from cell.control import ControlError, request
+from cell.control import request
 from cell.daemon import MAX_PROGRAM_STOPS, Daemon
 from cell.hardware import build_hardware
-from conftest import instant_dict, write_config
+from conftest import daemon_status, instant_dict, wait_for, write_config
 from drivers.base import ProgramStopped
 from store import Store
-
-
-def _status(d):
-    try:
-        return request(d.data_dir, "status")
-    except ControlError:
-        return {}
-
-
-def _wait(pred, what, timeout=20.0):
-    end = time.time() + timeout
-    while time.time() < end:
-        if v := pred():
-            return v
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def _daemon(tmp_path, stops: int):
@@ -49,7 +33,7 @@ def _daemon(tmp_path, stops: int):
     d = Daemon(cfg, hardware=hw, status_stream=open(os.devnull, "w"))
     t = threading.Thread(target=d.run, daemon=True)
     t.start()
-    _wait(lambda: _status(d).get("picks", 0) >= 2, "first picks")
+    wait_for(lambda: daemon_status(d.data_dir).get("picks", 0) >= 2, what="first picks")
     left["n"] = stops
     return d, t, left, recovers
 
@@ -63,10 +47,10 @@ def _stop(d, t):
 def test_one_program_stop_is_ridden_out(tmp_path):
     d, t, left, recovers = _daemon(tmp_path, stops=1)
     try:
-        _wait(lambda: left["n"] == 0, "the cut-short descent")
-        n = _status(d)["picks"]
-        _wait(lambda: _status(d).get("picks", 0) >= n + 3, "picks after the program stop")
-        assert _status(d)["state"] == "running" and len(recovers) == 1  # the program was restarted once
+        wait_for(lambda: left["n"] == 0, what="the cut-short descent")
+        n = daemon_status(d.data_dir)["picks"]
+        wait_for(lambda: daemon_status(d.data_dir).get("picks", 0) >= n + 3, what="picks after the program stop")
+        assert daemon_status(d.data_dir)["state"] == "running" and len(recovers) == 1  # the program was restarted once
     finally:
         _stop(d, t)
     with Store.open(d.data_dir, readonly=True) as s:
@@ -78,7 +62,7 @@ def test_one_program_stop_is_ridden_out(tmp_path):
 def test_program_stops_in_a_row_pause_the_cell(tmp_path):
     d, t, left, _ = _daemon(tmp_path, stops=MAX_PROGRAM_STOPS)
     try:
-        s = _wait(lambda: (s := _status(d)).get("state") == "paused" and s, "the pause")
+        s = wait_for(lambda: (s := daemon_status(d.data_dir)).get("state") == "paused" and s, what="the pause")
         assert f"stopped the motion program {MAX_PROGRAM_STOPS} times in a row" in s["reason"], s["reason"]
         assert "overloaded" in s["reason"]
     finally:

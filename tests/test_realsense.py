@@ -16,11 +16,10 @@ import yaml
 rs = pytest.importorskip("pyrealsense2")
 
 from cell.config import parse_config  # noqa: E402
+from conftest import ROOT
 from drivers.base import CameraTimeout, Disconnected, DriverError, EndOfRecording, RecordingError  # noqa: E402
 from drivers.realsense import RealSenseCamera  # noqa: E402
 from drivers.realsense_playback import Playback  # noqa: E402
-
-ROOT = Path(__file__).resolve().parents[1]
 
 # The scene: depth 80x60 (pinhole), colour 96x72 (Brown-Conrady), depth -> colour rotated ~1.9 deg, offset.
 DW, DH, CW, CH = 80, 60, 96, 72

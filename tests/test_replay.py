@@ -13,13 +13,13 @@ import yaml
 from cell.config import ConfigError, parse_config
 from cell.hardware import Hardware, build_arm, build_gripper, build_hardware
 from cell.loop import PickLoop
+from conftest import ROOT
 from drivers.base import EndOfRecording, Intrinsics, RecordingError, StopReason
 from kinematics import build_robot
 from sim_drivers.build import build_instant_cell
 from sim_drivers.replay import ReplayArm, ReplayCamera
 from store import Store
 
-ROOT = Path(__file__).resolve().parents[1]
 W, H = 32, 24
 REASONS = ["vacuum_seal", "force", "travel_limit"]
 

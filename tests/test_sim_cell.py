@@ -2,17 +2,14 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from cell.config import load_config
+from conftest import ROOT
 from drivers.base import CameraTimeout, ProtectiveStop, SafetyViolation, StopReason
 from sim_drivers import scripted
 from sim_drivers.build import build_sim_cell
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def config(**over):

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import yaml
 
+from conftest import ROOT
 from sim_drivers.items import ItemLibraryError, load_library, load_library_file, sample_items
 
-ROOT = Path(__file__).resolve().parents[1]
 CONSUMER = ROOT / "config/items/consumer.yaml"
 ADVERSARIAL = ROOT / "config/items/adversarial.yaml"
 

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from cell.config import ConfigError, load_config
+from conftest import ROOT
 from kinematics.camera import CameraModel
 from sim_drivers.build import bin_world
 from sim_drivers.items import ItemType, load_library
@@ -16,7 +16,6 @@ from sim_drivers.scene import CEILING_Z
 from sim_drivers.sensor import SensorParams, simulate_depth, trace_scene
 from sim_drivers.world import BinWorld
 
-ROOT = Path(__file__).resolve().parents[1]
 QUIET = dict(edge_dropout=0.0, random_dropout=0.0)
 
 

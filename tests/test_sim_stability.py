@@ -6,18 +6,17 @@ step an item spinning fast in free flight gains energy every step until its acce
 item's DOFs alone. Both scenes below failed so before `BinWorld.settle` bounded an item's spin
 (`sim_drivers.world.MAX_SPIN`)."""
 
-from pathlib import Path
 
 import mujoco
 import numpy as np
 import yaml
 
+from conftest import ROOT
 from kinematics.transforms import rot_x, rot_y, rot_z
 from sim_drivers.items import load_library
 from sim_drivers.scene import Bin
 from sim_drivers.world import MAX_SPIN, BinWorld
 
-ROOT = Path(__file__).resolve().parents[1]
 BADQACC = mujoco.mjtWarning.mjWARN_BADQACC
 AXIS = np.array([1.0, 0.6, 0.3]) / np.linalg.norm([1.0, 0.6, 0.3])  # off every principal axis
 

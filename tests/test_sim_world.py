@@ -3,19 +3,17 @@
 from __future__ import annotations
 
 import logging
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from cell.config import load_config
+from conftest import ROOT
 from kinematics.camera import CameraModel, contact_to_pixel
 from sim_drivers.build import bin_world
 from sim_drivers.items import ItemType
 from sim_drivers.sim_robot import disc_samples
 from sim_drivers.world import BinWorld
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,6 @@ read-only medium, a full disk. Each case loses nothing and says what is wrong in
 import os
 import shutil
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -12,14 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import ROOT
+from conftest import cli, mount_tmpfs
 from store import DB_NAME, QUARANTINE, AsyncWriter, Store, StoreError, StoreLocked, WriterLock, recover
 from test_store import META, frame
-
-
-def cli(*args, timeout=60):
-    return subprocess.run([sys.executable, "-m", "cell.cli", *map(str, args)], capture_output=True, text=True,
-                          cwd=ROOT, timeout=timeout)
 
 
 def make_store(path: Path, n: int = 5, episode: int = 0) -> list[str]:
@@ -245,15 +239,7 @@ def test_a_damaged_page_is_reported_not_a_traceback(tmp_path):
 # -------------------------------------------------------------------- read-only medium and full disk
 @pytest.fixture
 def tmpfs(tmp_path):
-    """A small real filesystem of our own (tmpfs), for full-disk and read-only tests; skipped where this
-    process may not mount (CI and the dev machines run as root and may)."""
-    mnt = tmp_path / "mnt"
-    mnt.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(mnt)],
-                      capture_output=True).returncode != 0:
-        pytest.skip("cannot mount a tmpfs here")
-    yield mnt
-    subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+    yield from mount_tmpfs(tmp_path, "3m")
 
 
 def test_readers_open_a_store_on_a_read_only_medium(tmpfs):

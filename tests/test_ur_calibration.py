@@ -19,7 +19,6 @@ from drivers.base import DriverError
 from drivers.ur_primary import KinematicsInfo, kinematics_from_message, robot_state_message
 from kinematics import UR_DH, calibration_deltas, format_ur_calibration, load_robot, read_ur_calibration
 
-ROOT = Path(__file__).resolve().parents[1]
 CELL = [sys.executable, "-m", "cell.cli"]
 
 # A factory calibration of the size real arms have: tenths of a millimetre and of a milliradian.
@@ -57,6 +56,7 @@ def test_primary_message_parsing_skips_other_sub_packages_and_refuses_overruns()
 
 
 rtde = pytest.importorskip("rtde_control")
+from conftest import ROOT
 from sim_drivers.ur_emulator.testing import EmulatorProcess  # noqa: E402
 
 

@@ -5,16 +5,15 @@ import signal
 import socket
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 import yaml
 
 pytest.importorskip("rtde_control")
 
+from conftest import ROOT
 from sim_drivers.ur_emulator.testing import EmulatorProcess, other_addresses  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
 CELL = [sys.executable, "-m", "cell.cli"]
 
 

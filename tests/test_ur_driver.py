@@ -3,21 +3,18 @@ process on loopback; ur_rtde fixes the ports, so these tests must not run in par
 emulator tests). The emulator's world is a floor plus boxes set over its admin port."""
 
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 pytest.importorskip("rtde_control")
 
-from conftest import connected_ur, emulator_fixtures, sim_ur_dict  # noqa: E402
+from conftest import connected_ur, emulator_fixtures, sim_ur_dict, write_config  # noqa: E402
 from drivers.base import Disconnected, ProtectiveStop, SafetyViolation, StopReason  # noqa: E402
 from drivers.ur import URArm  # noqa: E402
 from drivers.ur_gripper import URGripper  # noqa: E402
 from kinematics import load_robot, pose_from_xyz_rpy  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
 HOLDOFF = 0.5
 BOX = {"name": "box1", "center": [0.45, -0.2], "size": [0.10, 0.10, 0.05]}
 TOP = 0.05  # the box's top face (the pick bin's floor is at z = 0)
@@ -28,9 +25,7 @@ def cfg_path(tmp_path_factory):
     d = sim_ur_dict(tmp_path_factory.mktemp("data"), protective_stop_holdoff_s=HOLDOFF)
     d["gripper"]["vacuum_analog_input"] = 0  # the emulator drives both the vacuum switch and the sensor
     d["gripper"]["seal_latency_s"] = 0.0  # labels of the cycle that saw the seal; back-dating: test_ur_vacuum.py
-    path = tmp_path_factory.mktemp("cfg") / "ur.yaml"
-    path.write_text(yaml.safe_dump(d))
-    return path
+    return write_config(tmp_path_factory.mktemp("cfg"), d, "ur.yaml")
 
 
 # Twice real time: motions take half as long; the driver samples at 250 Hz, so a descent at 0.05 m/s

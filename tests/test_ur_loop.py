@@ -7,7 +7,6 @@ import json
 import sqlite3
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,11 +15,10 @@ import yaml
 pytest.importorskip("rtde_control")
 pytest.importorskip("mujoco")
 
-from conftest import cell_status, sim_ur_dict, wait_until  # noqa: E402
+from conftest import ROOT, cell_status, sim_ur_dict, wait_until  # noqa: E402
 from kinematics import load_robot  # noqa: E402
 from sim_drivers.ur_emulator.testing import EmulatorProcess  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
 CELL = [sys.executable, "-m", "cell.cli"]
 PICKS = 20
 

@@ -21,13 +21,12 @@ pytest.importorskip("rtde_control")
 import rtde_control  # noqa: E402
 
 from cell.config import load_config  # noqa: E402
-from conftest import emulator_fixtures, sim_ur_dict  # noqa: E402
+from conftest import ROOT, emulator_fixtures, sim_ur_dict  # noqa: E402
 from drivers.base import Disconnected, DriverError, ProtectiveStop  # noqa: E402
 from drivers.ur import URArm, build_ur  # noqa: E402
 from drivers.ur_connection import ArmNotReady, ModelMismatch, RegistersInUse, RemoteControlOff, ToolMismatch  # noqa: E402
 from kinematics import load_robot, pose_from_xyz_rpy  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
 CELL = [sys.executable, "-m", "cell.cli"]
 HOLDOFF = 0.5
 G = 9.81

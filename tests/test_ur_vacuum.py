@@ -7,24 +7,21 @@ from __future__ import annotations
 
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 pytest.importorskip("rtde_control")
 
 from cell.hardware import Hardware  # noqa: E402
 from cell.loop import PickLoop  # noqa: E402
 from cell.policy import Grasp  # noqa: E402
-from conftest import connected_ur, emulator_fixtures, sim_ur_dict  # noqa: E402
+from conftest import connected_ur, emulator_fixtures, sim_ur_dict, write_config  # noqa: E402
 from drivers.base import StopReason, VacuumFault  # noqa: E402
 from kinematics import pose_from_xyz_rpy  # noqa: E402
 from sim_drivers.ur_emulator.admin import AdminError  # noqa: E402
 from store import Store  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
 BOX = {"name": "box1", "center": [0.45, -0.2], "size": [0.10, 0.10, 0.05]}
 TOP = 0.05
 
@@ -32,9 +29,7 @@ TOP = 0.05
 @pytest.fixture(scope="module")
 def cfg_path(tmp_path_factory):
     d = sim_ur_dict(tmp_path_factory.mktemp("data"))
-    path = tmp_path_factory.mktemp("cfg") / "ur.yaml"
-    path.write_text(yaml.safe_dump(d))
-    return path
+    return write_config(tmp_path_factory.mktemp("cfg"), d, "ur.yaml")
 
 
 cfg, emu = emulator_fixtures(time_scale=2.0)

@@ -7,7 +7,6 @@ import json
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 import yaml
@@ -15,11 +14,10 @@ import yaml
 pytest.importorskip("rtde_control")
 pytest.importorskip("mujoco")
 
-from conftest import cell_status, sim_ur_dict, wait_until  # noqa: E402
+from conftest import ROOT, cell_status, sim_ur_dict, wait_until  # noqa: E402
 from sim_drivers.ur_emulator.testing import EmulatorProcess  # noqa: E402
 from store import Store  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
 CELL = [sys.executable, "-m", "cell.cli"]
 PICKS = 8
 

@@ -7,23 +7,20 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 pytest.importorskip("rtde_control")
 
 import drivers.ur as ur  # noqa: E402
-from conftest import emulator_fixtures, sim_ur_dict  # noqa: E402
+from conftest import ROOT, emulator_fixtures, sim_ur_dict, write_config  # noqa: E402
 from drivers.base import DriverError, StopReason  # noqa: E402
 from drivers.ur import build_ur, descent_watchdog_hz  # noqa: E402
 from kinematics import load_robot, pose_from_xyz_rpy  # noqa: E402
 from sim_drivers.ur_emulator.arm import K_SOFT  # noqa: E402
 from sim_drivers.ur_emulator.script import PROGRAM_STOP_DECELERATION  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
 BOX = {"name": "box1", "center": [0.45, -0.2], "size": [0.10, 0.10, 0.05]}
 TOP = 0.05
 LATENCY = 0.012  # s: emulator ticks (2 ms), RTDE packages (4 ms) and the watchdog's look once a tick
@@ -70,9 +67,7 @@ print("DESCENT ENDED", flush=True)
 @pytest.fixture(scope="module")
 def cfg_path(tmp_path_factory):
     d = sim_ur_dict(tmp_path_factory.mktemp("data"))
-    path = tmp_path_factory.mktemp("cfg") / "ur.yaml"
-    path.write_text(yaml.safe_dump(d))
-    return path
+    return write_config(tmp_path_factory.mktemp("cfg"), d, "ur.yaml")
 
 
 cfg, emu = emulator_fixtures(time_scale=1.0, extra=("--log-level", "info"))

@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 
 from cell.config import load_config
-from cell.control import ControlError, request
+from cell.control import request
 from cell.daemon import Daemon
 from cell.hardware import Hardware, build_hardware
 from cell.loop import PickLoop
 from cell.policy import Grasp
-from conftest import ROOT, instant_dict, write_config
+from conftest import ROOT, daemon_status, instant_dict, wait_for, write_config
 from drivers.base import StopReason, VacuumFault
 from kinematics import build_robot
 from sim_drivers import scripted
@@ -218,22 +218,11 @@ def test_the_daemon_pauses_on_a_stuck_vacuum_switch(tmp_path):
     t.start()
 
     def status():
-        try:
-            return request(d.data_dir, "status")
-        except ControlError:
-            return {}
-
-    def wait_for(pred, what, timeout=20.0):
-        end = time.time() + timeout
-        while time.time() < end:
-            if v := pred():
-                return v
-            time.sleep(0.05)
-        raise AssertionError(f"timed out waiting for {what}")
+        return daemon_status(d.data_dir)
     try:
-        wait_for(lambda: status().get("picks", 0) >= 2, "first picks")
+        wait_for(lambda: status().get("picks", 0) >= 2, what="first picks")
         hw.gripper.stuck_high = True
-        s = wait_for(lambda: (s := status()).get("state") == "paused" and s, "the pause")
+        s = wait_for(lambda: (s := status()).get("state") == "paused" and s, what="the pause")
         # Before the descent, at the rim or after a release: wherever the poke in flight was when it stuck.
         assert s["reason"].startswith("vacuum: ") and "vacuum switch stuck high" in s["reason"], s["reason"]
         n = s["picks"]
@@ -241,7 +230,7 @@ def test_the_daemon_pauses_on_a_stuck_vacuum_switch(tmp_path):
         assert status()["picks"] == n  # paused: nothing labelled from the stuck switch
         hw.gripper.stuck_high = False
         request(d.data_dir, "resume")
-        wait_for(lambda: status().get("picks", 0) > n + 1, "picks after the resume")
+        wait_for(lambda: status().get("picks", 0) > n + 1, what="picks after the resume")
     finally:
         if t.is_alive():
             request(d.data_dir, "stop")

@@ -8,9 +8,7 @@ import sys
 from pathlib import Path
 
 from cell.worker_pool import worker_pool
-from conftest import wait_until
-
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import ROOT, wait_until
 
 PARENT = """
 import time
