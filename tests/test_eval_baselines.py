@@ -39,8 +39,11 @@ def test_discard_curve_drops_the_most_uncertain_first():
     assert c[0.0] == pytest.approx(5.0) and c[0.25] == pytest.approx(0.0)
 
 
-def test_bias_correction_and_filter_by_hand():
+def test_fit_bias_is_the_offset_over_the_finite_depths():
     assert fit_bias(np.array([1.0, 2.0, np.nan]), np.array([1.5, 2.5, 7.0])) == pytest.approx(0.5)
+
+
+def test_the_gaussian_depth_filter_is_a_hole_aware_average():
     d = np.full((9, 9), 2.0, np.float32)
     d[4, 4] = np.nan  # a hole in a flat wall: the filter fills it with the wall's depth
     f = gaussian_filter_depth(d, 1.0)
@@ -98,7 +101,7 @@ def test_filter_read_at_points_is_the_full_image_filter_there():
     assert GF_SIGMAS_PX[0] == 0.5 and GF_SIGMAS_PX[-1] == pytest.approx(128.0)
 
 
-def test_cup_footprint_minimum_is_the_raised_edge_inside_the_disc_and_ignores_one_just_outside():
+def test_cup_footprint_minimum_counts_only_the_pixels_inside_the_disc():
     fx, z = 600.0, 0.8
     r = cup_radius_px(fx, z, 0.034)
     assert r == pytest.approx(600 * 0.017 / 0.8)  # 12.75 px
@@ -146,7 +149,7 @@ def _flat(n, seed, noise=0.004, size=48):
     return Split(depths, rng.uniform(10, 38, (n, 2)), z)
 
 
-def test_filter_grid_flags_an_optimum_at_its_edge_and_only_there():
+def test_filter_grid_flags_only_an_optimum_at_its_edge():
     short = (0.5, 1.0, 2.0, 4.0)
     edge = sensor_baselines(_flat(30, 0), _flat(30, 1), sigmas=short)["sls_gf_bc"]
     assert edge["sigma_px"] == 4.0 and edge["at_grid_edge"] is True and edge["sigma_grid_px"] == [0.5, 4.0]
@@ -199,7 +202,7 @@ def test_cup_minimum_finds_the_rim_contact_the_raw_reading_misses():
     assert rows["sls_cup_median"]["rmse_mm"] > 50  # most of the disc is floor: the median misses the rim
 
 
-def test_split_from_records_reads_fx_and_numbers_episodes_across_stores(tmp_path):
+def test_split_from_records_spans_several_stores(tmp_path):
     for name, width in (("a", 32), ("b", 40)):
         with Store.open(tmp_path / name, cell_id=name) as s:
             write_synthetic_store(s, 6, width=width, height=24, pokes_per_episode=3)
@@ -216,7 +219,7 @@ def _row(r, n=10, std=0.0):
     return {"rmse_mm": r, "rmse_std_mm": std, "mae_mm": r / 2, "n": n}
 
 
-def test_results_schema_and_table(tmp_path):
+def test_the_report_holds_the_exact_results_with_their_table(tmp_path):
     results = {"datasets": {"consumer": {"sls_raw": _row(20.0), "mdbp_rgbd": {**combine_seeds(
         [point_metrics(np.array([0.01, 0.0]), np.zeros(2)), point_metrics(np.array([0.02, 0.0]), np.zeros(2))])}},
         "adversarial": {"sls_raw": _row(400.0)}}}
@@ -228,10 +231,13 @@ def test_results_schema_and_table(tmp_path):
     path = write_report(tmp_path, results, {}, ["a note"])
     assert json.loads((tmp_path / "results.json").read_text()) == results
     assert "Table I" in path.read_text()
-    for bad, msg in [({"datasets": {"c": {"sls_foo": _row(1.0)}}}, "sls_foo: unknown method"),
-                     ({"datasets": {"c": {"sls_raw": {"rmse_mm": 1.0, "mae_mm": 1.0, "n": 1}}}}, "rmse_std_mm: missing"),
-                     ({"datasets": {"c": {"sls_raw": _row(float("nan"))}}}, "rmse_mm: must be a finite"),
-                     ({"datasets": {"c": {"sls_raw": _row(1.0, n=-1)}}}, "n: must be a count"),
-                     ({}, "top level")]:
-        with pytest.raises(ValueError, match=msg):
-            validate_results(bad)
+
+
+@pytest.mark.parametrize("bad, msg", [({"datasets": {"c": {"sls_foo": _row(1.0)}}}, "sls_foo: unknown method"),
+                                      ({"datasets": {"c": {"sls_raw": {"rmse_mm": 1.0, "mae_mm": 1.0, "n": 1}}}}, "rmse_std_mm: missing"),
+                                      ({"datasets": {"c": {"sls_raw": _row(float("nan"))}}}, "rmse_mm: must be a finite"),
+                                      ({"datasets": {"c": {"sls_raw": _row(1.0, n=-1)}}}, "n: must be a count"),
+                                      ({}, "top level")])
+def test_the_results_schema_names_what_is_wrong(bad, msg):
+    with pytest.raises(ValueError, match=msg):
+        validate_results(bad)

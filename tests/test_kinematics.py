@@ -47,14 +47,17 @@ def test_zero_pose_is_ur_home_geometry():
     np.testing.assert_allclose(T[:3, :3], [[1, 0, 0], [0, 0, -1], [0, 1, 0]], atol=1e-12)
 
 
-def test_fk_returns_fresh_array_and_accepts_lists():
+def test_fk_of_a_list_returns_a_fresh_array():
     robot = load_robot("ur5e")
     T1 = robot.fk([0.1, -1.2, 1.0, -1.4, -1.57, 0.3])
     T1_copy = T1.copy()
     robot.fk(np.zeros(6))
     np.testing.assert_array_equal(T1, T1_copy)  # not a view into Pinocchio's Data
+
+
+def test_fk_refuses_a_wrong_number_of_joints():
     with pytest.raises(ValueError):
-        robot.fk(np.zeros(5))
+        load_robot("ur5e").fk(np.zeros(5))
 
 
 def test_limits():
@@ -136,9 +139,12 @@ def test_read_ur_calibration(tmp_path):
         read_ur_calibration(bad)
 
 
-def test_unknown_calibration_key_and_robot():
+def test_an_unknown_calibration_key_is_named():
     with pytest.raises(ValueError, match="delta_x"):
         load_robot("ur5e", calibration={"delta_x": [0] * 6})
+
+
+def test_an_unknown_robot_is_named():
     with pytest.raises(ValueError, match="unknown robot"):
         load_robot("ur42")
 

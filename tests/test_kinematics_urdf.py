@@ -74,12 +74,17 @@ def test_urdf_ur5_matches_builtin_ur5():
     assert worst < 1e-9, worst
 
 
-def test_urdf_with_tool_offset_and_ik():
+def test_a_urdf_with_a_tool_offset_matches_the_dh_model():
     offset = [0.0, 0.0, 0.1, 0.0, 0.0, 0.0]
     urdf = load_robot(URDF, tool_offset=offset)
     dh = load_robot("ur5", tool_offset=offset)
     q = np.array([0.3, -1.2, 1.5, -1.9, -1.6, 0.4])
     np.testing.assert_allclose(T_URBASE_BASELINK @ urdf.fk(q), dh.fk(q), atol=1e-9)
+
+
+def test_urdf_ik_with_a_tool_offset_reaches_its_fk_pose():
+    urdf = load_robot(URDF, tool_offset=[0.0, 0.0, 0.1, 0.0, 0.0, 0.0])
+    q = np.array([0.3, -1.2, 1.5, -1.9, -1.6, 0.4])
     T = urdf.fk(q)
     q_ik = urdf.ik(T, q + 0.2)
     np.testing.assert_allclose(urdf.fk(q_ik), T, atol=1e-6)

@@ -51,7 +51,7 @@ def test_reset_fills_the_pick_bin_only(cfg):
         assert np.abs(v).max() < 0.05  # at rest
 
 
-def test_bin_geometry_and_true_depth(cfg):
+def test_the_bin_world_is_where_the_config_puts_it(cfg):
     w = bin_world(cfg)
     w.reset("A", seed=0, n=3)
     centre, size = w.bin_box("B")
@@ -73,7 +73,7 @@ def test_bin_geometry_and_true_depth(cfg):
     assert z_floor[0] == pytest.approx(cfg.bins.place.pose.xyz[2], abs=1e-9) and w.geom_item[geom[0]] == -1
 
 
-def test_carry_and_release_into_the_place_bin(cfg, caplog):
+def test_a_carried_item_lands_where_it_is_released(cfg, caplog):
     w = BinWorld(bin_world(cfg).bins, [box_type()], n_items=(2, 2))
     w.reset("A", seed=0)
     T_tool = w.item_pose(0) @ np.diag([1.0, -1.0, -1.0, 1.0])

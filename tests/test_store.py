@@ -49,7 +49,7 @@ def test_split_is_by_whole_episode_one_in_ten(tmp_path):
     assert split_for_episode(19) == "test" and split_for_episode(20) == "train"
 
 
-def test_verify_finds_missing_and_tampered_files(tmp_path):
+def test_verify_names_each_missing_or_tampered_file(tmp_path):
     rgb, depth = frame()
     with Store.open(tmp_path, cell_id="c") as s:
         uids = [s.append(dict(META, episode=0), rgb, depth) for _ in range(3)]
@@ -66,13 +66,16 @@ def test_verify_finds_missing_and_tampered_files(tmp_path):
     assert uids[1] in problems[1] and "hash" in problems[1]
 
 
-def test_bad_meta_and_bad_store_are_named(tmp_path):
+def test_bad_meta_is_named(tmp_path):
     rgb, depth = frame()
     with Store.open(tmp_path / "s", cell_id="c") as s:
         with pytest.raises(StoreError, match="missing \\['episode'\\]"):
             s.append({k: v for k, v in META.items()}, rgb, depth)
         with pytest.raises(StoreError, match="unknown \\['colour'\\]"):
             s.append(dict(META, episode=0, colour=1), rgb, depth)
+
+
+def test_a_folder_that_is_not_a_store_is_named(tmp_path):
     with pytest.raises(StoreError, match="not a dataset store"):
         Store.open(tmp_path / "empty", readonly=True)
     junk = tmp_path / "junk"

@@ -43,7 +43,7 @@ def test_a_poke_comes_back_as_it_was_written(tmp_path):
             assert got == want, f.name
 
 
-def test_a_sparse_poke_comes_back_with_its_none_fields_and_an_empty_extra(tmp_path):
+def test_a_sparse_poke_reads_back_as_its_fields_defaults(tmp_path):
     """A NULL column reads back as its field's default: no pixels, contact, joints or ground truth."""
     poke = make_poke(g=None, cmd=None, z=None, z_cam=None, contact=None, q=None, force=None, vacuum=None,
                      gt_z_cam=None, gt_depth=None, gt_seg=None, extra={})
@@ -63,7 +63,7 @@ def test_the_record_has_one_set_of_columns():
     assert set(make_poke(uid="u", cell_id="c").columns()) == set(COLUMNS) - set(STORE_COLUMNS)
 
 
-def test_async_writer_takes_a_poke_and_names_its_uid(tmp_path):
+def test_the_async_writer_returns_each_submitted_pokes_uid(tmp_path):
     with Store.open(tmp_path, cell_id="c") as s:
         w = AsyncWriter(s)
         uids = [w.submit(make_poke(seed=i)) for i in range(3)]
@@ -75,7 +75,7 @@ def test_async_writer_takes_a_poke_and_names_its_uid(tmp_path):
         assert s.verify() == []
 
 
-def test_rows_select_what_training_and_replay_read(tmp_path):
+def test_rows_select_what_their_readers_ask_for(tmp_path):
     with Store.open(tmp_path, cell_id="c") as s:
         for i in range(6):
             s.append(make_poke(episode=i, reason="travel_limit" if i == 2 else "force", y=0,

@@ -23,16 +23,19 @@ SCRIPT = ("def rtde_control():\n    global reg_offset_int = # int register offse
           "    signal_ready()\nend\n")
 
 
-def test_recipe_packs_what_it_unpacks_and_flags_unknown_names():
+def test_an_input_recipe_unpacks_what_it_packs():
     r = rtde.Recipe(3, rtde.names(b"input_int_register_0,input_double_register_5,tool_digital_output,"), rtde.INPUTS)
     assert r.valid and r.types == ["INT32", "DOUBLE", "UINT8"]
     body = r.pack({"input_int_register_0": -7, "input_double_register_5": 0.25, "tool_digital_output": 3})
     assert body[0] == 3 and r.unpack(body[1:]) == {"input_int_register_0": -7, "input_double_register_5": 0.25,
                                                    "tool_digital_output": 3}
-    out = rtde.Recipe(1, ["actual_q", "robot_mode", "no_such_thing"], rtde.OUTPUTS)
-    assert not out.valid and out.reply() == b"\x00VECTOR6D,INT32,NOT_FOUND"
     with pytest.raises(rtde.ProtocolError):
         r.unpack(body[1:-1])
+
+
+def test_an_output_recipe_flags_unknown_names_not_found():
+    out = rtde.Recipe(1, ["actual_q", "robot_mode", "no_such_thing"], rtde.OUTPUTS)
+    assert not out.valid and out.reply() == b"\x00VECTOR6D,INT32,NOT_FOUND"
 
 
 def test_split_messages_keeps_a_partial_tail():
@@ -54,7 +57,7 @@ def test_check_loopback_refuses_addresses_other_machines_reach():
             check_loopback(host)
 
 
-def test_pose_conversion_matches_kinematics_and_refuses_nan():
+def test_pose_conversion_matches_kinematics():
     rng = np.random.default_rng(3)
     rotvecs = [rng.normal(size=3) for _ in range(50)] + [np.zeros(3), [np.pi, 0, 0], [0, 2.2214, 2.2214]]
     for rv in rotvecs:
@@ -62,6 +65,9 @@ def test_pose_conversion_matches_kinematics_and_refuses_nan():
         p = matrix_to_pose(T)
         np.testing.assert_allclose(pose_to_matrix(p), T, atol=1e-9)
         np.testing.assert_allclose(pose_to_matrix(p)[:3, :3], pose_from_xyz_rotvec(p[:3], p[3:])[:3, :3], atol=1e-9)
+
+
+def test_pose_conversion_refuses_a_non_finite_or_non_rigid_matrix():
     bad = np.eye(4)
     bad[0, 3] = np.nan
     with pytest.raises(SafetyViolation, match="finite"):
@@ -125,7 +131,7 @@ def test_control_script_register_protocol_moves_the_arm():
     assert ctl.program is None and ctl.runtime_state == 1
 
 
-def test_program_refused_in_protective_stop_and_unlock_waits_out_the_holdoff():
+def test_a_protective_stop_refuses_programs_until_unlocked_after_its_holdoff():
     ctl = controller(holdoff=0.2)
     ctl.load_program(SCRIPT)
     ctl.protective_stop("test")
