@@ -73,7 +73,7 @@ def test_pose_matrix_is_rz_ry_rx():
     assert np.allclose(T[:3, :3], Rz @ Ry @ Rx) and np.allclose(T[:3, 3], [1, 2, 3])
 
 
-def test_dotted_paths_set_nested_values_and_name_where_they_run_into_a_value():
+def test_dotted_paths_set_nested_values_but_never_through_a_value():
     d = {"a": {"b": 1}, "n": [1, 2]}
     set_dotted(d, "a.c.d", 3)
     set_dotted(d, "n.1", 5)

@@ -28,7 +28,7 @@ def test_states_keep_their_status_spelling():
     assert f"[{S.PAUSED}]" == "[paused]" and S.RUNNING == "running" and S("stopped") is S.STOPPED
 
 
-def test_the_table_covers_every_state_and_every_command():
+def test_the_transition_table_covers_every_state_with_every_command():
     assert set(TRANSITIONS) == set(S)
     assert not TRANSITIONS[S.STOPPED] and not TRANSITIONS[S.STOPPING]  # nothing comes after the end
     assert all(S.STOPPED in TRANSITIONS[s] for s in S if s not in (S.STOPPING, S.STOPPED))
@@ -50,7 +50,7 @@ def idle_daemon(tmp_path):
     d.log.close()
 
 
-def test_an_illegal_transition_raises_and_changes_nothing(idle_daemon):
+def test_an_illegal_transition_is_refused_leaving_the_state_as_it_was(idle_daemon):
     d = idle_daemon
     for frm in S:
         for to in S:

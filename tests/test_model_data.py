@@ -33,7 +33,7 @@ def store_dir(tmp_path_factory):
     return d
 
 
-def test_records_by_split_and_max_id_without_no_contact_stops(store_dir):
+def test_read_records_selects_by_split_or_max_id_leaving_out_no_contact_stops(store_dir):
     train, val, test = (read_records(store_dir, s) for s in ("train", "val", "test"))
     assert len(train) + len(val) + len(test) == 60 and val  # the travel_limit stop is left out
     assert {r["episode"] for r in test} == {9}
@@ -51,7 +51,7 @@ def test_store_is_opened_read_only(store_dir):
         PokeDataset(store_dir / "nope", "train")
 
 
-def test_samples_are_resized_and_g_is_resolution_free(store_dir):
+def test_a_resized_sample_keeps_g_on_the_same_point(store_dir):
     ds = PokeDataset(store_dir, "train", image_size=24)
     assert ds.size == train_size(48, 40, 24) == (20, 24)  # the camera's aspect ratio
     s, rec = ds[0], ds.records[0]
@@ -86,22 +86,30 @@ def test_sensor_at_reads_the_pixel_or_the_nearest_valid_ring():
     assert sensor_at(d, 2.4, 2.4) == pytest.approx(0.7)
 
 
-def test_flips_move_g_with_the_image_and_jitter_touches_rgb_only(store_dir):
+def _train_batch(store_dir):
     ts = TensorSet.from_dataset(PokeDataset(store_dir, "train", image_size=24))
-    batch = next(ts.batches(torch.arange(len(ts)), 32))
+    return next(ts.batches(torch.arange(len(ts)), 32))
+
+
+def test_flips_move_g_with_the_image(store_dir):
+    batch = _train_batch(store_dir)
     before_d = gather_at(torch.nan_to_num(batch["depth"]), batch["g"])
     before_rgb = gather_at(batch["rgb"].float() / 255, batch["g"])
     out = augment(batch, torch.Generator().manual_seed(1), flips=True, jitter=0.0)
     assert not torch.equal(out["g"], batch["g"])  # some samples were flipped
     assert torch.allclose(gather_at(torch.nan_to_num(out["depth"]), out["g"]), before_d, atol=1e-5)
     assert torch.allclose(gather_at(out["rgb"], out["g"]), before_rgb, atol=1e-5)
+
+
+def test_jitter_touches_rgb_only(store_dir):
+    batch = _train_batch(store_dir)
     jit = augment(batch, torch.Generator().manual_seed(1), flips=False, jitter=0.3)
     assert torch.equal(jit["depth"].nan_to_num(), batch["depth"].nan_to_num()) and torch.equal(jit["g"], batch["g"])
     assert not torch.allclose(jit["rgb"], batch["rgb"].float() / 255)
     assert 0 <= jit["rgb"].min() and jit["rgb"].max() <= 1
 
 
-def test_a_fleet_reads_several_stores_and_the_cache_matches_the_dataset(store_dir, tmp_path):
+def test_a_fleet_dataset_reads_several_stores_into_one_cache(store_dir, tmp_path):
     other = tmp_path / "other"
     with Store.open(other, cell_id="b") as s:
         write_synthetic_store(s, 12, width=48, height=40, seed=3, pokes_per_episode=2)

@@ -11,7 +11,7 @@ from model.network import build_network
 T = torch.tensor
 
 
-def test_jz_weights_successes_and_failures_by_their_own_counts():
+def test_jz_weights_each_outcome_by_its_own_count():
     z_hat, z, y = T([1.0, 2.0, 3.0, 4.0]), T([1.0, 1.0, 1.0, 1.0]), T([1.0, 1.0, 0.0, 0.0])
     # squared errors 0, 1 | 4, 9: 2/2 * (0 + 1) + 0.5/2 * (4 + 9) = 4.25
     assert jz_loss(z_hat, z, y, lam_pos=2.0, lam_neg=0.5).item() == pytest.approx(4.25)
@@ -25,14 +25,19 @@ def test_jz_with_one_class_absent_drops_that_term():
     assert jz_loss(z_hat, z, T([0.0, 0.0]), lam_pos=7.0, lam_neg=1.0).item() == pytest.approx((4 + 16) / 2)
 
 
-def test_lldbp_is_the_gaussian_nll_and_beta_rescales_it():
+def test_lldbp_is_the_gaussian_nll():
     z_hat, v_hat, z, y = T([1.0]), T([4.0]), T([3.0]), T([1.0])
     nll = 4 / (2 * 4) + 0.5 * math.log(4)
     assert lldbp_loss(z_hat, v_hat, z, y).item() == pytest.approx(nll)
-    assert lldbp_loss(z_hat, v_hat, z, y, beta=0.5).item() == pytest.approx(nll * 2.0)
     # scale 2: residual 1, variance 1 -> 0.5 + 0
     assert lldbp_loss(z_hat, v_hat, z, y, scale=2.0).item() == pytest.approx(0.5)
     assert lldbp_loss(z_hat, v_hat, z, y, warmup=True).item() == pytest.approx(4.0)  # J_Z alone
+
+
+def test_lldbp_beta_rescales_the_nll():
+    z_hat, v_hat, z, y = T([1.0]), T([4.0]), T([3.0]), T([1.0])
+    nll = 4 / (2 * 4) + 0.5 * math.log(4)
+    assert lldbp_loss(z_hat, v_hat, z, y, beta=0.5).item() == pytest.approx(nll * 2.0)
 
 
 def test_beta_nll_weights_the_gradient_not_only_the_value():

@@ -24,15 +24,25 @@ def test_outputs_are_full_resolution_with_positive_variance_for_any_size():
     assert (v > 0).all() and torch.isfinite(z).all()
 
 
-def test_holes_are_handled_and_an_empty_depth_falls_back_to_the_dataset_reference():
-    net = build_network("small", depth_ref=0.77).eval()
+def _holey_inputs():
     rgb, depth = _inputs()
     depth[0, :, :10] = float("nan")
     depth[0, :, 10:20] = 0.0
     depth[1] = float("nan")
+    return rgb, depth
+
+
+def test_holes_in_the_depth_give_finite_outputs():
+    net = build_network("small", depth_ref=0.77).eval()
     with torch.no_grad():
-        z, v = net(rgb, depth)
-        assert torch.isfinite(z).all() and torch.isfinite(v).all()
+        z, v = net(*_holey_inputs())
+    assert torch.isfinite(z).all() and torch.isfinite(v).all()
+
+
+def test_the_depth_reference_is_the_valid_median_else_the_datasets():
+    net = build_network("small", depth_ref=0.77).eval()
+    _, depth = _holey_inputs()
+    with torch.no_grad():
         ref = net.reference(depth)
     assert ref[1].item() == pytest.approx(0.77)
     assert ref[0].item() == pytest.approx(depth[0][depth[0] > 0].median().item(), abs=1e-6)
@@ -49,7 +59,7 @@ def test_depth_is_predicted_relative_to_the_per_image_median():
     assert torch.allclose(v0, v1)
 
 
-def test_rgb_only_variant_has_no_depth_encoder_and_ignores_depth():
+def test_the_rgb_only_variant_has_no_depth_path():
     net = build_network("small", use_depth=False, depth_ref=0.9).eval()
     assert net.depth_encoder is None
     assert count_parameters(net) < count_parameters(build_network("small"))
@@ -58,8 +68,11 @@ def test_rgb_only_variant_has_no_depth_encoder_and_ignores_depth():
         assert torch.equal(net(rgb, depth)[0], net(rgb, None)[0])
 
 
-def test_backbones_are_selectable_and_the_small_one_is_small():
+def test_the_small_backbone_has_1_to_3_million_parameters():
     assert 1e6 < count_parameters(build_network("small")) < 3e6
+
+
+def test_backbones_are_selected_by_name():
     net = build_network("resnet18", use_depth=False)
     assert net.rgb_encoder.body.layer4[0].conv1.in_channels == 256
     with pytest.raises(ValueError, match="unknown 'resnet7'"):

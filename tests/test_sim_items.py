@@ -48,7 +48,7 @@ GOOD = {"name": "box", "shape": "box", "size": [0.1, 0.08, [0.03, 0.05]], "mass"
     ({"radius": 0.03}, "does not take radius"),
     ({"suction": {"seal_prob": 0.9, "porous": True}}, "items.0.suction.porous: unknown key"),
 ])
-def test_bad_library_names_file_and_field(tmp_path, change, expect):
+def test_a_bad_library_is_named_by_file_with_its_field(tmp_path, change, expect):
     item = {**GOOD, **change}
     item = {k: v for k, v in item.items() if v is not None}
     path = _write(tmp_path, [item])
@@ -58,9 +58,12 @@ def test_bad_library_names_file_and_field(tmp_path, change, expect):
     assert str(path) in msg and expect.replace("Value error, ", "") in msg
 
 
-def test_duplicate_names_and_missing_files(tmp_path):
+def test_a_repeated_item_name_is_refused(tmp_path):
     with pytest.raises(ItemLibraryError, match="repeated: box"):
         load_library_file(_write(tmp_path, [GOOD, copy.deepcopy(GOOD)]))  # one object twice is written as an alias
+
+
+def test_a_missing_library_or_mesh_file_is_named(tmp_path):
     with pytest.raises(ItemLibraryError, match="no such item library file"):
         load_library([tmp_path / "nope.yaml"])
     mesh_item = {k: v for k, v in GOOD.items() if k != "size"} | {"shape": "mesh", "mesh": "x.obj"}
@@ -68,12 +71,15 @@ def test_duplicate_names_and_missing_files(tmp_path):
         load_library_file(_write(tmp_path, [mesh_item]))
 
 
-def test_sampling_is_seeded_and_within_ranges():
+def test_sampling_is_seeded():
     types = load_library([CONSUMER])
     a = sample_items(types, 30, np.random.default_rng(5))
     b = sample_items(types, 30, np.random.default_rng(5))
     assert [(i.name, i.mass, i.extents) for i in a] == [(i.name, i.mass, i.extents) for i in b]
-    for it in a:
+
+
+def test_sampled_masses_are_within_their_ranges():
+    for it in sample_items(load_library([CONSUMER]), 30, np.random.default_rng(5)):
         lo, hi = it.type.mass
         assert lo <= it.mass <= hi
 

@@ -48,7 +48,7 @@ def test_one_poke_per_episode_is_the_ordinary_bootstrap():
     assert iv.lo == pytest.approx(ref.low, rel=0.02) and iv.hi == pytest.approx(ref.high, rel=0.02)
 
 
-def test_non_finite_errors_are_left_out_and_labels_may_be_any_values():
+def test_the_bootstrap_leaves_non_finite_errors_out_whatever_the_labels():
     err = np.array([1.0, 2.0, np.nan, 3.0, np.inf, 1.0])
     eps = np.array(["a", "a", "b", "c", "c", "d"])
     iv = bootstrap_rmse(err, eps, n=200)
@@ -72,7 +72,7 @@ def test_paired_ratio_sees_a_small_consistent_gain_that_separate_intervals_miss(
     assert ia.hi > ib.lo  # the two RMSE intervals overlap: only the paired interval resolves the gain
 
 
-def test_paired_ratio_excludes_one_when_a_is_clearly_better_and_includes_it_when_equal():
+def test_the_paired_ratio_interval_tells_a_clear_win_from_a_tie():
     rng = np.random.default_rng(8)
     better = paired_ratio(clustered(rng, 0.5, 0.5), clustered(rng), EPISODES, n=1000)
     assert better.hi < 1.0
@@ -98,7 +98,7 @@ def test_same_seed_same_interval_other_seed_other_interval():
         assert f(3) != f(4)
 
 
-def test_discard_band_points_are_the_discard_curve_and_its_bootstrap_discards_within_each_resample():
+def test_the_discard_band_is_the_discard_curve_bootstrapped_within_each_resample():
     rng = np.random.default_rng(10)
     err = clustered(rng)
     var = np.abs(err) + rng.normal(0, 0.5, E * M)  # an informative uncertainty

@@ -30,7 +30,7 @@ FACTORY = {
 }
 
 
-def test_format_and_read_back_are_exact(tmp_path):
+def test_a_formatted_calibration_reads_back_exactly(tmp_path):
     path = tmp_path / "calibration.conf"
     path.write_text(format_ur_calibration(FACTORY, "a comment\nover two lines"))
     assert read_ur_calibration(path) == FACTORY
@@ -43,12 +43,17 @@ def test_deltas_from_the_controllers_dh_parameters():
         np.testing.assert_allclose(got[k], v, atol=1e-15)
 
 
-def test_primary_message_parsing_skips_other_sub_packages_and_refuses_overruns():
+def test_primary_message_parsing_skips_other_sub_packages():
     dh = UR_DH["ur5e"]
     kin = KinematicsInfo((1, 2, 3, 4, 5, 6), dh.theta, dh.a, dh.d, dh.alpha, 2)
     other = struct.pack(">IB", 5 + 7, 0) + b"\x00" * 7  # a robot mode data sub-package, say
     assert kinematics_from_message(robot_state_message(other, kin.pack())) == kin
     assert kinematics_from_message(robot_state_message(other)) is None
+
+
+def test_primary_message_parsing_refuses_an_overrun():
+    dh = UR_DH["ur5e"]
+    kin = KinematicsInfo((1, 2, 3, 4, 5, 6), dh.theta, dh.a, dh.d, dh.alpha, 2)
     bad = bytearray(robot_state_message(kin.pack()))
     bad[5:9] = struct.pack(">I", 10_000)  # the sub-package claims more bytes than its message has
     with pytest.raises(DriverError, match="overruns"):

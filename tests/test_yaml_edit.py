@@ -23,7 +23,7 @@ def cell_yaml(tmp_path):
     return path
 
 
-def test_an_update_keeps_every_comment_and_changes_only_its_values(cell_yaml):
+def test_an_update_changes_only_its_values(cell_yaml):
     before = cell_yaml.read_text()
     said = []
     pose = {"xyz": [0.4512345678, 0.0123, 1.04], "rpy": [3.13, 0.01, -0.02]}
@@ -66,7 +66,7 @@ def test_a_change_that_makes_the_config_invalid_is_never_written(cell_yaml):
     assert sorted(p.name for p in cell_yaml.parent.iterdir()) == ["my_cell.yaml"]  # no temp files left behind
 
 
-def test_cell_init_writes_a_loadable_template_and_never_overwrites(tmp_path):
+def test_cell_init_writes_a_loadable_template_only_where_none_is(tmp_path):
     path = tmp_path / "cells" / "new.yaml"
     run = subprocess.run(CELL + ["init", "--config", str(path), "--host", "10.0.0.7", "--id", "cell-07",
                                  "--data-dir", str(tmp_path / "data")], capture_output=True, text=True, cwd=ROOT)
