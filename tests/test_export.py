@@ -82,7 +82,7 @@ def test_lerobot_export_loads_with_datasets_every_feature_as_in_the_store(store,
     assert ds[-1]["g_u"] is None and ds[-1]["z_cam"] is None and ds[-1]["contact"] is None  # nulls stay null
 
 
-def test_lerobot_metadata_has_the_keys_and_structure_lerobot_reads(store, lerobot):
+def test_lerobot_metadata_is_what_lerobot_reads(store, lerobot):
     """What LeRobot 0.6.2 (commit 7427f318) reads: DatasetInfo's fields, DEFAULT_FEATURES, the episodes table's
     data/ and meta/episodes/ indices and frame ranges, tasks.parquet indexed by task, stats per feature."""
     info = json.loads((lerobot / "meta/info.json").read_text())
@@ -126,7 +126,7 @@ def test_lerobot_metadata_has_the_keys_and_structure_lerobot_reads(store, lerobo
     assert column_meanings()["z_cam"].startswith("the contact point's depth")
 
 
-def test_plain_parquet_export_reads_with_pyarrow_and_numpy(store, tmp_path):
+def test_a_plain_parquet_export_reads_back_exactly(store, tmp_path):
     out = tmp_path / "plain"
     assert cell_main(["data", "export", str(store), "--format", "parquet", "--out", str(out)]) == 0
     table = pq.read_table(out / "pokes.parquet").to_pylist()
@@ -140,7 +140,7 @@ def test_plain_parquet_export_reads_with_pyarrow_and_numpy(store, tmp_path):
         assert np.array_equal(np.load(out / got["depth_file"])["depth"], fr["depth"], equal_nan=True)
 
 
-def test_export_refuses_a_folder_it_did_not_make_and_replaces_its_own(store, tmp_path, capsys):
+def test_export_refuses_a_folder_it_did_not_make(store, tmp_path, capsys):
     theirs = tmp_path / "theirs"
     theirs.mkdir()
     (theirs / "notes.txt").write_text("mine")
@@ -148,6 +148,11 @@ def test_export_refuses_a_folder_it_did_not_make_and_replaces_its_own(store, tmp
     err = capsys.readouterr().err
     assert "no cell-data-export made it" in err and len(err.splitlines()) == 1
     assert [p.name for p in theirs.iterdir()] == ["notes.txt"] and (theirs / "notes.txt").read_text() == "mine"
+    assert cell_main(["data", "export", str(tmp_path / "nostore"), "--out", str(tmp_path / "x")]) == 2
+    assert not (tmp_path / "x").exists()
+
+
+def test_export_replaces_only_a_folder_of_its_own(store, tmp_path, capsys):
     ours = tmp_path / "ours"
     assert cell_main(["data", "export", str(store), "--format", "parquet", "--out", str(ours)]) == 0
     assert cell_main(["data", "export", str(store), "--out", str(ours)]) == 0  # a rerun replaces its own
@@ -155,8 +160,6 @@ def test_export_refuses_a_folder_it_did_not_make_and_replaces_its_own(store, tmp
     (ours / "training").mkdir()  # something a person put there since
     assert cell_main(["data", "export", str(store), "--out", str(ours)]) == 1
     assert "holds files no export wrote (training)" in capsys.readouterr().err and (ours / "training").is_dir()
-    assert cell_main(["data", "export", str(tmp_path / "nostore"), "--out", str(tmp_path / "x")]) == 2
-    assert not (tmp_path / "x").exists()
 
 
 def test_a_failed_export_leaves_out_untouched(store, tmp_path):

@@ -46,7 +46,7 @@ def _g(u, v, w=S, h=S):
     return torch.tensor(np.stack([gx, gy], 1), dtype=torch.float32)
 
 
-def test_crops_hold_g_inside_stay_in_the_frame_and_are_jittered(frames):
+def test_crops_are_jittered_windows_of_the_frame_around_g(frames):
     rgb, depth = frames
     b = len(rgb)
     gen = torch.Generator().manual_seed(0)
@@ -118,7 +118,7 @@ def store(tmp_path_factory):
     return synthetic_store(tmp_path_factory.mktemp("pokes"), 40, 64, 4)
 
 
-def test_crop_training_is_the_same_from_the_cache_and_streamed_and_serves_native_frames(store, tmp_path):
+def test_crop_training_on_native_frames_is_the_same_cached_or_streamed(store, tmp_path):
     base = dict(image_size=32, crop_px=32, epochs=1, batch_size=16, num_workers=0, min_train=8, lr=3e-3)
     runs = {}
     for cache in ("always", "never"):

@@ -44,7 +44,7 @@ def test_mirrored_items_look_empty_to_the_sensor_but_not_to_the_model(tmp_path):
     assert r["sensor"]["false_full"] == 0.0 and r["model"]["false_full"] == 0.0
 
 
-def test_a_noisy_model_makes_empty_bins_look_full_and_the_measure_says_so(tmp_path):
+def test_the_measure_counts_a_noisy_models_empty_bins_as_false_full(tmp_path):
     """The other error: a model whose z-hat scatters by 2 cm (twice the tolerance) calls empty bins full."""
     cfg = sim_cfg(tmp_path, items_of(tmp_path, ("mirror",)))
     r = false_empty_rates(cfg, ground_truth_oracle(noise=0.02, seed=2), n_bins=1, items_per_bin=2, seed=4, empty_bins=2)
@@ -103,7 +103,7 @@ def test_with_auto_a_poor_model_cannot_empty_a_bin_the_sensor_sees_items_in(loop
     assert loop.check_empty(loop.capture())
 
 
-def test_empty_source_model_without_a_model_falls_back_to_the_sensor_and_says_so_once(loop):
+def test_empty_source_model_without_a_model_falls_back_to_the_sensor_with_one_event(loop):
     loop.hw.arm.world.items["A"] = []
     with_policy(loop, empty_detection="depth", empty_source="model")
     assert loop.check_empty(loop.capture()) and loop.check_empty(loop.capture())

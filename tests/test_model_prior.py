@@ -57,7 +57,7 @@ def test_footprint_minimum_equals_the_brute_force_disc():
     assert np.nanmax(np.abs(wider - want)) > 0.02
 
 
-def test_footprint_minimum_of_a_batch_uses_each_image_and_marks_all_hole_discs():
+def test_the_batch_footprint_minimum_is_each_images_own_holes_included():
     a, b = _scene(1)["depth"], _scene(2)["depth"]
     b = b.copy()
     b[:, :20] = np.nan  # a band of holes wider than the disc
@@ -90,7 +90,7 @@ def test_the_residual_network_predicts_the_prior_at_init():
     assert (z0 - want).abs().max() > 0.02
 
 
-def test_a_prior_needs_sensor_depth_and_one_camera():
+def test_a_prior_is_refused_without_sensor_depth_or_with_several_cameras():
     with pytest.raises(ConfigError, match="training.prior: must be none with use_depth: false"):
         TrainConfig.from_dict({"prior": "cup_min_channel", "use_depth": False})
     with pytest.raises(ValueError, match="prior cup_min_residual needs"):
@@ -107,7 +107,7 @@ def store(tmp_path_factory):
 
 
 @pytest.mark.parametrize("prior", ["cup_min_channel", "cup_min_residual"])
-def test_training_with_a_prior_learns_through_it_and_the_model_file_keeps_it(store, tmp_path, prior):
+def test_a_model_file_keeps_the_prior_it_learnt_through(store, tmp_path, prior):
     cfg = TrainConfig(**QUICK, prior=prior)
     res = train(store, cfg, tmp_path / "run", registry=False, progress=False)
     assert res["status"] == "trained" and res["metrics"]["val_rmse_mm"] is not None

@@ -47,17 +47,23 @@ def test_promotes_only_a_better_validation_rmse(tmp_path, model_file):
     assert not list(reg.root.glob("*.tmp"))
 
 
-def test_rollback_and_forced_promotion(tmp_path, model_file):
+def test_a_forced_promotion_makes_a_worse_model_current(tmp_path, model_file):
     reg = Registry(tmp_path / "registry")
     reg.register(model_file, {}, _metrics(5.0), [])
     reg.register(model_file, {}, _metrics(9.0), [], promote="always")
     assert reg.current()["version"] == "v0002"
+    with pytest.raises(ValueError, match="promote"):
+        reg.register(model_file, {}, _metrics(1.0), [], promote="maybe")
+
+
+def test_a_rollback_promotes_an_earlier_version(tmp_path, model_file):
+    reg = Registry(tmp_path / "registry")
+    reg.register(model_file, {}, _metrics(5.0), [])
+    reg.register(model_file, {}, _metrics(9.0), [], promote="always")
     reg.promote("v0001")
     assert reg.current()["version"] == "v0001"
     with pytest.raises(RegistryError, match="no version v0009"):
         reg.promote("v0009")
-    with pytest.raises(ValueError, match="promote"):
-        reg.register(model_file, {}, _metrics(1.0), [], promote="maybe")
 
 
 def test_model_paths_resolve_from_data_dir_registry_or_file(tmp_path, model_file):

@@ -36,9 +36,12 @@ def _states_equal(a, b):
     return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
-def test_training_settings_of_the_cell_config_and_bad_values(tmp_path):
+def test_training_settings_are_read_from_a_cell_config():
     cfg = load_train_config(SIM)  # a whole cell config: its training: section (a TrainConfig itself)
     assert cfg == TrainConfig.from_dict(load_config(SIM).training.to_dict())
+
+
+def test_bad_training_settings_are_each_named(tmp_path):
     bad = tmp_path / "t.yaml"
     bad.write_text("training: {lr: -1, loss: l1, bogus: 3}\n")
     with pytest.raises(ConfigError, match="training.bogus: unknown key"):
@@ -49,7 +52,7 @@ def test_training_settings_of_the_cell_config_and_bad_values(tmp_path):
     assert "training.lr: must be > 0" in str(err.value) and "training.loss: must be mdbp or lldbp" in str(err.value)
 
 
-def test_a_run_writes_model_metrics_checkpoint_and_registry_entry(store, tmp_path):
+def test_a_training_run_writes_each_of_its_outputs(store, tmp_path):
     out = tmp_path / "run"
     res = train(store, TrainConfig(**QUICK), out, registry=True, progress=False)
     assert res["status"] == "trained" and res["promoted"] and res["version"] == "v0001"
@@ -105,7 +108,7 @@ def test_headless_entry_point_exit_statuses(store, tmp_path):
     assert json.loads((empty / "training" / "current" / "status.json").read_text())["exit_code"] == 3
 
 
-def test_cell_train_and_cell_predict(store, tmp_path, capsys):
+def test_cell_predict_serves_what_cell_train_wrote(store, tmp_path, capsys):
     sets = [x for k, v in QUICK.items() for x in ("--set", f"{k}={json.dumps(v)}")]
     assert cell_main(["train", "--data", str(store), "--config", SIM, "--out", str(tmp_path / "t"),
                       "--no-registry", *sets, "--set", "epochs=1"]) == 0
@@ -137,7 +140,7 @@ def _ddp_worker(rank, world, port, store, out, dump):
           on_finish=lambda net: torch.save(net.state_dict(), f"{dump}/rank{rank}.pt"))
 
 
-def test_two_gloo_processes_end_with_identical_weights_and_learn(store, tmp_path):
+def test_two_gloo_processes_learn_the_same_weights(store, tmp_path):
     torch.multiprocessing.spawn(_ddp_worker, args=(2, _free_port(), str(store), str(tmp_path / "ddp"), str(tmp_path)),
                                 nprocs=2, join=True)
     a = torch.load(tmp_path / "rank0.pt", weights_only=True)

@@ -37,7 +37,7 @@ def store(tmp_path_factory):
     return d
 
 
-def test_a_store_and_its_export_replay_to_the_same_recording(store, tmp_path, capsys):
+def test_a_store_replays_to_the_same_recording_as_its_export(store, tmp_path, capsys):
     with Store.open(store, readonly=True) as s:
         rows = s.rows()
     ids = [r["id"] for r in rows]
@@ -57,7 +57,7 @@ def test_a_store_and_its_export_replay_to_the_same_recording(store, tmp_path, ca
     assert cell_main(["data", "view", str(tmp_path / "nothing"), "--rerun", "--save", str(tmp_path / "x.rrd")]) == 2
 
 
-def test_the_replay_logs_a_models_depth_and_sigma(store, tmp_path):
+def test_the_replay_logs_the_models_outputs(store, tmp_path):
     from model.config import TrainConfig
     from model.train import train
 
