@@ -75,7 +75,7 @@ def test_sim_picks_per_cell_hour_is_picks_over_simulated_seconds(paused_sim_daem
     assert abs(s["picks_per_cell_hour"] - s["picks_per_hour"]) > 0.2 * s["picks_per_hour"]
 
 
-def test_guided_share_and_overshoots_in_status_and_cell_status(paused_sim_daemon, capsys):
+def test_the_status_reports_the_guided_share_with_its_overshoots(paused_sim_daemon, capsys):
     d, _ = paused_sim_daemon
     s, st = status(d), d.loop.state
     # No model yet: the slow descent (policy.approach.sensor_guided is off), or the sensor's guidance where it is on.

@@ -83,7 +83,7 @@ MALFORMED = {"array": b"[]\n", "null": b"null\n", "string": b'"status"\n', "numb
 
 
 @pytest.mark.parametrize("payload", list(MALFORMED.values()), ids=list(MALFORMED))
-def test_malformed_request_gets_an_error_and_the_server_lives_on(server, payload):
+def test_a_malformed_request_gets_an_error_from_a_server_that_lives_on(server, payload):
     data, handler = server
     reply = raw(data, payload)
     assert reply is not None and reply["ok"] is False and reply["error"].startswith("bad request: ")
@@ -147,7 +147,7 @@ def test_a_slow_client_does_not_block_others(server):
     assert b"bad request" in outcome.get("reply", b"")
 
 
-def test_clients_that_connect_and_send_nothing_do_not_block_others(server):
+def test_idle_clients_do_not_block_others(server):
     data, _ = server
     idle = [connect(data) for _ in range(5)]
     try:
@@ -281,7 +281,7 @@ def daemon(tmp_path):
     assert not t.is_alive()
 
 
-def test_pause_and_resume_while_awaiting_a_reset_say_why_not(daemon):
+def test_pause_or_resume_while_awaiting_a_reset_says_why_not(daemon):
     d = daemon
     request(d.data_dir, "reset-bins")
     wait_for(lambda: state(d) == "awaiting_reset", what="awaiting reset")
@@ -320,7 +320,7 @@ def test_reset_then_confirm_at_once_is_accepted(daemon):
              what="new episode")
 
 
-def test_pause_when_paused_and_resume_when_running_say_so(daemon):
+def test_a_command_the_state_already_obeys_says_so(daemon):
     d = daemon
     r = request(d.data_dir, "resume")
     assert r["message"] == "the cell is already running" and r["state"] == "running"

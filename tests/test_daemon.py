@@ -180,7 +180,7 @@ TRAINER = textwrap.dedent("""
 """)
 
 
-def test_retrain_hook_runs_in_its_own_process_and_reports(tmp_path):
+def test_the_retrain_hook_reports_from_its_own_process(tmp_path):
     (tmp_path / "trainer.py").write_text(TRAINER)
     d = instant_dict(tmp_path / "data")
     d["retrain"].update(enabled=True, every=10, command=["{python}", str(tmp_path / "trainer.py"), "{data}"],

@@ -115,7 +115,7 @@ def fill(path: Path) -> None:
             pass
 
 
-def test_sigterm_on_a_real_full_disk_waits_for_room_and_loses_nothing(tmp_path, tmpfs):
+def test_sigterm_on_a_real_full_disk_waits_for_room_to_store_every_pick(tmp_path, tmpfs):
     """A real disk fills; SIGTERM then makes the daemon wait (saying why, once) until there is room, write
     what it holds, and exit 0 with every pick stored."""
     data = tmpfs / "data"
@@ -225,7 +225,7 @@ def test_a_command_that_timed_out_is_withdrawn(tmp_path, cmd):
 
 # ---------------------------------------------------- points 11 and 14: what lies at the socket's path
 @pytest.mark.parametrize("kind", ["file", "directory", "symlink"])
-def test_something_not_a_socket_at_control_sock_is_kept_and_named(tmp_path, kind):
+def test_something_not_a_socket_at_control_sock_is_named_but_kept(tmp_path, kind):
     cfg = write_config(tmp_path, instant_dict(tmp_path / "data"))
     data = tmp_path / "data"
     assert start(cfg, data, "--max-picks", "1").wait(60) == 0

@@ -6,11 +6,17 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from cell.control import ControlError, request
 from conftest import ROOT, sim_dict, write_config
 
 
-def test_daemon_trains_promotes_and_hot_loads(tmp_path):
+@pytest.fixture(scope="module")
+def retrained(tmp_path_factory):
+    """A sim daemon run until it hot-loads the model its retrain promoted: its last status, the pick counts it
+    reported while training, and `cell status` then."""
+    tmp_path = tmp_path_factory.mktemp("retrain")
     d = sim_dict()
     d["camera"].update(width=64, height=64, intrinsics={"fx": 67.5, "fy": 67.5, "ppx": 31.5, "ppy": 31.5})
     d["cell"]["data_dir"] = str(tmp_path / "data")
@@ -31,14 +37,23 @@ def test_daemon_trains_promotes_and_hot_loads(tmp_path):
             if s.get("model_loaded"):
                 break
             time.sleep(0.2)
-        assert s.get("model_loaded") == "v0001", s
-        assert len(picks_while_training) > 1  # the loop kept poking while the model trained
-        m = s["retrain"]["model_metrics"]
-        assert m["val_n"] > 0 and m["val_rmse_mm"] > 0  # what promoted it
-        assert m["test_n"] > 0 and m["test_rmse_mm"] > 0 and m["sensor_rmse_mm"] > 0  # the report
         out = subprocess.run([sys.executable, "-m", "cell.cli", "status", "--data", str(tmp_path / "data")],
                              capture_output=True, text=True, cwd=ROOT)
-        assert "model v0001: validation RMSE" in out.stdout and "test RMSE" in out.stdout and "raw sensor" in out.stdout
     finally:
         p.send_signal(signal.SIGTERM)
         p.wait(30)
+    return s, picks_while_training, out.stdout
+
+
+def test_the_daemon_hot_loads_the_model_it_trained_while_poking(retrained):
+    s, picks_while_training, _ = retrained
+    assert s.get("model_loaded") == "v0001", s
+    assert len(picks_while_training) > 1  # the loop kept poking while the model trained
+
+
+def test_the_status_reports_the_promoted_models_rmse_beside_the_sensors(retrained):
+    s, _, stdout = retrained
+    m = s["retrain"]["model_metrics"]
+    assert m["val_n"] > 0 and m["val_rmse_mm"] > 0  # what promoted it
+    assert m["test_n"] > 0 and m["test_rmse_mm"] > 0 and m["sensor_rmse_mm"] > 0  # the report
+    assert "model v0001: validation RMSE" in stdout and "test RMSE" in stdout and "raw sensor" in stdout

@@ -8,6 +8,7 @@ import sys
 import time
 
 import numpy as np
+import pytest
 
 from cell.control import ControlError, request
 from conftest import ROOT, sim_dict, write_config
@@ -26,21 +27,31 @@ def events(data):
     return [json.loads(l) for l in (data / "logs" / "cell.jsonl").read_text().splitlines()]
 
 
-def test_sim_run_of_60_picks_swaps_bins_and_stores_everything(tmp_path):
+@pytest.fixture(scope="module")
+def sim_run(tmp_path_factory):
+    """`cell run --max-picks 60` on the simulated cell: its result, its events and its stored records."""
+    tmp_path = tmp_path_factory.mktemp("sim_run")
     cfg = sim_config(tmp_path, auto_reset_after_swaps=0)
     data = tmp_path / "data"
     res = subprocess.run([sys.executable, "-m", "cell.cli", "run", "--config", str(cfg), "--max-picks", "60"],
                          capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert res.returncode == 0, res.stderr
-    ev = events(data)
+    with Store.open(data, readonly=True) as s:
+        return events(data), list(s.records()), s.verify()
+
+
+def test_a_sim_run_of_60_picks_swaps_bins(sim_run):
+    ev, recs, _ = sim_run
     swaps = [e for e in ev if e["event"] == "swap"]
     assert len(swaps) >= 1 and swaps[0]["pick_bin"] == "B"
-    with Store.open(data, readonly=True) as s:
-        assert len(s) == 60 and s.verify() == []
-        recs = list(s.records())
     assert {r.bin for r in recs} == {"A", "B"}  # picked from both bins
     carried = [r for r in recs if r.extra.get("carried")]
     assert carried and all(r.y == 1 for r in carried)
+
+
+def test_a_sim_run_of_60_picks_stores_every_pick_with_its_label(sim_run):
+    _, recs, problems = sim_run
+    assert len(recs) == 60 and problems == []
     # Labels: the camera-frame contact depth sits within a few cm of the true surface under the cup
     # (the cup compresses, lands on the highest point under its rim, and some failures retract early).
     err = np.array([r.z_cam - r.gt_z_cam for r in recs if r.gt_z_cam is not None and r.reason != "travel_limit"])

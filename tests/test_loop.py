@@ -32,7 +32,7 @@ def test_labels_come_from_fk_of_the_contact_joint_angles(loop):
         assert r.reason in ("vacuum_seal", "force") and r.y == (r.extra["surface_z"] > floor + 1e-9)
 
 
-def test_bins_swap_when_the_pick_bin_is_empty_and_items_move(loop):
+def test_bins_swap_once_the_pick_bin_is_carried_empty(loop):
     world = loop.hw.arm.world
     n = len(world.items["A"])
     for _ in range(200):
@@ -76,7 +76,7 @@ def test_camera_timeouts_retry_then_fault(loop):
         loop.attempt()
 
 
-def test_protective_stop_surfaces_and_nothing_is_stored(loop):
+def test_a_protective_stop_raises_with_nothing_stored(loop):
     loop.writer.flush()
     n = len(loop.store)
     loop.hw.arm.inject_protective_stop()

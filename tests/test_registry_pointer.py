@@ -95,7 +95,7 @@ def test_a_fifo_as_the_pointer_does_not_hang(registry):
 
 
 @pytest.mark.parametrize("case", ["list", "model_5", "binary", "outside"])
-def test_cell_run_warns_and_runs_without_a_model(tmp_path, registry, case):
+def test_cell_run_on_an_unusable_model_pointer_runs_without_a_model(tmp_path, registry, case):
     data = registry.parent
     Store.open(data, cell_id="sim-cell-1").close()
     if case == "outside":

@@ -32,7 +32,7 @@ def frames_of(path: Path) -> list[Path]:
 
 
 # ----------------------------------------------------------------------------- 1. one writer at a time
-def test_second_writer_is_refused_and_touches_nothing(tmp_path):
+def test_a_second_writer_is_refused_without_touching_anything(tmp_path):
     make_store(tmp_path, 3)
     first = Store.open(tmp_path, cell_id="c")
     # What the first writer has in flight: a temporary and a renamed frame not yet committed.
@@ -49,7 +49,7 @@ def test_second_writer_is_refused_and_touches_nothing(tmp_path):
     assert WriterLock.holder(tmp_path) is None
 
 
-def test_second_daemon_on_a_running_store_exits_1_and_the_first_keeps_going(tmp_path):
+def test_a_second_daemon_on_a_running_store_leaves_the_first_picking(tmp_path):
     from conftest import instant_dict, write_config
     from test_daemon import start, status, wait_for
     data = tmp_path / "data"
@@ -119,7 +119,7 @@ def test_a_foreign_directory_is_refused_untouched(tmp_path):
     assert sorted(p.name for p in other.iterdir()) == ["thesis.tex"]
 
 
-def test_sweep_deletes_only_its_own_temporaries_and_quarantines_the_rest(tmp_path):
+def test_the_sweep_quarantines_all_but_its_own_temporaries(tmp_path):
     make_store(tmp_path, 2)
     ep = tmp_path / "frames" / "00000"
     own_tmp = ep / ("c" * 32 + ".npz.tmp")
@@ -160,7 +160,7 @@ def killed_writer_copy(src: Path, dst: Path, n: int) -> None:
     (dst / "store.lock").unlink()
 
 
-def test_records_lost_with_a_damaged_wal_are_detected_and_recovered(tmp_path):
+def test_records_lost_with_a_damaged_wal_are_recovered_exactly(tmp_path):
     make_store(tmp_path / "src", 3)
     killed_writer_copy(tmp_path / "src", tmp_path / "d", 5)
     d = tmp_path / "d"
@@ -184,7 +184,7 @@ def test_records_lost_with_a_damaged_wal_are_detected_and_recovered(tmp_path):
     assert got == want  # ids, labels and hashes exactly as first committed
 
 
-def test_recover_rebuilds_a_deleted_database_and_keeps_the_damaged_one(tmp_path):
+def test_recover_rebuilds_a_damaged_database_setting_the_old_one_aside(tmp_path):
     uids = make_store(tmp_path, 4)
     (tmp_path / DB_NAME).write_bytes(b"\x00garbage" * 512)
     counts = recover(tmp_path)
@@ -281,7 +281,7 @@ def test_writer_keeps_records_through_a_full_disk(tmpfs):
     store.close()
 
 
-def test_daemon_pauses_on_a_full_disk_and_resumes_by_itself(tmp_path, monkeypatch):
+def test_a_full_disk_pauses_the_daemon_until_the_writer_gets_through(tmp_path, monkeypatch):
     """The daemon's side of a full disk (injected, so it runs everywhere): pause with "disk full", keep
     every record, resume when the writer gets through."""
     from conftest import daemon_with_a_disk_that_fills

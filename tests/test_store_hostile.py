@@ -73,7 +73,7 @@ def plant(path: Path, template: Path, **changes) -> dict:
 
 # ------------------------------------------------------------------- 1. a recover killed half-way
 @pytest.mark.parametrize("k", [1, 5, 12])
-def test_a_recover_killed_half_way_is_restartable_and_its_store_never_run(tmp_path, k):
+def test_a_recover_killed_half_way_is_finished_by_a_restart_before_any_run(tmp_path, k):
     data = tmp_path / "data"
     make_store(data, 12)
     want = snapshot(data)
@@ -199,7 +199,7 @@ def test_recover_refuses_a_directory_that_merely_has_a_frames_folder(tmp_path, c
 
 
 # ------------------------------------------------------------------ 13. FIFOs, symlinks, huge files
-def test_recover_skips_fifos_and_symlinks_under_frames(tmp_path):
+def test_recover_skips_what_is_not_a_regular_file_under_frames(tmp_path):
     data = tmp_path / "data"
     make_store(data, 3)
     (data / DB_NAME).unlink()
