@@ -6,7 +6,7 @@ from cell.bench_collect import fresh_dir, made_here, prefix_stores
 from test_store_record import make_poke
 
 
-def test_a_directory_the_benchmark_did_not_make_is_refused_and_left_as_it_was(tmp_path):
+def test_a_directory_the_benchmark_did_not_make_is_refused_untouched(tmp_path):
     d = tmp_path / "loop" / "consumer_slow"
     d.mkdir(parents=True)
     (d / "notes.txt").write_text("a person's file")
@@ -37,7 +37,7 @@ def test_a_learning_curve_copy_does_not_delete_a_store_it_did_not_make(tmp_path)
         assert len(s) == 1
 
 
-def test_a_resumable_run_directory_is_claimed_when_new_reused_when_its_own_and_a_foreign_one_refused(tmp_path):
+def test_a_resumable_run_directory_is_reused_only_when_its_own(tmp_path):
     from cell.bench_collect import bench_out
     new = bench_out(tmp_path / "new")
     (new / "results.json").write_text("{}")

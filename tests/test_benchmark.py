@@ -36,7 +36,7 @@ def _within(v, lo, hi):
     return lo is not None and hi is not None and lo <= v <= hi
 
 
-def test_results_json_carries_n_intervals_and_the_paired_ratio(tiny):
+def test_results_json_carries_every_figure_with_its_interval(tiny):
     out, results, _ = tiny
     on_disk = json.loads((out / "results.json").read_text())
     validate_results(on_disk)
@@ -85,7 +85,7 @@ def test_learning_curve_entries(tiny):
         assert c["points"][-1]["baseline"][0] == pytest.approx(results["datasets"][ds][c["baseline"]]["rmse_mm"])
 
 
-def test_report_names_the_objectives_and_shows_the_figures(tiny):
+def test_the_report_shows_the_objectives_with_their_figures(tiny):
     out, results, messages = tiny
     report = (out / "report.md").read_text()
     assert "| raw |" in report and "| M-DbP, RGB-D |" in report and "| cup min/BC |" in report
@@ -100,7 +100,7 @@ def test_report_names_the_objectives_and_shows_the_figures(tiny):
     assert any("collecting" in m for m in messages) and any("benchmark done" in m for m in messages)
 
 
-def test_a_rerun_reuses_collected_data_and_trained_models(tiny):
+def test_a_rerun_reuses_what_was_collected_or_trained(tiny):
     out, _, _ = tiny
     from cell.bench_fit import JOB_FILE, run_job
     from cell.benchmark import collect

@@ -6,7 +6,7 @@ import cell.benchmark as bm
 from cell.cli import main as cell_main
 
 
-def test_set_overrides_reach_every_model_and_bad_ones_are_refused(tmp_path, monkeypatch, capsys):
+def test_set_overrides_reach_every_model(tmp_path, monkeypatch):
     seen = {}
 
     class Stop(Exception):
@@ -23,6 +23,9 @@ def test_set_overrides_reach_every_model_and_bad_ones_are_refused(tmp_path, monk
     assert seen["train"]["pretrained"] == str(weights) and seen["train"]["epochs"] == 40
     assert seen["train"]["backbone"] == "resnet101"  # the rest of the preset stays
     assert bm.PRESETS["paper-sim"].train.get("pretrained") is None  # the preset itself is not changed
+
+
+def test_bad_set_overrides_are_refused_before_anything_is_written(tmp_path, capsys):
     for args, message in ((["--set", "bogus=3"], "training.bogus: unknown key"),
                           (["--set", "epochs"], "expected KEY=VALUE"),
                           (["--set", f"pretrained={tmp_path / 'missing.pt'}"], "no such file"),
@@ -32,7 +35,7 @@ def test_set_overrides_reach_every_model_and_bad_ones_are_refused(tmp_path, monk
     assert not (tmp_path / "o").exists()  # refused before anything was written
 
 
-def test_an_out_directory_no_benchmark_made_is_refused_in_one_line_and_left_alone(tmp_path, capsys):
+def test_an_out_directory_no_benchmark_made_is_refused_untouched(tmp_path, capsys):
     theirs = tmp_path / "theirs"
     theirs.mkdir()
     (theirs / "report.md").write_text("my notes")

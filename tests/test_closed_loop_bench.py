@@ -30,7 +30,7 @@ def run(tmp_path, name, guided, oracle, pokes, seed=5):
     return cfg, run_sim_loop(cfg, tmp_path / name, pokes, oracle, "oracle", lambda msg: None, name)
 
 
-def test_an_oracle_that_puts_the_surface_too_low_overshoots_and_every_overshoot_is_counted(tmp_path):
+def test_every_overshoot_of_an_oracle_too_low_is_counted(tmp_path):
     # 3 cm deeper than the truth with sigma 1 mm: the stand-off (3 sigma + 1 cm over the prediction) lies under the
     # surface of every item, so the fast part meets it.
     cfg, loop_run = run(tmp_path, "biased", True, GroundTruthOracle(bias=0.03, sigma=0.001), 6)
@@ -48,7 +48,7 @@ def test_an_oracle_that_puts_the_surface_too_low_overshoots_and_every_overshoot_
     # (Over it, at 0.5 m/s, the sim arm protective-stops: tests/test_guided_approach.py::test_the_sim_arm_...)
 
 
-def test_cell_seconds_per_poke_are_simulated_time_and_the_guided_approach_takes_less(tmp_path):
+def test_the_guided_approach_takes_less_simulated_cell_time_per_poke(tmp_path):
     speeds = real_speeds()
     cfg, slow = run(tmp_path, "slow", False, GroundTruthOracle(), 4)
     assert cfg.safety.max_speed == speeds["safety.max_speed"] and cfg.policy.descent_speed == speeds["policy.descent_speed"]
@@ -77,7 +77,7 @@ def _guided_poke(z, true_surface, early_retract, standoff=0.18):
             "approach": {"guided": True, "standoff_z": standoff, "overshoot": False, "contact_speed": 0.03}}
 
 
-def test_a_force_fault_at_the_probes_start_is_no_overshoot_and_the_sims_truth_counts_them_apart():
+def test_a_force_fault_at_the_probes_start_is_told_apart_from_an_overshoot():
     # The sim's faulty force reading (early_retract) can stop the probe at once: the label is then the stand-off
     # itself, with the true surface 10 mm below it. Only a surface truly above the stand-off is an overshoot.
     pokes = [_guided_poke(0.18, 0.170, True), _guided_poke(0.150, 0.1545, False), _guided_poke(0.1850, 0.1895, False)]

@@ -156,7 +156,7 @@ def spy_descents(lp: PickLoop) -> list[tuple[str, float]]:
 
 # ----------------------------------------------------------------------------------------- guided vs slow
 @pytest.mark.parametrize("where", ["floor", "item"])
-def test_a_guided_poke_is_faster_than_the_slow_descent_and_lands_the_same_label(tmp_path, where):
+def test_a_guided_poke_lands_the_slow_descents_label_in_less_time(tmp_path, where):
     """Two identical cells (same seed, same frames), one guided by the oracle, one with the slow descent, poke
     the same pixel: the guided poke takes less simulated time, and its label is the slow one's within 2 mm."""
     guided, slow = sim_loop(tmp_path, "guided"), sim_loop(tmp_path, "slow", **{"policy.approach.guided": False})
@@ -188,7 +188,7 @@ def test_a_guided_poke_is_faster_than_the_slow_descent_and_lands_the_same_label(
         close(guided, slow)
 
 
-def test_an_overshoot_is_counted_logged_and_stored(tmp_path):
+def test_every_overshoot_is_accounted_for(tmp_path):
     """An oracle that puts the surface 5 cm too deep where the sensor sees nothing (a hole wider than the cup and
     its footprint margin: neither the disagreement check nor the sensor's nearest reading bounds the model): the
     fast part meets the item above its stand-off. The label stands (the driver's reason, FK of the contact), and
@@ -243,7 +243,7 @@ FALLBACKS = {  # reason: (oracle sigma, oracle bias or None for no model, wall d
 }
 
 
-def test_each_fallback_takes_the_slow_path_and_is_recorded(tmp_path):
+def test_each_fallback_is_a_recorded_slow_descent(tmp_path):
     """A large sigma, a model far from the sensor, a target near a wall, and with no model a sensor hole or a
     mirror's reading from under the floor: each takes the slow descent from travel height (no fast part, every
     descent at policy.descent_speed), and the record names the reason. Then one guided poke on the same loop,
@@ -296,7 +296,7 @@ def _config(tmp_path, **policy_approach):
     return load_config(write_config(tmp_path, d))
 
 
-def test_check_config_flags_an_approach_faster_than_its_limit_and_a_stand_off_below_the_prediction(tmp_path):
+def test_check_config_flags_an_unsafe_approach(tmp_path):
     assert not [p for p in check_config(_config(tmp_path)) if "approach" in p]
     problems = check_config(_config(tmp_path, speed=0.3))
     assert any(p.startswith("policy.approach.speed:") and "safety.max_approach_speed 0.25" in p for p in problems), problems
@@ -365,7 +365,7 @@ def cfg_path(tmp_path_factory):
 cfg, emu = emulator_fixtures(time_scale=3.0, extra=("--world", "bins"))
 
 
-def test_guided_pokes_through_ur_rtde_and_the_emulator_reach_the_stand_off_without_overshoot(emu, cfg, tmp_path):
+def test_guided_pokes_through_ur_rtde_reach_the_stand_off_without_overshoot(emu, cfg, tmp_path):
     pytest.importorskip("rtde_control")
     from cell.hardware import build_hardware
 

@@ -62,7 +62,7 @@ def state(c):
 
 
 # ---------------------------------------------------------------------------------------------- the page
-def test_the_page_and_its_assets_are_served_locally_with_a_strict_session_cookie(tmp_path):
+def test_the_page_is_served_locally_with_a_strict_session_cookie(tmp_path):
     c = client(tmp_path)
     r = c.get("/")
     assert r.status_code == 200 and "DbP CELL" in r.text
@@ -79,7 +79,7 @@ def test_the_page_and_its_assets_are_served_locally_with_a_strict_session_cookie
     assert not re.search(r"""(src|href)\s*=\s*["']?(https?:)?//|@import|url\(\s*["']?(https?:)?//""", page)
 
 
-def test_the_state_shows_the_daemon_the_last_pokes_and_the_frame_with_them(cell):
+def test_the_state_shows_what_the_daemon_last_did(cell):
     d, hw, cfg = cell
     c = client(d.data_dir, cfg=cfg)
     before = state(c)["status"]["picks"]
@@ -115,7 +115,7 @@ def test_with_only_the_data_directory_the_bins_come_from_the_config_the_daemon_r
     assert RIM["A"] in {tuple(c) for c in img[:, :, ::-1].reshape(-1, 3)}
 
 
-def test_a_protective_stop_shows_as_such_with_its_reason_and_an_alert(cell):
+def test_a_protective_stop_shows_as_an_alert_with_its_reason(cell):
     d, hw, cfg = cell
     c = client(d.data_dir)
     hw.arm.inject_protective_stop()
@@ -128,7 +128,7 @@ def test_a_protective_stop_shows_as_such_with_its_reason_and_an_alert(cell):
     wait_for(lambda: state(c)["status"]["kind"] == "running", what="running again")
 
 
-def test_commands_need_a_post_a_session_its_csrf_token_and_this_origin(cell):
+def test_commands_need_every_proof_of_a_same_origin_session(cell):
     d, hw, cfg = cell
     c = client(d.data_dir)
     assert c.get("/api/command/pause").status_code == 405
@@ -158,7 +158,7 @@ def test_a_refused_command_answers_with_the_daemons_own_reason_verbatim(cell):
     assert "no bin reset is pending" in r.json()["error"]
 
 
-def test_no_cell_running_is_shown_and_commands_say_why(tmp_path):
+def test_no_cell_running_is_shown_with_why_commands_fail(tmp_path):
     c = client(tmp_path)
     snap = state(c)
     assert snap["status"]["kind"] == "offline" and "no cell is running" in snap["status"]["reason"]
@@ -199,10 +199,13 @@ def test_with_a_token_every_request_needs_a_login_or_the_bearer_token(tmp_path):
     assert r.status_code == 409 and "no cell is running" in r.json()["error"]  # past every check, to the socket
 
 
-def test_token_comparison_and_token_files(tmp_path):
+def test_token_comparison_is_exact():
     assert security.token_matches(TOKEN, TOKEN)
     assert not security.token_matches(TOKEN + "x", TOKEN) and not security.token_matches(None, TOKEN)
     assert not security.token_matches("ünïcode", TOKEN)
+
+
+def test_a_token_file_holds_one_long_enough_token(tmp_path):
     f = tmp_path / "token"
     f.write_text(f"  {TOKEN}\n")
     assert security.read_token(f) == TOKEN
@@ -231,7 +234,7 @@ def test_the_states_kinds():
     assert classify("offline", "no cell") == "offline"
 
 
-def test_the_model_history_lists_each_retrain_with_n_rmse_interval_and_promotion(tmp_path):
+def test_the_model_history_lists_each_retrain_with_its_figures(tmp_path):
     from model.registry import Registry
     reg = Registry(tmp_path / "registry")
     model = tmp_path / "m.pt"

@@ -139,7 +139,7 @@ def test_after_the_login_the_pages_numbers_change_live_as_pokes_land(page):
     assert re.fullmatch(r"\d+ %", page.inner_text("#success"))
 
 
-def test_pause_and_resume_from_the_page_each_confirmed_first(page, served):
+def test_each_pause_or_resume_from_the_page_is_confirmed_first(page, served):
     _, data = served
     confirm(page, "pause", yes=False)  # cancelled: nothing sent
     assert page.inner_text("#state") == "RUNNING" and request(data, "status")["state"] == "running"
@@ -194,7 +194,7 @@ def test_a_bin_reset_from_the_page_then_its_refill_confirmed(page, served):
     assert "accepted" in page.inner_text("#result") and request(data, "status")["episode"] == episode + 1
 
 
-def test_stop_from_the_page_ends_the_daemon_and_the_page_says_so(page, served):
+def test_a_stop_from_the_page_ends_the_daemon_as_the_page_says(page, served):
     _, data = served
     confirm(page, "stop")
     page.wait_for_function("() => document.getElementById('state').textContent === 'NO CELL' && "
