@@ -89,7 +89,7 @@ def test_a_jog_moves_the_emulated_arm_by_exactly_its_step(emu, cfg, calibrated, 
     assert (turn + 180) % 360 - 180 == pytest.approx(10.0, abs=0.02)
 
 
-def test_a_jog_out_of_the_workspace_is_refused_in_one_line_and_nothing_moves(emu, calibrated, home, capsys):
+def test_a_jog_out_of_the_workspace_is_refused_in_one_line_without_moving(emu, calibrated, home, capsys):
     assert main(["jog", "--config", str(calibrated), "--dx", "0.4"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("cell: jog refused:") and "outside the workspace box" in err[0], err

@@ -61,7 +61,7 @@ def test_a_jog_moves_by_exactly_its_step(cfg_path, built, capsys):
 
 @pytest.mark.parametrize("step, why", [(["--dx", "0.4"], "outside the workspace box"),
                                        (["--dz", "-0.2"], "below the bins' rim")])  # between the bins
-def test_a_jog_that_breaks_a_rule_is_refused_with_one_line_and_nothing_moves(cfg_path, built, capsys, step, why):
+def test_a_jog_that_breaks_a_rule_is_refused_in_one_line_without_moving(cfg_path, built, capsys, step, why):
     assert main(["jog", "--config", str(cfg_path), *step]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("cell: jog refused:") and why in err[0], err
@@ -69,7 +69,7 @@ def test_a_jog_that_breaks_a_rule_is_refused_with_one_line_and_nothing_moves(cfg
     assert arm.q == pytest.approx(np.asarray(load_config(cfg_path).arm.home_q), abs=0)
 
 
-def test_keys_step_the_tool_and_a_refused_key_moves_nothing(cfg_path, capsys):
+def test_each_accepted_key_steps_the_tool(cfg_path, capsys):
     cfg = load_config(cfg_path)
     # 5 mm steps: w (+x) r (+z); + doubles; a d (+y -y) f (-z); x is no key; five more + make the step 320 mm,
     # and w would take the tool past the workspace's x 0.75 m: refused, and the keys go on until q.
@@ -93,7 +93,7 @@ def test_jog_once_refuses_before_anything_moves(cfg_path):
 
 
 # ------------------------------------------------------------------------------------------- poke
-def test_a_poke_at_a_pixel_prints_its_label_against_the_sensor_and_stores_nothing(cfg_path, capsys):
+def test_a_poke_at_a_pixel_prints_its_label_against_the_sensor_storing_nothing(cfg_path, capsys):
     assert main(["poke", "--config", str(cfg_path), "--pixel", *map(str, PLACE_CENTRE_PX)]) == 0
     out = capsys.readouterr().out
     assert "in bins.place, by the sensor's depth" in out
@@ -105,7 +105,7 @@ def test_a_poke_at_a_pixel_prints_its_label_against_the_sensor_and_stores_nothin
     assert not (Path(load_config(cfg_path).cell.data_dir) / "store.sqlite").exists()
 
 
-def test_a_poke_at_a_point_is_stored_with_store_and_the_promoted_model_is_asked(cfg_path, capsys):
+def test_a_poke_at_a_point_asks_the_promoted_model_storing_it_with_store(cfg_path, capsys):
     from model.io import save_model
     from model.network import DbPNet, NetConfig
     from model.registry import Registry

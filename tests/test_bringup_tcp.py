@@ -31,7 +31,7 @@ def _number(pattern: str, text: str) -> float:
     return float(m.group(1))
 
 
-def test_the_fitted_tool_is_the_simulated_truth_and_labels_then_land_on_the_floor(tmp_path, capsys):
+def test_labels_with_the_fitted_tool_land_on_the_floor(tmp_path, capsys):
     path = derived(tmp_path, {"sim.tool_length": TRUE_LENGTH})
     assert main(["calibrate", "tcp", "--config", str(path), "--yes"]) == 0
     out = capsys.readouterr().out
@@ -51,7 +51,7 @@ def test_the_fitted_tool_is_the_simulated_truth_and_labels_then_land_on_the_floo
     assert "not written" in out
 
 
-def test_a_floor_with_items_on_it_is_refused_and_nothing_written(tmp_path, capsys):
+def test_a_floor_with_items_on_it_is_refused_with_nothing_written(tmp_path, capsys):
     path = derived(tmp_path, {"sim.tool_length": TRUE_LENGTH})
     before = path.read_text()
     assert main(["calibrate", "tcp", "--config", str(path), "--bin", "pick", "--yes"]) == 1  # the pile is in pick
@@ -60,7 +60,7 @@ def test_a_floor_with_items_on_it_is_refused_and_nothing_written(tmp_path, capsy
     assert path.read_text() == before
 
 
-def test_the_fit_recovers_a_tilted_floor_and_the_tool_error():
+def test_the_fit_recovers_the_tool_error_over_a_tilted_floor():
     rng = np.random.default_rng(3)
     centre = np.array([0.45, 0.2])
     xy = centre + rng.uniform(-0.12, 0.12, (12, 2))

@@ -140,7 +140,7 @@ def test_freedrive_teach_writes_the_corners_the_arm_was_pushed_to(emu, ur_cfg, m
     assert any("teach mode (freedrive) off: end_teach_mode() called" in m for m in st["messages"])
 
 
-def test_in_teach_mode_the_arm_follows_no_trajectory_and_outside_it_no_push(emu, ur_cfg):
+def test_teach_mode_alone_lets_a_push_move_the_arm(emu, ur_cfg):
     from drivers.base import DriverError
     from drivers.ur import URArm
 

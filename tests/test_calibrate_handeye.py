@@ -70,7 +70,7 @@ def test_board_method_finds_the_true_camera_pose(calibrated):
     assert (d / "report" / "report.md").is_file() and list((d / "report").glob("station_*.png"))
 
 
-def test_written_yaml_keeps_its_comments_and_changes_only_the_pose(calibrated):
+def test_the_written_yaml_changes_only_the_pose(calibrated):
     path, before, rc, _ = calibrated
     after = path.read_text()
     old, new = before.splitlines(), after.splitlines()
@@ -130,7 +130,7 @@ def test_labels_land_on_the_surface_after_the_calibration(calibrated, tmp_path):
     assert np.max(np.abs(err_after)) < 1e-3, err_after
 
 
-def test_a_residual_above_the_threshold_is_refused_and_nothing_written(tmp_path, capsys):
+def test_a_residual_above_the_threshold_is_refused_with_nothing_written(tmp_path, capsys):
     path = cell_yaml(tmp_path / "cell.yaml")
     before = path.read_bytes()
     rc = main(["calibrate", "hand-eye", "--config", str(path), *BOARD, "--stations", "6", "--yes",
@@ -141,7 +141,7 @@ def test_a_residual_above_the_threshold_is_refused_and_nothing_written(tmp_path,
     assert "refused" in err and "--max-residual-mm" in err and len(err.strip().splitlines()) == 1
 
 
-def test_touch_method_touches_the_true_corners_and_improves_the_pose(tmp_path):
+def test_the_touch_method_improves_the_pose_from_the_true_corners(tmp_path):
     """The cup touches the corners of a board lying in the empty place bin. Its points are where the board truly
     is to sub-mm (FK at contact, the compression, the simulated operator's centring); the solve, one planar
     board seen from 0.9 m at 320 px, trades tilt against translation (a ~0.2 px corner bias at this scale),
@@ -170,7 +170,7 @@ def test_touch_method_touches_the_true_corners_and_improves_the_pose(tmp_path):
     assert mm < 15 and deg < 1.0 and mm < mm0 / 2 and deg < deg0 / 3, (mm, deg, mm0, deg0)
 
 
-def test_board_appears_only_while_attached_and_the_camera_renders_from_its_true_pose(tmp_path):
+def test_the_board_is_seen_only_while_attached_from_the_cameras_true_pose(tmp_path):
     from kinematics.charuco import CharucoSpec
     from sim_drivers.build import build_sim_cell
     from sim_drivers.sensor import BOARD_GEOM

@@ -59,7 +59,7 @@ def travel(x, y, z):
 
 
 # ------------------------------------------------------------------------------- the sim draws the arm
-def test_a_frame_taken_above_the_pick_point_shows_the_arm_in_depth_colour_and_segmentation(tmp_path):
+def test_a_frame_taken_above_the_pick_point_shows_the_arm_in_every_channel(tmp_path):
     cfg = sim_config(tmp_path)
     cell = build_sim_cell(cfg)
     c = np.asarray(cfg.bins.pick.pose.xyz)
@@ -248,7 +248,7 @@ def test_a_camera_whose_stamps_never_pass_its_clock_is_a_camera_fault(instant_co
 
 
 # ---------------------------------------------------------------------------------- start of a run
-def test_a_run_starts_with_a_joint_move_home_and_again_after_a_recover(instant_config, tmp_path):
+def test_a_run_moves_home_by_joints_at_its_start_with_each_recover(instant_config, tmp_path):
     lp, rec, cam, store, _ = instant_loop(instant_config, tmp_path)
     lp.park()  # what the daemon does first, after connecting
     first = rec.calls[0]
@@ -266,7 +266,7 @@ def test_a_run_starts_with_a_joint_move_home_and_again_after_a_recover(instant_c
     store.close()
 
 
-def test_every_move_to_the_clear_pose_passes_the_safety_guard_over_many_pokes_and_swaps(instant_config, tmp_path):
+def test_every_move_to_the_clear_pose_passes_the_safety_guard(instant_config, tmp_path):
     """The joint move to the clear pose is checked from the arm's joint angles: from any place the loop
     leaves the arm (above a missed poke, over the place bin, after a swap) its path stays clear of the walls.
     (The instant arm's joints once stayed at the last contact while its tool moved: the guard then saw a
@@ -313,7 +313,7 @@ def test_check_config_refuses_a_clear_pose_in_the_cameras_view(tmp_path):
 
 
 # ------------------------------------------------------------------------------ through the UR emulator
-def test_through_ur_rtde_and_the_emulator_no_stored_frame_shows_the_arm(tmp_path):
+def test_through_ur_rtde_no_stored_frame_shows_the_arm(tmp_path):
     """The real driver against the emulator's bin world: its camera draws the emulated arm where ur_rtde
     moved it (a frame at home_q shows it over the pick bin), and the loop's stored frames do not."""
     pytest.importorskip("rtde_control")

@@ -62,7 +62,7 @@ def drawn(image, colour):
 
 
 @pytest.mark.parametrize("yaw", [0.0, 0.3])
-def test_the_rim_outline_is_drawn_on_the_rendered_rim_and_a_mis_set_camera_moves_it(yaw):
+def test_the_rim_outline_is_drawn_where_the_configured_camera_sees_the_rim(yaw):
     cfg, frame = sim_frame({"bins.pick.pose.rpy": [0.0, 0.0, yaw]})
     colour = render_view(frame, cfg, scale=1, legend=False)[:, :SIZE]
     # A camera believed 2 cm off in x and y of where it is (a bad hand-eye calibration), same frame.
@@ -82,7 +82,7 @@ def test_the_rim_outline_is_drawn_on_the_rendered_rim_and_a_mis_set_camera_moves
                 assert np.median(d) >= 3.0, (name, yaw, np.median(d))
 
 
-def test_pokes_are_read_from_the_store_and_drawn_at_their_g(tmp_path):
+def test_stored_pokes_are_drawn_at_their_g(tmp_path):
     cfg, frame = sim_frame({"cell.data_dir": str(tmp_path / "data")})
     h, w = SIZE, SIZE
     with Store.open(tmp_path / "data", cell_id="t") as store:

@@ -24,7 +24,7 @@ def imports(path) -> set[str]:
     return names
 
 
-def test_cell_config_and_hardware_import_no_driver_implementation():
+def test_the_runtimes_config_or_hardware_imports_no_driver_implementation():
     for name in ("config", "hardware"):
         found = sorted(m for m in imports(ROOT / "cell" / f"{name}.py") if m.startswith(DRIVER_IMPLEMENTATIONS))
         assert found == [], f"cell/{name}.py imports {found}"

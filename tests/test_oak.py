@@ -290,7 +290,7 @@ def test_unaligned_frames_are_refused(calib):
             cam.read()
 
 
-def test_from_config_and_warmup(calib):
+def test_a_configured_camera_warms_up_first(calib):
     import yaml
 
     from cell.config import parse_config

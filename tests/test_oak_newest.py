@@ -117,7 +117,7 @@ def test_frames_are_stamped_on_the_clock_the_camera_reads(calib):
     assert cam.clock() == pytest.approx(time.monotonic(), abs=0.01)
 
 
-def test_a_closed_queue_is_a_lost_link_and_reconnects(calib):
+def test_a_closed_queue_is_a_lost_link_that_reconnects(calib):
     """A closed depthai queue raises MessageQueue.QueueException, which is no RuntimeError: it must reconnect
     like an XLink error, not escape as a traceback."""
     closed = dai.MessageQueue("gone", 1, False)
@@ -190,7 +190,7 @@ def ir_factory(calib, **device_kw):
     return factory, opened
 
 
-def test_ir_set_at_connect_and_again_after_a_reconnect(calib):
+def test_ir_is_set_at_every_connect(calib):
     factory, opened = ir_factory(calib)
     with OakCamera(CW, CH, retries=1, warmup_frames=0, backoff_s=0.001, session_factory=factory,
                    ir_dot_projector=0.6, ir_flood_light=0.2) as cam:

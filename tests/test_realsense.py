@@ -315,7 +315,7 @@ class FlakyLiveCamera(RealSenseCamera):
         self.reset_calls += 1
 
 
-def test_timeouts_then_hardware_reset_and_reconnect(recording):
+def test_timeouts_lead_to_a_hardware_reset_with_a_reconnect(recording):
     cam = FlakyLiveCamera(recording, retries=2, warmup_frames=1, backoff_s=0.01, timeout_s=0.05)
     with cam:  # the warm-up frame is discarded
         assert [cam.read().frame_number for _ in range(N_FRAMES - 1)] == list(range(1, N_FRAMES))

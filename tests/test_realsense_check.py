@@ -24,7 +24,7 @@ def write_config(tmp_path, **camera) -> str:
     return str(path)
 
 
-def test_check_prints_the_camera_and_writes_a_frame(tmp_path, capsys):
+def test_check_writes_a_frame_of_the_camera_it_prints(tmp_path, capsys):
     rec = make_recording(tmp_path / "bringup.db3", n=3)
     out = tmp_path / "out"
     assert main(["camera", "check", "--config", write_config(tmp_path, recording=str(rec)), "--out", str(out)]) == 0

@@ -186,7 +186,7 @@ def test_options_from_config(tmp_path):
 
 
 # ------------------------------------------------------------------------------------ applied, read back
-def test_options_applied_at_connect_and_read_back():
+def test_options_are_read_back_once_applied_at_connect():
     cam = SoftwareLiveCamera(options=ALL, warmup_frames=2)
     with cam:
         assert_all_applied(cam.sources[0])
@@ -205,7 +205,7 @@ def test_options_left_alone_when_not_set():
         assert cam.sensor_options == {"laser_power": 60.0}
 
 
-def test_options_and_warmup_again_after_a_hardware_reset():
+def test_a_hardware_reset_applies_the_options_with_the_warmup_again():
     cam = SoftwareLiveCamera(options=ALL, warmup_frames=3, retries=2)
     with cam:
         assert cam.read().frame_number == 3
@@ -321,7 +321,7 @@ def test_system_time_stamps_are_kept():
     assert f.timestamp_domain == "system_time" and f.timestamp == pytest.approx((t0 + 33.0) / 1000.0, abs=1e-6)
 
 
-def test_a_recording_keeps_its_stamps_and_their_domain(tmp_path):
+def test_a_recording_keeps_its_stamps_in_their_domain(tmp_path):
     from test_realsense import DT_MS, T0_MS, make_recording
     with RealSenseCamera(recording=make_recording(tmp_path / "r.db3", n=2)) as cam:
         f = cam.read(timeout=1.0)

@@ -131,7 +131,7 @@ def test_replay_config_needs_the_store():
 
 
 # ------------------------------------------------------------------------------------ arm, gripper
-def test_arm_and_gripper_replay_the_contacts(small_store):
+def test_the_replay_drivers_play_the_contacts_back(small_store):
     cfg = replay_config(small_store)
     arm, grip = build_arm(cfg), build_gripper(cfg)
     with arm, grip:
@@ -187,7 +187,7 @@ def run_loop(cfg, hw: Hardware, root: Path, attempts: int, robot=None) -> tuple[
     return records, arrays
 
 
-def test_the_loop_runs_on_a_recording_and_rebuilds_its_labels(tmp_path):
+def test_the_loop_on_a_recording_rebuilds_its_labels(tmp_path):
     d = copy.deepcopy(sim_dict())
     for section in ("camera", "arm", "gripper"):
         d[section]["kind"] = "instant"

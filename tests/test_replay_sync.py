@@ -99,7 +99,7 @@ def replay_with_resume(source_root: Path, out: Path, how: str):
 
 
 @pytest.mark.parametrize("how", ["missing_file", "dropped_frame"])
-def test_every_replayed_record_pairs_its_own_frame_and_contact(source, tmp_path, how):
+def test_every_replayed_record_pairs_with_its_own_frame_at_its_contact(source, tmp_path, how):
     with Store.open(source, readonly=True) as s:
         src = list(s.records())
         src_arrays = {r.uid: r.arrays() for r in src}
@@ -126,7 +126,7 @@ def test_every_replayed_record_pairs_its_own_frame_and_contact(source, tmp_path,
 
 
 # ------------------------------------------------------------------------------- the shared tape
-def test_camera_and_arm_of_one_config_share_one_tape(small_store):  # noqa: F811
+def test_the_drivers_of_one_config_share_one_tape(small_store):  # noqa: F811
     cfg = replay_config(small_store)
     cam, arm = build_camera(cfg), build_arm(cfg)
     with cam, arm:

@@ -52,7 +52,7 @@ def cfg(tmp_path):
     return load_config(write_config(tmp_path, turned(instant_dict(tmp_path / "data"))))
 
 
-def test_safety_allows_the_turned_bin_and_refuses_outside_it(cfg):
+def test_safety_allows_exactly_the_turned_bin(cfg):
     assert check_config(cfg) == []  # a yaw is fine now
     limits = SafetyLimits(cfg)
     hx, hy = SIZE[0] / 2, SIZE[1] / 2
@@ -74,7 +74,7 @@ def test_safety_allows_the_turned_bin_and_refuses_outside_it(cfg):
     assert box.contains(inside) and not box.contains(outside)
 
 
-def test_config_refuses_tilted_bins_and_turned_bins_that_overlap(tmp_path):
+def test_config_refuses_tilted_or_overlapping_turned_bins(tmp_path):
     d = turned(instant_dict(tmp_path / "data"))
     d["bins"]["pick"]["pose"]["rpy"] = [0.05, 0.0, float(YAW)]
     problems = check_config(load_config(write_config(tmp_path, d)))
@@ -123,7 +123,7 @@ def test_empty_bin_check_looks_inside_the_turned_bin(cfg):
     assert det.is_empty(cam.read(), box, T)
 
 
-def test_instant_world_fills_and_finds_the_turned_bin(cfg):
+def test_the_instant_world_fills_the_turned_bin_it_finds(cfg):
     robot = build_robot(cfg.robot)
     _, arm, _, _ = build_instant_cell(cfg, robot, seed=4, n_items=30)
     w = arm.world
@@ -137,7 +137,7 @@ def test_instant_world_fills_and_finds_the_turned_bin(cfg):
     assert w.bin_at(corner[0], corner[1]) == "A" and w.bin_at(past_wall[0], past_wall[1]) is None
 
 
-def test_sim_world_builds_the_turned_bin_and_a_loop_pokes_its_items(tmp_path):
+def test_a_loop_pokes_the_items_of_a_turned_sim_bin(tmp_path):
     d = turned(sim_dict())
     d["cell"]["data_dir"] = str(tmp_path / "data")
     d["retrain"]["enabled"] = False

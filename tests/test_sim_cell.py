@@ -21,7 +21,7 @@ def cell():
     return build_sim_cell(config())
 
 
-def test_frames_have_sensor_depth_and_ground_truth(cell):
+def test_frames_carry_sensor_depth_close_to_the_ground_truth(cell):
     f1, f2 = cell.camera.read(), cell.camera.read()
     assert f1.rgb.shape == (128, 128, 3) and f1.depth.dtype == np.float32
     assert f2.frame_number == f1.frame_number + 1 and f2.timestamp > f1.timestamp
@@ -72,7 +72,7 @@ def test_contact_height_is_the_surface_minus_compression(cell):
     assert n >= 5
 
 
-def test_travel_limit_and_early_retract():
+def test_the_descent_stops_at_its_travel_limit_or_retracts_early():
     cell = build_sim_cell(config(**{"sim.early_retract_fraction": 1.0}))
     arm, s = cell.arm, cell.config.safety
     xy = cell.world.bin_box("B")[0][:2]
@@ -107,7 +107,7 @@ def test_sealed_items_go_to_the_place_bin(cell):
     assert len(cell.world.items_in_bin("A")) == before - 1 and len(cell.world.items_in_bin("B")) == 1
 
 
-def test_a_scripted_loop_clears_the_bin_and_bins_swap_roles():
+def test_bins_swap_roles_once_a_scripted_loop_clears_one():
     cell = build_sim_cell(config(**{"sim.n_items": [6, 6], "sim.seed": 2}))
     attempts = scripted.clear_bin(cell, "A", "B", max_attempts=150)
     assert attempts < 150 and not cell.world.items_in_bin("A")

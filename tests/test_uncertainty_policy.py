@@ -142,7 +142,7 @@ class VarianceModel:
         return depth.copy(), var
 
 
-def test_the_loop_passes_the_prediction_and_records_the_policy(tmp_path):
+def test_the_loop_records_the_policy_it_fed_the_prediction(tmp_path):
     d = copy.deepcopy(instant_dict(tmp_path / "data"))
     d["policy"].update(kind="uncertainty", uncertainty_mix=1.0)
     cfg = parse_config(d, "instant")

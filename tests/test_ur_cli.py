@@ -26,7 +26,7 @@ def write_cfg(tmp_path, **arm):
     return path
 
 
-def test_arm_check_prints_the_state_and_moves_nothing(tmp_path):
+def test_arm_check_prints_the_state_without_moving(tmp_path):
     cfg = write_cfg(tmp_path)
     # an installation with the config's tool as TCP (check fails otherwise: tests/test_ur_strict.py) and payload
     # (else the 0.4 kg tool reads as -3.9 N)
@@ -74,7 +74,7 @@ def test_emulator_refuses_a_non_loopback_host(host):
     assert out.returncode == 2 and "loopback" in out.stderr and "Traceback" not in out.stderr
 
 
-def test_emulator_listens_on_loopback_only_and_stops_cleanly_on_sigterm():
+def test_the_emulator_listens_on_loopback_only_until_a_clean_sigterm():
     em = EmulatorProcess().start()
     try:
         for port in (29999, 30003, 30004, 30200):

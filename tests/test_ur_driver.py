@@ -72,7 +72,7 @@ def test_connect_reads_the_state(ur, cfg, robot, emu):
     assert gripper.vacuum_level() == 0.0 and not gripper.has_seal()
 
 
-def test_move_to_and_move_joints_reach_their_targets(ur, robot):
+def test_each_move_reaches_its_target(ur, robot):
     arm, _ = ur
     target = pose_from_xyz_rpy([0.40, 0.10, 0.28], [np.pi, 0.0, 0.4])
     arm.move_to(target, 0.5, 2.0)
@@ -102,7 +102,7 @@ def test_non_finite_or_non_rigid_targets_are_refused_before_anything_moves(ur, e
     assert emu.admin("status")["motion"] is None
 
 
-def test_descent_seals_on_the_box_and_its_joint_angles_give_the_contact(ur, robot, emu, cfg):
+def test_a_descent_sealed_on_the_box_gives_its_contact_by_its_joint_angles(ur, robot, emu, cfg):
     arm, gripper = ur
     arm.move_to(above(0.45, -0.2, 0.15), 0.5, 2.0)
     gripper.vacuum_on()
@@ -144,7 +144,7 @@ def test_descent_stops_at_its_travel_limit(ur, robot):
     assert robot.fk(res.q)[2, 3] == pytest.approx(0.15, abs=0.001)
 
 
-def test_valve_and_both_seal_sensors(ur, emu, cfg):
+def test_the_valve_drives_both_seal_sensors(ur, emu, cfg):
     arm, gripper = ur
     switch = URGripper(arm.connection, tool_output=True, vacuum_input=0, tool_input=True)  # digital input only
     assert gripper.analog_input == 0 and switch.analog_input is None
@@ -239,7 +239,7 @@ def test_move_until_contact_through_the_raw_client(ur, robot):
     assert robot.fk(arm.joint_positions())[2, 3] == pytest.approx(TOP, abs=1e-3)
 
 
-def test_the_force_reading_is_noisy_and_drifts_until_zeroed(ur, emu):
+def test_the_force_reading_drifts_noisily_until_zeroed(ur, emu):
     """A wrist F/T reading is not the truth: the emulator adds white noise and a wandering bias, as the real
     sensor has. The driver zeroes it at the start of every descent (zeroFtSensor)."""
     arm, _ = ur
@@ -268,7 +268,7 @@ def test_the_force_reading_is_noisy_and_drifts_until_zeroed(ur, emu):
         emu.admin("set", force_noise_n=0.5, force_drift_n=0.05)
 
 
-def test_actual_joints_lag_their_target_and_the_label_uses_the_actual(ur, emu, robot):
+def test_the_label_uses_the_actual_joints_lagging_their_target(ur, emu, robot):
     """The joints run a few milliseconds behind their target while moving: at 50 mm/s with a 50 ms lag
     (an emulator setting; 4 ms by default) the target TCP leads the actual one by 2.5 mm. The driver's
     poses and labels come from the actual joints."""

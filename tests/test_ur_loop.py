@@ -26,7 +26,7 @@ PICKS = 20
 
 
 # ~45-70 s on 2 cores: in the default run, since it is the only test of the whole cell through ur_rtde
-def test_cell_runs_20_picks_through_ur_rtde_and_recovers_a_protective_stop(tmp_path):
+def test_the_cell_recovers_a_protective_stop_over_20_picks_through_ur_rtde(tmp_path):
     data = tmp_path / "data"
     d = sim_ur_dict(data, protective_stop_holdoff_s=1.0)
     cfg = tmp_path / "sim_ur.yaml"

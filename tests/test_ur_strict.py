@@ -74,7 +74,7 @@ def cell(*args, timeout=60, **kw):
 
 
 # ------------------------------------------------------------------------- item 1: TCP and payload
-def test_every_program_starts_with_the_installation_tcp_and_payload(emu, cfg):
+def test_every_program_starts_with_the_installations_tool_settings(emu, cfg):
     """The emulator alone, through the raw client: the TCP and payload a program set are gone when the
     next program starts, and a payload the program leaves out shows on the force reading."""
     inst = [0.0, 0.0, 0.1, 0.0, 0.0, 0.0]
@@ -121,7 +121,7 @@ def test_the_payload_changes_the_force_reading(emu, cfg):
         rcv.disconnect()
 
 
-def test_tcp_and_payload_are_set_again_after_a_protective_stop(emu, cfg, robot):
+def test_the_tool_settings_are_set_again_after_a_protective_stop(emu, cfg, robot):
     """The issue's case: recover() re-uploads the script and the new program has the installation's TCP;
     the next motion must still put the tooltip (FK of the joints with robot.tool_offset) on its target."""
     arm, gripper = build_ur(cfg.arm, cfg.gripper, cfg.robot.tool_offset)
@@ -205,7 +205,7 @@ def test_arm_check_fails_on_what_keeps_the_arm_from_running(emu, cfg_path, cfg, 
 
 
 # ------------------------------------------------------------------------------ item 2: local mode
-def test_local_mode_refuses_scripts_and_dashboard_actions(emu):
+def test_local_mode_refuses_every_remote_action(emu):
     emu.admin("set_controller", remote_control=False)
     # ur_rtde 1.6 asks `is in remote control` only for hosts other than localhost / 127.0.0.1 (its URSim CI
     # exemption), so here it uploads its script; the controller drops it and the client times out.
@@ -322,7 +322,7 @@ def test_power_on_command_needs_a_confirmation(emu, cfg_path):
         assert emu.admin("status")["robot_mode"] == mode
 
 
-def test_power_on_with_yes_and_its_refusals(emu, cfg_path):
+def test_power_on_with_yes_says_what_stops_it(emu, cfg_path):
     emu.admin("set_controller", estop=True)
     out = cell("arm", "power-on", "--config", str(cfg_path), "--yes")
     assert out.returncode == 1 and "release the e-stop button" in out.stderr and "Traceback" not in out.stderr

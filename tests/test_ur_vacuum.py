@@ -139,7 +139,7 @@ def test_a_stuck_switch_pauses_the_loop_before_the_descent(loop, ur, emu):
     assert not gripper.has_seal()
 
 
-def test_a_poke_waits_for_the_seal_then_blows_off_and_checks_the_release(loop, ur, emu, cfg):
+def test_a_ur_poke_waits_for_the_seal_then_checks_its_blown_off_release(loop, ur, emu, cfg):
     arm, gripper = ur
     assert gripper.blowoff_output == cfg.gripper.blowoff_output == 1
     switched = []

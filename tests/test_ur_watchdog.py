@@ -218,7 +218,7 @@ def test_a_descent_relaxes_the_watchdog_when_it_ends(ready, cfg):
     assert a.connection.control.isProgramRunning()
 
 
-def test_the_speed_slider_slows_moves_and_the_driver_waits_for_them(ready):
+def test_the_driver_waits_out_moves_the_speed_slider_slows(ready):
     a, _ = ready
     r = a.connection.receive
     a.move_to(above(0.45, 0.15, 0.25), 0.5, 2.0)

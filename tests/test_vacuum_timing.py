@@ -115,7 +115,7 @@ def spy_descents(loop):
     return calls
 
 
-def test_a_seal_above_the_rim_is_ignored_and_one_that_stays_to_the_rim_pauses(loop):
+def test_only_a_seal_that_stays_to_the_rim_pauses(loop):
     rim, travel = loop.limits.bins["A"].hi[2], loop.limits.travel_z
     grip = loop.hw.gripper
     # A transient between travel height and the rim (a hose surge as the valve opens): not watched, no stop,
@@ -139,7 +139,7 @@ def test_a_seal_above_the_rim_is_ignored_and_one_that_stays_to_the_rim_pauses(lo
     assert len(calls) == 1 and loop.hw.arm.pose[2, 3] == pytest.approx(rim)
 
 
-def test_release_blows_off_and_checks_the_seal_is_gone(tmp_path):
+def test_release_blows_off_until_the_seal_is_gone(tmp_path):
     loop, box = make_loop(tmp_path, blowoff_output=1, release_s=0.2)
     grip = loop.hw.gripper
     blown = []
@@ -188,7 +188,7 @@ def test_the_sim_gripper_vacuum_rises_over_sim_time():
     assert not grip.wait_seal(0.05) and world.time - t0 == pytest.approx(0.05)
 
 
-def test_the_sim_descent_stops_on_force_and_the_seal_follows(tmp_path):
+def test_the_sim_descent_stops_on_force_before_the_seal_follows(tmp_path):
     cfg = load_config(ROOT / "config/sim.yaml", {"sim.n_items": [1, 1], "sim.items": [str(heavy_free(tmp_path))]})
     cell = build_sim_cell(cfg)
     xy = cell.world.item_position(0)[:2]

@@ -69,7 +69,7 @@ def episodes_store(tmp_path_factory):
     return synthetic_store(tmp_path_factory.mktemp("episodes"), 150, 16, 5)
 
 
-def test_val_and_train_never_share_a_poke_nor_at_the_episode_level_an_episode(episodes_store, monkeypatch):
+def test_validation_never_shares_a_poke_with_training_nor_by_episode_an_episode(episodes_store, monkeypatch):
     early = {s: PokeDataset(episodes_store, s, 16, max_ids={str(episodes_store): 100}) for s in ("train", "val", "test")}
     assert early["val"].val_by[str(episodes_store)] == "poke"  # episodes 0..19: two validation episodes
     uids = {s: {r["uid"] for r in ds.records} for s, ds in early.items()}
