@@ -116,6 +116,13 @@ class URGripper(Gripper):
             return bool(self._conn.receive.getDigitalInState(self._in_bit))
         return self.vacuum_level() >= self.threshold
 
+    def clock(self) -> float:
+        """The controller's own time (RTDE `timestamp`, s since it started) of the newest state received. The
+        gripper check times the vacuum on it (cell.commands.gripper_cmds): what the controller did, not how
+        late the host was scheduled to read it, nor how an emulator keeps pace with the wall clock."""
+        self._conn.require("clock")
+        return float(self._conn.receive.getTimestamp())
+
     def valve_open(self) -> bool:
         """The valve output as the controller reports it (on: the vacuum generator is blowing)."""
         self._conn.require("valve_open")

@@ -1,7 +1,7 @@
 """`cell gripper check`: the vacuum's rise, release and contact-to-seal times measured through the Arm and
 Gripper contracts (every motion through SafeArm), checked against the simulated cell's vacuum (simulated
-time, exact) and the UR emulator's through the real ur_rtde client (wall-clock time, within tens of ms),
-and the seal_wait_s / seal_latency_s it writes into the config. The emulator tests use its fixed ports:
+time, exact) and the UR emulator's through the real ur_rtde client (on the controller's own timestamps,
+within tens of ms), and the seal_wait_s / seal_latency_s it writes into the config. The emulator tests use its fixed ports:
 not to be run in parallel with another emulator test."""
 
 from __future__ import annotations
@@ -104,7 +104,7 @@ def test_on_the_sim_cell_the_times_are_the_simulated_vacuums(tmp_path, monkeypat
     assert "vacuum rise" in out and "suggested: gripper.seal_wait_s" in out
 
 
-def test_without_yes_and_no_terminal_nothing_is_written(tmp_path, monkeypatch, capsys):
+def test_without_yes_or_a_terminal_nothing_is_written(tmp_path, monkeypatch, capsys):
     path = sim_cfg(tmp_path, rise=0.15)
     before = path.read_text()
     seen = spy_measure(monkeypatch)
@@ -114,7 +114,7 @@ def test_without_yes_and_no_terminal_nothing_is_written(tmp_path, monkeypatch, c
     assert not seen["gripper"].on  # the valve is closed again
 
 
-def test_bad_arguments_and_kinds_are_refused_in_one_line(tmp_path, capsys):
+def test_bad_arguments_or_kinds_are_refused_in_one_line(tmp_path, capsys):
     path = sim_cfg(tmp_path, rise=0.15)
     assert main(["gripper", "check", "--config", str(path), "--contact-force", "20"]) == 2
     assert "--contact-force 20: must be above 0 and below policy.force_threshold (15 N)" in capsys.readouterr().err
@@ -128,7 +128,7 @@ def test_bad_arguments_and_kinds_are_refused_in_one_line(tmp_path, capsys):
     assert "arm.kind is 'instant'" in err and len(err.strip().splitlines()) == 1
 
 
-def test_the_suggestion_covers_the_slowest_seal_and_rounds_up():
+def test_the_suggestion_covers_the_slowest_seal_rounded_up():
     m = Measurement(rise=[0.15, 0.16], latency=[0.17, 0.20, 0.18])
     assert suggest(m, 0.05) == {"gripper.seal_wait_s": 0.35, "gripper.seal_latency_s": 0.18}  # 0.2 x 1.5 + 0.05
     m = Measurement(rise=[0.151], latency=[-0.02])  # a seal input before the force threshold: no back-dating
@@ -150,8 +150,10 @@ def ur_cfg(tmp_path_factory):
 def emu(ur_cfg, tmp_path_factory):
     from sim_drivers.ur_emulator.testing import EmulatorProcess
     path = write_config(tmp_path_factory.mktemp("cfg"), ur_cfg)
-    # Real time (time scale 1): the command times the vacuum on the host's clock.
-    em = EmulatorProcess(path, time_scale=1.0, log=tmp_path_factory.mktemp("log") / "emulator.log").start()
+    # Half real time: the command times the vacuum on the controller's own clock (its RTDE timestamps), so the
+    # figures are the emulated vacuum's however late either process is scheduled; on the host's clock they would
+    # read twice as long. A host late to read the seal is late by half as much of the controller's time.
+    em = EmulatorProcess(path, time_scale=0.5, log=tmp_path_factory.mktemp("log") / "emulator.log").start()
     yield em
     em.stop()
 
@@ -159,9 +161,9 @@ def emu(ur_cfg, tmp_path_factory):
 PLATE = {"name": "plate", "center": [0.45, -0.2], "size": [0.12, 0.12, 0.05]}  # a block on the pick bin's floor
 
 
-# ~4 s of real time a trial (three slow descents, the vacuum's own times); the shorter rise only in the slow run.
+# ~8 s a trial at half real time (three slow descents, the vacuum's own times); the shorter rise only in the slow run.
 @pytest.mark.parametrize("rise, trials", [(0.25, 2), pytest.param(0.15, 3, marks=pytest.mark.slow)])
-def test_the_emulators_vacuum_is_timed_within_tens_of_ms(emu, ur_cfg, tmp_path, monkeypatch, rise, trials):
+def test_the_emulators_vacuum_is_timed_on_the_controllers_clock(emu, ur_cfg, tmp_path, monkeypatch, rise, trials):
     from sim_drivers.ur_emulator.arm import K_SOFT
 
     emu.admin("set", vacuum_rise_s=rise)

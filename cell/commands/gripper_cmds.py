@@ -11,7 +11,8 @@ Each trial, over the same point, measures
   should the force stop it first, waits there for the seal). Both are timed from their start, so what
   the controller spends before and after a motion cancels: their difference is contact to seal input.
 
-Times are on the gripper's clock: the host's monotonic clock, simulated time for the simulated tool.
+Times are on the gripper's clock: a UR controller's own timestamps, simulated time for the simulated tool, else the
+host's monotonic clock.
 Every motion goes through cell.safety.SafeArm.
 """
 
@@ -57,7 +58,8 @@ class Measurement:
 
 
 def _clock(gripper):
-    """The gripper's own clock where it has one (a simulated tool's simulated time), else the host's."""
+    """The gripper's own clock where it has one (a simulated tool's simulated time, a UR controller's
+    timestamp), else the host's."""
     c = getattr(gripper, "clock", None)
     return c if callable(c) else time.monotonic
 
