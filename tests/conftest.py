@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -248,3 +249,34 @@ def pose_error(A, B) -> tuple[float, float]:
     from kinematics import matrix_to_rotvec
     return (float(np.linalg.norm(A[:3, 3] - B[:3, 3]) * 1e3),
             float(np.degrees(np.linalg.norm(matrix_to_rotvec(A[:3, :3].T @ B[:3, :3])))))
+
+
+def start_daemon(cfg_path, data, *extra):
+    """`cell run --config CFG --data DATA EXTRA` in its own process, its output piped."""
+    return subprocess.Popen([sys.executable, "-m", "cell.cli", "run", "--config", str(cfg_path), "--data", str(data),
+                             *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT)
+
+
+# ------------------------------------------------------------------ tiny store records (the store's tests and others)
+META = dict(bin="A", intrinsics={"width": 8, "height": 6, "fx": 5, "fy": 5, "ppx": 4, "ppy": 3},
+            T_base_cam=np.eye(4), y=1, reason="vacuum_seal", g_u=1.5, g_v=2.5, z=0.1, z_cam=0.8)
+
+
+def frame(seed=0, h=6, w=8):
+    """A tiny (rgb, depth) pair, seeded, with one depth hole."""
+    rng = np.random.default_rng(seed)
+    depth = rng.uniform(0.5, 1, (h, w)).astype(np.float32)
+    depth[0, 0] = np.nan
+    return rng.integers(0, 255, (h, w, 3), dtype=np.uint8), depth
+
+
+def make_poke(episode=0, seed=0, **kw):
+    """A whole Poke on a `frame(seed)`, every field set; `kw` overrides any."""
+    from store import Poke
+    rgb, depth = frame(seed)
+    fields = dict(rgb=rgb, depth=depth, g=(1.5, 2.5), y=1, z=0.1, z_cam=0.8, episode=episode, bin="A",
+                  intrinsics={"width": 8, "height": 6, "fx": 5.0, "fy": 5.0, "ppx": 4.0, "ppy": 3.0},
+                  T_base_cam=np.eye(4), cmd=(2.0, 3.0), contact=np.array([0.1, 0.2, 0.1]), q=np.arange(6.0),
+                  force=3.5, vacuum=0.9, reason="vacuum_seal", gt_z_cam=0.79, gt_depth=depth + 0.01,
+                  gt_seg=np.full(depth.shape, 2, np.int16), extra={"item": "cup"}, time=1234.5)
+    return Poke(**{**fields, **kw})

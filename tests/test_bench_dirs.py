@@ -3,7 +3,7 @@
 import pytest
 
 from cell.bench_collect import fresh_dir, made_here, prefix_stores
-from test_store_record import make_poke
+from conftest import make_poke
 
 
 def test_a_directory_the_benchmark_did_not_make_is_refused_untouched(tmp_path):

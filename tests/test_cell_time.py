@@ -14,11 +14,7 @@ from cell.config import load_config
 from cell.control import request
 from cell.daemon import Daemon
 from cell.hardware import Hardware, build_hardware
-from conftest import instant_dict, sim_dict, wait_for, write_config
-
-
-def status(d):
-    return request(d.data_dir, "status")
+from conftest import daemon_status, instant_dict, sim_dict, wait_for, write_config
 
 
 def run_daemon(cfg_dict, tmp_path, stream=None):
@@ -54,9 +50,9 @@ def paused_sim_daemon(tmp_path):
     d.loop.attempt = timed
     t.start()
     try:
-        wait_for(lambda: status(d)["picks"] >= 3, 60.0, "three sim picks")
+        wait_for(lambda: daemon_status(d.data_dir)["picks"] >= 3, 60.0, "three sim picks")
         request(d.data_dir, "pause")
-        wait_for(lambda: status(d)["state"] == "paused", 60.0, "the pause")
+        wait_for(lambda: daemon_status(d.data_dir)["state"] == "paused", 60.0, "the pause")
         yield d, spans
     finally:
         stop(d, t)
@@ -64,7 +60,7 @@ def paused_sim_daemon(tmp_path):
 
 def test_sim_picks_per_cell_hour_is_picks_over_simulated_seconds(paused_sim_daemon):
     d, spans = paused_sim_daemon
-    s = status(d)
+    s = daemon_status(d.data_dir)
     assert d.hw.sim is not None and d.hw.clock() == d.hw.sim.world.time
     picks, cell_s = s["picks"], sum(spans)
     assert s["cell_seconds"] == pytest.approx(cell_s, rel=1e-9)
@@ -77,7 +73,7 @@ def test_sim_picks_per_cell_hour_is_picks_over_simulated_seconds(paused_sim_daem
 
 def test_the_status_reports_the_guided_share_with_its_overshoots(paused_sim_daemon, capsys):
     d, _ = paused_sim_daemon
-    s, st = status(d), d.loop.state
+    s, st = daemon_status(d.data_dir), d.loop.state
     # No model yet: the slow descent (policy.approach.sensor_guided is off), or the sensor's guidance where it is on.
     assert (s["guided"], s["overshoots"], s["model_loaded"]) == (st.guided, st.overshoots, None)
     assert s["guided_share"] == pytest.approx(st.guided / st.picks)
@@ -89,7 +85,7 @@ def test_the_status_reports_the_guided_share_with_its_overshoots(paused_sim_daem
 
     st.guided, st.overshoots = 2, 1  # set by hand: the status reports the loop's counters
     d.model_loaded = "v3"
-    s = wait_for(lambda: (r := status(d))["guided"] == 2 and r, 60.0, "the guided count in the status")
+    s = wait_for(lambda: (r := daemon_status(d.data_dir))["guided"] == 2 and r, 60.0, "the guided count in the status")
     assert s["guided_share"] == pytest.approx(2 / st.picks) and s["overshoots"] == 1 and s["model_loaded"] == "v3"
     assert cell_main(["status", "--data", str(d.data_dir)]) == 0
     line = next(l for l in capsys.readouterr().out.splitlines() if l.startswith("cell time: "))
@@ -104,9 +100,9 @@ def test_instant_cell_runs_on_the_host_clock(tmp_path):
     d, t = run_daemon(instant_dict(tmp_path / "data"), tmp_path, stream)
     t.start()
     try:
-        wait_for(lambda: status(d)["picks"] >= 3, 60.0, "instant picks")
+        wait_for(lambda: daemon_status(d.data_dir)["picks"] >= 3, 60.0, "instant picks")
         request(d.data_dir, "pause")
-        s = wait_for(lambda: (r := status(d))["state"] == "paused" and r, 60.0, "the pause")
+        s = wait_for(lambda: (r := daemon_status(d.data_dir))["state"] == "paused" and r, 60.0, "the pause")
     finally:
         stop(d, t)
     assert d.hw.sim is None

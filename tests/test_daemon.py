@@ -16,17 +16,8 @@ from cell.config import load_config
 from cell.control import request
 from cell.daemon import Daemon
 from cell.hardware import build_hardware
-from conftest import ROOT, instant_dict, wait_for, write_config
+from conftest import ROOT, daemon_status, instant_dict, start_daemon, wait_for, write_config
 from store import Store
-
-
-def start(cfg_path, data, *extra):
-    return subprocess.Popen([sys.executable, "-m", "cell.cli", "run", "--config", str(cfg_path), "--data", str(data),
-                             *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT)
-
-
-def status(data):
-    return request(data, "status")
 
 
 @pytest.fixture
@@ -37,7 +28,7 @@ def in_process(tmp_path):
     d = Daemon(cfg, hardware=hw, status_stream=open(os.devnull, "w"))
     t = threading.Thread(target=d.run, daemon=True)
     t.start()
-    wait_for(lambda: status(d.data_dir)["picks"] >= 3, what="first picks")
+    wait_for(lambda: daemon_status(d.data_dir)["picks"] >= 3, what="first picks")
     yield d, hw, t
     if t.is_alive():
         request(d.data_dir, "stop")
@@ -47,13 +38,13 @@ def in_process(tmp_path):
 def test_pause_resume_stop_over_the_socket(in_process):
     d, hw, t = in_process
     assert request(d.data_dir, "pause")["accepted"] == "pause"
-    wait_for(lambda: status(d.data_dir)["state"] == "paused", what="paused")
-    n = status(d.data_dir)["picks"]
+    wait_for(lambda: daemon_status(d.data_dir)["state"] == "paused", what="paused")
+    n = daemon_status(d.data_dir)["picks"]
     time.sleep(0.3)
-    assert status(d.data_dir)["picks"] == n
+    assert daemon_status(d.data_dir)["picks"] == n
     request(d.data_dir, "resume")
-    wait_for(lambda: status(d.data_dir)["picks"] > n + 2, what="picks after resume")
-    s = status(d.data_dir)
+    wait_for(lambda: daemon_status(d.data_dir)["picks"] > n + 2, what="picks after resume")
+    s = daemon_status(d.data_dir)
     for key in ("state", "picks", "success_rate", "picks_per_hour", "pick_bin", "place_bin", "episode", "retrain"):
         assert key in s
     request(d.data_dir, "stop")
@@ -72,36 +63,36 @@ def test_pause_resume_stop_over_the_socket(in_process):
 def test_protective_stop_pauses_until_resume_recovers(in_process):
     d, hw, t = in_process
     hw.arm.inject_protective_stop()
-    wait_for(lambda: status(d.data_dir)["state"] == "paused", what="pause on protective stop")
-    s = status(d.data_dir)
+    wait_for(lambda: daemon_status(d.data_dir)["state"] == "paused", what="pause on protective stop")
+    s = daemon_status(d.data_dir)
     assert "protective stop" in s["reason"] and hw.arm.stopped
     request(d.data_dir, "resume")
-    wait_for(lambda: status(d.data_dir)["state"] == "running", what="running again")
+    wait_for(lambda: daemon_status(d.data_dir)["state"] == "running", what="running again")
     assert not hw.arm.stopped
 
 
 def test_camera_timeout_pauses_with_a_clear_status(in_process):
     d, hw, t = in_process
     hw.camera.inject_timeouts(100)
-    wait_for(lambda: status(d.data_dir)["state"] == "paused", what="pause on camera fault")
-    assert "camera" in status(d.data_dir)["reason"]
+    wait_for(lambda: daemon_status(d.data_dir)["state"] == "paused", what="pause on camera fault")
+    assert "camera" in daemon_status(d.data_dir)["reason"]
     hw.camera.timeouts = 0
     request(d.data_dir, "resume")
-    n = status(d.data_dir)["picks"]
-    wait_for(lambda: status(d.data_dir)["picks"] > n, what="picks after camera recovered")
+    n = daemon_status(d.data_dir)["picks"]
+    wait_for(lambda: daemon_status(d.data_dir)["picks"] > n, what="picks after camera recovered")
 
 
 def test_reset_bins_starts_a_new_episode(in_process):
     d, hw, t = in_process
-    ep = status(d.data_dir)["episode"]
+    ep = daemon_status(d.data_dir)["episode"]
     request(d.data_dir, "reset-bins")
-    wait_for(lambda: status(d.data_dir)["state"] == "awaiting_reset", what="awaiting reset")
+    wait_for(lambda: daemon_status(d.data_dir)["state"] == "awaiting_reset", what="awaiting reset")
     # parked at the camera-clear pose, out of the operator's way at the bins
     np.testing.assert_allclose(hw.arm.joint_positions(), d.cfg.arm.camera_clear.q)
     assert not hw.gripper.on
     request(d.data_dir, "confirm-reset")
-    wait_for(lambda: status(d.data_dir)["state"] == "running", what="running after reset")
-    assert status(d.data_dir)["episode"] == ep + 1 and status(d.data_dir)["pick_bin"] == "A"
+    wait_for(lambda: daemon_status(d.data_dir)["state"] == "running", what="running after reset")
+    assert daemon_status(d.data_dir)["episode"] == ep + 1 and daemon_status(d.data_dir)["pick_bin"] == "A"
 
 
 @pytest.mark.skipif(os.getuid() != 0, reason="needs root to act as another user")
@@ -128,8 +119,8 @@ def test_kill_9_at_random_moments_then_resume(tmp_path):
     rng = np.random.default_rng(7)
     counts = []
     for _i in range(6):
-        p = start(cfg, data)
-        wait_for(lambda: status(data)["picks"] >= 1, what="daemon picking")
+        p = start_daemon(cfg, data)
+        wait_for(lambda: daemon_status(data)["picks"] >= 1, what="daemon picking")
         time.sleep(rng.uniform(0.0, 0.4))
         os.kill(p.pid, signal.SIGKILL)
         p.wait()
@@ -139,7 +130,7 @@ def test_kill_9_at_random_moments_then_resume(tmp_path):
         with Store.open(data, readonly=True) as s:
             counts.append(len(s))
     assert counts == sorted(counts) and counts[-1] > counts[0]
-    p = start(cfg, data, "--max-picks", "5")  # a stale socket from the killed daemon does not block a restart
+    p = start_daemon(cfg, data, "--max-picks", "5")  # a stale socket from the killed daemon does not block a restart
     assert p.wait(30) == 0, p.stderr.read().decode()
     with Store.open(data, readonly=True) as s:
         assert len(s) == counts[-1] + 5 and s.verify() == []
@@ -150,8 +141,8 @@ def test_kill_9_at_random_moments_then_resume(tmp_path):
 
 def test_sigterm_stops_gracefully(tmp_path):
     cfg = write_config(tmp_path, instant_dict(tmp_path / "data"))
-    p = start(cfg, tmp_path / "data")
-    wait_for(lambda: status(tmp_path / "data")["picks"] >= 2, what="picks")
+    p = start_daemon(cfg, tmp_path / "data")
+    wait_for(lambda: daemon_status(tmp_path / "data")["picks"] >= 2, what="picks")
     p.send_signal(signal.SIGTERM)
     assert p.wait(20) == 0
     events = [json.loads(l)["event"] for l in (tmp_path / "data" / "logs" / "cell.jsonl").read_text().splitlines()]
@@ -161,7 +152,7 @@ def test_sigterm_stops_gracefully(tmp_path):
 def test_unsafe_config_refuses_to_start(tmp_path):
     d = instant_dict(tmp_path / "data")
     d["policy"]["descent_speed"] = 0.5
-    p = start(write_config(tmp_path, d), tmp_path / "data")
+    p = start_daemon(write_config(tmp_path, d), tmp_path / "data")
     assert p.wait(30) == 2
     err = p.stderr.read().decode()
     assert "unsafe configuration" in err and "policy.descent_speed" in err and "Traceback" not in err
@@ -186,9 +177,9 @@ def test_the_retrain_hook_reports_from_its_own_process(tmp_path):
     d["retrain"].update(enabled=True, every=10, command=["{python}", str(tmp_path / "trainer.py"), "{data}"],
                         nice=7, threads=3)
     cfg = write_config(tmp_path, d)
-    p = start(cfg, tmp_path / "data")
+    p = start_daemon(cfg, tmp_path / "data")
     try:
-        s = wait_for(lambda: (lambda s: s if s["retrain"]["model_version"] else None)(status(tmp_path / "data")),
+        s = wait_for(lambda: (lambda s: s if s["retrain"]["model_version"] else None)(daemon_status(tmp_path / "data")),
                      what="a retrained model")
         # The trainer yields the CPU to the pick loop: lower priority, the configured thread count.
         env = json.loads((tmp_path / "data" / "trainer-env.json").read_text())
@@ -214,16 +205,16 @@ def test_both_bins_empty_waits_for_a_person_instead_of_swapping_for_ever(in_proc
     cell parks and awaits a bin reset, with a reason naming the detector; confirming the reset pokes again."""
     from cell.daemon import MAX_SWAPS_IN_A_ROW
     d, hw, t = in_process
-    swaps = status(d.data_dir)["swaps"]
+    swaps = daemon_status(d.data_dir)["swaps"]
     real = d.loop.check_empty
     d.loop.check_empty = lambda frame: True
-    s = wait_for(lambda: (st := status(d.data_dir))["state"] == "awaiting_reset" and st, what="awaiting reset")
+    s = wait_for(lambda: (st := daemon_status(d.data_dir))["state"] == "awaiting_reset" and st, what="awaiting reset")
     assert "both bins look empty" in s["reason"] and "empty_source" in s["reason"]
     assert s["swaps"] - swaps == MAX_SWAPS_IN_A_ROW  # then it stopped swapping
     d.loop.check_empty = real
     n = s["picks"]
     request(d.data_dir, "confirm-reset")
-    wait_for(lambda: status(d.data_dir)["picks"] > n, what="picks after the reset")
+    wait_for(lambda: daemon_status(d.data_dir)["picks"] > n, what="picks after the reset")
 
 
 def test_daemon_hands_its_robot_model_to_the_drivers(tmp_path):

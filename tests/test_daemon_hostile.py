@@ -5,7 +5,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -15,13 +14,18 @@ import pytest
 from cell.config import load_config
 from cell.control import ControlError, request
 from cell.daemon import Daemon
-from conftest import ROOT, cli, daemon_status, daemon_with_a_disk_that_fills, instant_dict, mount_tmpfs, sim_dict, wait_for, write_config
+from conftest import (
+    cli,
+    daemon_status,
+    daemon_with_a_disk_that_fills,
+    instant_dict,
+    mount_tmpfs,
+    sim_dict,
+    start_daemon,
+    wait_for,
+    write_config,
+)
 from store import Store
-
-
-def start(cfg_path, data, *extra):
-    return subprocess.Popen([sys.executable, "-m", "cell.cli", "run", "--config", str(cfg_path), "--data", str(data),
-                             *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT)
 
 
 def events(data: Path) -> list[dict]:
@@ -120,7 +124,7 @@ def test_sigterm_on_a_real_full_disk_waits_for_room_to_store_every_pick(tmp_path
     what it holds, and exit 0 with every pick stored."""
     data = tmpfs / "data"
     cfg = write_config(tmp_path, instant_dict(data))
-    p = start(cfg, data)
+    p = start_daemon(cfg, data)
     try:
         wait_for(lambda: daemon_status(data)["picks"] >= 2, what="picks")
         fill(tmpfs / "filler")
@@ -146,7 +150,7 @@ def test_sigterm_on_a_real_full_disk_waits_for_room_to_store_every_pick(tmp_path
 def test_a_daemon_killed_while_awaiting_a_reset_awaits_it_again(tmp_path):
     cfg = write_config(tmp_path, instant_dict(tmp_path / "data"))
     data = tmp_path / "data"
-    p = start(cfg, data)
+    p = start_daemon(cfg, data)
     try:
         wait_for(lambda: daemon_status(data)["picks"] >= 2, what="picks")
         request(data, "reset-bins")
@@ -155,7 +159,7 @@ def test_a_daemon_killed_while_awaiting_a_reset_awaits_it_again(tmp_path):
         p.wait()
         with Store.open(data, readonly=True) as s:
             n = len(s)
-        p = start(cfg, data)
+        p = start_daemon(cfg, data)
         s = wait_for(lambda: (s := daemon_status(data))["state"] != "starting" and s, what="started")
         assert s["state"] == "awaiting_reset" and "bin reset" in s["reason"], s
         for _ in range(10):  # it stays parked: no poke before the operator confirms
@@ -173,7 +177,7 @@ def test_a_daemon_killed_while_awaiting_a_reset_awaits_it_again(tmp_path):
     finally:
         stop_and_wait(p, data)
     # Confirmed: the next start pokes at once.
-    p = start(cfg, data, "--max-picks", "2")
+    p = start_daemon(cfg, data, "--max-picks", "2")
     assert p.wait(60) == 0, p.stderr.read().decode()
 
 
@@ -204,7 +208,7 @@ def test_a_command_that_timed_out_is_withdrawn(tmp_path, cmd):
     daemon, thawed, reads it past its deadline and drops it (its log says so): the cell goes on running."""
     cfg = write_config(tmp_path, instant_dict(tmp_path / "data"))
     data = tmp_path / "data"
-    p = start(cfg, data)
+    p = start_daemon(cfg, data)
     try:
         wait_for(lambda: daemon_status(data)["picks"] >= 2, what="picks")
         os.kill(p.pid, signal.SIGSTOP)
@@ -228,7 +232,7 @@ def test_a_command_that_timed_out_is_withdrawn(tmp_path, cmd):
 def test_something_not_a_socket_at_control_sock_is_named_but_kept(tmp_path, kind):
     cfg = write_config(tmp_path, instant_dict(tmp_path / "data"))
     data = tmp_path / "data"
-    assert start(cfg, data, "--max-picks", "1").wait(60) == 0
+    assert start_daemon(cfg, data, "--max-picks", "1").wait(60) == 0
     sock = data / "control.sock"
     if kind == "file":
         sock.write_text("the operator's notes\n")
@@ -238,7 +242,7 @@ def test_something_not_a_socket_at_control_sock_is_named_but_kept(tmp_path, kind
     else:
         (tmp_path / "target").write_text("kept")
         sock.symlink_to(tmp_path / "target")
-    p = start(cfg, data, "--max-picks", "1")
+    p = start_daemon(cfg, data, "--max-picks", "1")
     assert p.wait(60) == 1
     line = one_error_line(p.stderr.read().decode())
     assert str(sock) in line and "not" in line and "socket" in line, line
@@ -289,7 +293,7 @@ def sigint_at(tmp_path: Path, name: str, ready) -> subprocess.CompletedProcess:
     d["cell"]["data_dir"] = str(data)
     d["retrain"]["enabled"] = False
     cfg = write_config(tmp_path, d, f"{name}.yaml")
-    p = start(cfg, data)
+    p = start_daemon(cfg, data)
     try:
         end = time.monotonic() + 120
         while not ready(p.pid, data):

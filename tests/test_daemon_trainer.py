@@ -13,10 +13,9 @@ from cell.config import load_config
 from cell.control import request
 from cell.daemon import Daemon
 from cell.retrain import RetrainScheduler
-from conftest import ROOT, instant_dict, write_config
+from conftest import META, ROOT, daemon_status, frame, instant_dict, start_daemon, wait_for, write_config
 from model.parent_watch import identity
 from store import Store
-from test_daemon import start, status, wait_for
 
 # The real trainer's entry point (model.train.main) with its training replaced by a long wait.
 SLOW_TRAINER = textwrap.dedent("""
@@ -55,7 +54,7 @@ def test_trainer_ends_when_its_daemon_is_killed(tmp_path):
     d = instant_dict(tmp_path / "data")
     d["retrain"].update(enabled=True, every=5,
                         command=["{python}", str(tmp_path / "trainer.py"), str(pidfile), "{data}"])
-    p = start(write_config(tmp_path, d), tmp_path / "data")
+    p = start_daemon(write_config(tmp_path, d), tmp_path / "data")
     try:
         wait_for(lambda: pidfile.exists() and pidfile.read_text(), timeout=60, what="trainer started")
         trainer = int(pidfile.read_text())
@@ -74,7 +73,7 @@ def test_trainer_killed_with_its_daemon_while_still_importing(tmp_path):
     d = instant_dict(tmp_path / "data")
     d["retrain"].update(enabled=True, every=5,
                         command=["{python}", str(tmp_path / "trainer.py"), str(pidfile), "{data}"])
-    p = start(write_config(tmp_path, d), tmp_path / "data")
+    p = start_daemon(write_config(tmp_path, d), tmp_path / "data")
     trainer = None
     try:
         wait_for(lambda: pidfile.exists() and pidfile.read_text(), timeout=60, what="trainer importing")
@@ -145,7 +144,6 @@ def test_a_failed_retrain_keeps_its_batch(tmp_path):
     d = instant_dict(data)
     d["retrain"].update(enabled=True, every=1, command=["{python}", "-c", "raise SystemExit(3)"])
     cfg = load_config(write_config(tmp_path, d))
-    from test_store import META, frame
     rgb, depth = frame()
     with Store.open(data, cell_id="c") as s:
         for _ in range(3):
@@ -180,13 +178,13 @@ def test_status_tells_written_records_from_queued_ones(tmp_path, monkeypatch):
     t = threading.Thread(target=d.run, daemon=True)
     t.start()
     try:
-        s = wait_for(lambda: (lambda s: s if s["picks"] >= 3 else None)(status(d.data_dir)), what="picks")
+        s = wait_for(lambda: (lambda s: s if s["picks"] >= 3 else None)(daemon_status(d.data_dir)), what="picks")
         assert s["records"] == 0 and s["queued"] >= 3  # nothing is on disk yet
         out = subprocess.run([sys.executable, "-m", "cell.cli", "status", "--data", str(d.data_dir)],
                              capture_output=True, text=True, cwd=ROOT)
         assert "records in store: 0 (+" in out.stdout and "queued for the writer" in out.stdout
         gate.set()  # the writer catches up (the loop may have blocked on a full queue meanwhile)
-        wait_for(lambda: status(d.data_dir)["records"] >= s["picks"], what="written")
+        wait_for(lambda: daemon_status(d.data_dir)["records"] >= s["picks"], what="written")
     finally:
         gate.set()
         request(d.data_dir, "stop")

@@ -14,9 +14,10 @@ import yaml
 dai = pytest.importorskip("depthai")
 
 from cell.config import ConfigError, parse_config  # noqa: E402
+from conftest import ROOT  # noqa: E402
 from drivers.base import CameraTimeout, DriverError  # noqa: E402
 from drivers.oak import NewestPairs, OakCamera, newest_queue, set_ir_illuminators, sync_node  # noqa: E402
-from test_oak import CH, CW, ROOT, ScriptedSession, colour_frame, depth_frame  # noqa: E402
+from test_oak import CH, CW, ScriptedSession, colour_frame, depth_frame  # noqa: E402
 
 FPS = 30
 

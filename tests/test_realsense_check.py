@@ -12,7 +12,8 @@ import yaml
 pytest.importorskip("pyrealsense2")
 
 from cell.cli import main  # noqa: E402
-from test_realsense import CH, COLOR_COEFFS, COLOR_K, CW, ROOT, color_img, make_recording  # noqa: E402
+from conftest import ROOT  # noqa: E402
+from test_realsense import CH, COLOR_COEFFS, COLOR_K, CW, color_img, make_recording  # noqa: E402
 
 
 def write_config(tmp_path, **camera) -> str:

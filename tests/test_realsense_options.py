@@ -14,6 +14,7 @@ import yaml
 rs = pytest.importorskip("pyrealsense2")
 
 from cell.config import ConfigError, parse_config  # noqa: E402
+from conftest import ROOT  # noqa: E402
 from drivers.base import CameraTimeout, DriverError  # noqa: E402
 from drivers.config import RS400_VISUAL_PRESETS  # noqa: E402
 from drivers.realsense import (  # noqa: E402
@@ -23,7 +24,6 @@ from drivers.realsense import (  # noqa: E402
     check_stream_request,
     compose_frameset,
 )
-from test_realsense import ROOT  # noqa: E402
 
 W, H, FPS = 64, 48, 30
 SCALE = 0.001

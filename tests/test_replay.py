@@ -8,12 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from cell.config import ConfigError, parse_config
 from cell.hardware import Hardware, build_arm, build_gripper, build_hardware
 from cell.loop import PickLoop
-from conftest import ROOT
+from conftest import sim_dict
 from drivers.base import EndOfRecording, Intrinsics, RecordingError, StopReason
 from kinematics import build_robot
 from sim_drivers.build import build_instant_cell
@@ -22,10 +21,6 @@ from store import Store
 
 W, H = 32, 24
 REASONS = ["vacuum_seal", "force", "travel_limit"]
-
-
-def sim_dict() -> dict:
-    return yaml.safe_load((ROOT / "config/sim.yaml").read_text())
 
 
 def replay_config(store: Path | None, loop: bool = False, **extra):

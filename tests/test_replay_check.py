@@ -8,8 +8,9 @@ import numpy as np
 import yaml
 
 from cell.cli import main
+from conftest import ROOT
 from store import Store
-from test_replay import ROOT, H, W, images, intr
+from test_replay import H, W, images, intr
 
 
 def test_check_a_replayed_store(tmp_path, capsys):

@@ -8,17 +8,8 @@ import time
 import numpy as np
 import pytest
 
+from conftest import META, frame
 from store import Store, StoreError, split_for_episode
-
-META = dict(bin="A", intrinsics={"width": 8, "height": 6, "fx": 5, "fy": 5, "ppx": 4, "ppy": 3},
-            T_base_cam=np.eye(4), y=1, reason="vacuum_seal", g_u=1.5, g_v=2.5, z=0.1, z_cam=0.8)
-
-
-def frame(seed=0, h=6, w=8):
-    rng = np.random.default_rng(seed)
-    depth = rng.uniform(0.5, 1, (h, w)).astype(np.float32)
-    depth[0, 0] = np.nan
-    return rng.integers(0, 255, (h, w, 3), dtype=np.uint8), depth
 
 
 def test_roundtrip_is_lossless(tmp_path):

@@ -11,9 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import cli, mount_tmpfs
+from conftest import META, cli, daemon_status, daemon_with_a_disk_that_fills, frame, instant_dict, mount_tmpfs, start_daemon, wait_for, write_config
 from store import DB_NAME, QUARANTINE, AsyncWriter, Store, StoreError, StoreLocked, WriterLock, recover
-from test_store import META, frame
 
 
 def make_store(path: Path, n: int = 5, episode: int = 0) -> list[str]:
@@ -50,21 +49,19 @@ def test_a_second_writer_is_refused_without_touching_anything(tmp_path):
 
 
 def test_a_second_daemon_on_a_running_store_leaves_the_first_picking(tmp_path):
-    from conftest import instant_dict, write_config
-    from test_daemon import start, status, wait_for
     data = tmp_path / "data"
     cfg = write_config(tmp_path, instant_dict(data))
-    p = start(cfg, data)
+    p = start_daemon(cfg, data)
     try:
-        wait_for(lambda: status(data)["picks"] >= 3, what="first daemon picking")
-        pid = status(data)["pid"]
+        wait_for(lambda: daemon_status(data)["picks"] >= 3, what="first daemon picking")
+        pid = daemon_status(data)["pid"]
         for _ in range(3):
             out = cli("run", "--config", cfg, "--data", data, "--max-picks", "3")
             assert out.returncode == 1, out.stderr
             lines = out.stderr.strip().splitlines()
             assert len(lines) == 1 and f"pid {pid}" in lines[0] and "Traceback" not in out.stderr
-        n = status(data)["picks"]
-        wait_for(lambda: status(data)["picks"] >= n + 3, what="first daemon still picking")
+        n = daemon_status(data)["picks"]
+        wait_for(lambda: daemon_status(data)["picks"] >= n + 3, what="first daemon still picking")
         assert p.poll() is None
     finally:
         p.terminate()
@@ -91,7 +88,6 @@ def test_a_store_without_a_readable_database_is_never_written(tmp_path, damage):
 
 
 def test_cell_run_on_an_emptied_database_keeps_every_frame(tmp_path):
-    from conftest import instant_dict, write_config
     data = tmp_path / "data"
     make_store(data, 6)
     (data / DB_NAME).write_bytes(b"")
@@ -101,7 +97,6 @@ def test_cell_run_on_an_emptied_database_keeps_every_frame(tmp_path):
 
 
 def test_a_foreign_directory_is_refused_untouched(tmp_path):
-    from conftest import instant_dict, write_config
     home = tmp_path / "home"
     (home / "frames").mkdir(parents=True)
     (home / "frames" / "holiday.jpg").write_bytes(b"jpeg")
@@ -284,22 +279,20 @@ def test_writer_keeps_records_through_a_full_disk(tmpfs):
 def test_a_full_disk_pauses_the_daemon_until_the_writer_gets_through(tmp_path, monkeypatch):
     """The daemon's side of a full disk (injected, so it runs everywhere): pause with "disk full", keep
     every record, resume when the writer gets through."""
-    from conftest import daemon_with_a_disk_that_fills
-    from test_daemon import status, wait_for
     d, full = daemon_with_a_disk_that_fills(tmp_path, monkeypatch)
     t = threading.Thread(target=d.run, daemon=True)
     t.start()
     try:
-        wait_for(lambda: status(d.data_dir)["picks"] >= 3, what="picks")
+        wait_for(lambda: daemon_status(d.data_dir)["picks"] >= 3, what="picks")
         full.set()
-        s = wait_for(lambda: (lambda s: s if s["state"] == "paused" else None)(status(d.data_dir)), what="pause")
+        s = wait_for(lambda: (lambda s: s if s["state"] == "paused" else None)(daemon_status(d.data_dir)), what="pause")
         assert s["reason"].startswith("disk full")
         picks = s["picks"]
         time.sleep(0.3)
-        assert status(d.data_dir)["picks"] == picks  # nothing moves while it cannot store
+        assert daemon_status(d.data_dir)["picks"] == picks  # nothing moves while it cannot store
         full.clear()
-        wait_for(lambda: status(d.data_dir)["state"] == "running", what="resumed by itself")
-        wait_for(lambda: status(d.data_dir)["picks"] >= picks + 3, what="picking again")
+        wait_for(lambda: daemon_status(d.data_dir)["state"] == "running", what="resumed by itself")
+        wait_for(lambda: daemon_status(d.data_dir)["picks"] >= picks + 3, what="picking again")
     finally:
         from cell.control import request
         request(d.data_dir, "stop")

@@ -8,20 +8,9 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import ROOT
+from conftest import ROOT, frame, make_poke
 from store import COLUMNS, AsyncWriter, Poke, Store, StoreReader, read_frame
 from store.record import STORE_COLUMNS
-from test_store import frame
-
-
-def make_poke(episode=0, seed=0, **kw) -> Poke:
-    rgb, depth = frame(seed)
-    fields = dict(rgb=rgb, depth=depth, g=(1.5, 2.5), y=1, z=0.1, z_cam=0.8, episode=episode, bin="A",
-                  intrinsics={"width": 8, "height": 6, "fx": 5.0, "fy": 5.0, "ppx": 4.0, "ppy": 3.0},
-                  T_base_cam=np.eye(4), cmd=(2.0, 3.0), contact=np.array([0.1, 0.2, 0.1]), q=np.arange(6.0),
-                  force=3.5, vacuum=0.9, reason="vacuum_seal", gt_z_cam=0.79, gt_depth=depth + 0.01,
-                  gt_seg=np.full(depth.shape, 2, np.int16), extra={"item": "cup"}, time=1234.5)
-    return Poke(**{**fields, **kw})
 
 
 def test_a_poke_comes_back_as_it_was_written(tmp_path):
