@@ -23,8 +23,6 @@ CELL = [sys.executable, "-m", "cell.cli"]
 PICKS = 20
 
 
-
-
 # ~45-70 s on 2 cores: in the default run, since it is the only test of the whole cell through ur_rtde
 def test_the_cell_recovers_a_protective_stop_over_20_picks_through_ur_rtde(tmp_path):
     data = tmp_path / "data"

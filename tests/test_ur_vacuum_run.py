@@ -22,8 +22,13 @@ CELL = [sys.executable, "-m", "cell.cli"]
 PICKS = 8
 
 
-
-
+# Slow (~35 s of emulated cell): the default run makes the same claim in its parts, cheaper: through ur_rtde
+# and the emulator, a stuck switch faults the loop's poke before the descent with the valve closed
+# (test_ur_vacuum.py::test_a_stuck_switch_pauses_the_loop_before_the_descent); the daemon pauses on it with a
+# `vacuum:` reason, labels nothing while stuck and picks again once resumed
+# (test_vacuum_timing.py::test_the_daemon_pauses_on_a_stuck_vacuum_switch); and `cell run` / `cell resume`
+# through ur_rtde recover a pause (test_ur_loop.py).
+@pytest.mark.slow
 def test_a_stuck_vacuum_switch_pauses_the_cell_until_resumed(tmp_path):
     data = tmp_path / "data"
     cfg = tmp_path / "sim_ur.yaml"
