@@ -144,6 +144,15 @@ def test_descent_stops_at_its_travel_limit(ur, robot):
     assert robot.fk(res.q)[2, 3] == pytest.approx(0.15, abs=0.001)
 
 
+def test_the_grippers_clock_is_the_controllers_own_time(ur, emu):
+    """`cell gripper check` times the vacuum on it: the controller's time (RTDE timestamp), which the emulator
+    keeps at its time scale, not the host's monotonic clock."""
+    _, gripper = ur
+    controller = emu.admin("status")["time"]
+    assert gripper.clock() == pytest.approx(controller, abs=0.25)
+    assert abs(gripper.clock() - time.monotonic()) > 1.0  # not the host's clock (which counts from its boot)
+
+
 def test_the_valve_drives_both_seal_sensors(ur, emu, cfg):
     arm, gripper = ur
     switch = URGripper(arm.connection, tool_output=True, vacuum_input=0, tool_input=True)  # digital input only
