@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cell.cli import main
+from cell.cli.main import main
 from cell.config import load_config
 from conftest import ROOT, pose_error
 from kinematics import CameraModel, contact_to_pixel, pose_from_xyz_rpy
@@ -154,7 +154,7 @@ def test_the_touch_method_improves_the_pose_from_the_true_corners(tmp_path):
     result = json.loads((tmp_path / "report" / "result.json").read_text())
     assert result["touches"] == 6 and result["residual_mm"] < 0.6  # the touches fit the board's geometry
     # where the simulated operator truly laid the board (the same seeded placement on a fresh cell)
-    from cell.commands.handeye_cmd import floor_board_pose
+    from cell.cli.commands.handeye_cmd import floor_board_pose
     from kinematics import transform_points
     from kinematics.charuco import CharucoSpec
     from sim_drivers.build import build_sim_cell

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from cell.cli import main as cell_main
+from cell.cli.main import main as cell_main
 from cell.config import load_config
 from conftest import ROOT
 from model.config import ConfigError, TrainConfig, load_train_config

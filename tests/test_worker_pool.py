@@ -7,12 +7,12 @@ import subprocess
 import sys
 from pathlib import Path
 
-from cell.worker_pool import worker_pool
+from cell.evaluation.worker_pool import worker_pool
 from conftest import ROOT, wait_until
 
 PARENT = """
 import time
-from cell.worker_pool import worker_pool
+from cell.evaluation.worker_pool import worker_pool
 pool = worker_pool(2)
 jobs = [pool.submit(time.sleep, 120) for _ in range(2)]
 print("submitted", flush=True)
