@@ -130,7 +130,7 @@ class ApproachSection(Section):
     # No model yet: guide by the sensor's depth (with sensor_sigma, the nearest reading under the cup). Off by
     # default: the sensor is wrong on the very items this cell is for, and through the UR emulator the
     # sensor-guided fast part met items above its stand-off hard enough for the controller's force limit (a
-    # protective stop, tests/test_ur_loop.py). Until a model is promoted every poke then takes the slow descent.
+    # protective stop, tests/cell/test_ur_loop.py). Until a model is promoted every poke then takes the slow descent.
     sensor_guided: bool = False
     sensor_sigma: float = Field(default=0.02, gt=0, le=1.0)  # m: the sensor's sigma while no model is promoted
     # m around the cup's rim where the sensor's nearest reading also bounds the stand-off, the model's too: at an

@@ -144,7 +144,7 @@ class RealSenseFilters(Section):
                 if (f := getattr(self, name)) is not None}
 
 
-# librealsense's rs.rs400_visual_preset names (tests/test_realsense_options.py checks them against pyrealsense2).
+# librealsense's rs.rs400_visual_preset names (tests/drivers/test_realsense_options.py checks them against pyrealsense2).
 RS400_VISUAL_PRESETS = ("custom", "default", "hand", "high_accuracy", "high_density", "medium_density",
                         "remove_ir_pattern", "edge_enhancement")
 

@@ -79,7 +79,7 @@ class TrainConfig:
     amp: bool = True  # bf16 autocast on CUDA (ignored on CPU)
     # Train on crop_px x crop_px crops around the poke at the camera's native resolution (image_size is then
     # unused) and evaluate and serve whole native frames; null: whole frames resized to image_size. A multiple of
-    # 32; 64 px crops of 128 px frames trained ~3x faster but did worse on whole frames (tests/test_model_crops.py).
+    # 32; 64 px crops of 128 px frames trained ~3x faster but did worse on whole frames (tests/model/test_model_crops.py).
     crop_px: Annotated[int, Field(ge=32, le=1024), AfterValidator(_crop)] | None = None
     # The sensor depth's minimum over the cup's footprint (model/prior.py) as two more input channels, or as
     # the base the network predicts a residual over. Needs use_depth.

@@ -307,7 +307,7 @@ def augment(batch: dict, gen: torch.Generator, flips: bool = True, jitter: float
 # --------------------------------------------------------------------------- crops at native resolution
 # Training on a crop around the poked pixel g costs a fraction of a whole frame, and the fully convolutional
 # network computes the same output at g from a crop as from the frame when the crop reaches past g's receptive
-# field (tests/test_model_crops.py measures how close). Three choices keep the two alike:
+# field (tests/model/test_model_crops.py measures how close). Three choices keep the two alike:
 # - the crop is normalised by its whole frame's depth reference (`ref`, the valid median; DbPNet.forward);
 # - its origin is a multiple of `align` (the network's deepest stride, 32) where it can be, so the crop's
 #   pixels meet the stride-32 grid as the frame's do;
@@ -317,7 +317,7 @@ def augment(batch: dict, gen: torch.Generator, flips: bool = True, jitter: float
 # Jitter: the origin is drawn among the allowed ones that leave g at least `margin` (a quarter crop) from the
 # crop's borders, so g is not always at the centre (64 px crops have one such aligned origin: g's place in the
 # crop then follows its place on the stride grid, poke to poke; larger crops have two or more to draw from).
-# Caveat (tests/test_model_crops.py): a network trained on small crops learns their padding at the deep levels
+# Caveat (tests/model/test_model_crops.py): a network trained on small crops learns their padding at the deep levels
 # and does worse on whole frames than on crops; a crop must be several stride-32 cells across.
 def valid_median(depth: torch.Tensor) -> torch.Tensor:
     """(B,1,H,W) m -> (B,) the median of each image's valid depth (NaN where it has none): DbPNet's reference."""

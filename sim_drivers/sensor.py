@@ -20,7 +20,7 @@ schema, re-exported here) lists every one with its default and meaning (defaults
 sensor at its native 1280x720 resolution).
 
 What the defaults give over bin piles at ~0.85 m (valid returns against the true surface; holes apart),
-the ranges tests/test_sim_sensor.py holds them to, and typical values (`python bench/sim.py --rmse`):
+the ranges tests/sim_drivers/test_sim_sensor.py holds them to, and typical values (`python bench/sim.py --rmse`):
 
     class        RMSE range     holes range   typical RMSE / holes
     diffuse      < 5 mm         < 15 %        2 mm / 8 %

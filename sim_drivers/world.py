@@ -37,7 +37,7 @@ _WAVE = 4  # items dropped together when filling a bin
 # Fastest spin an item keeps (rad/s): piles never come near it (at most ~45 rad/s, an item flung off a pile),
 # and past it MuJoCo's semi-implicit Euler step, which applies a tumbling body's gyroscopic forces explicitly,
 # pumps energy into the spin every step until the item's accelerations overflow ("Nan, Inf or huge value in
-# QACC"; at the 5 ms step an item tumbling at 250 rad/s in 0.1 s; tests/test_sim_stability.py). A bound
+# QACC"; at the 5 ms step an item tumbling at 250 rad/s in 0.1 s; tests/sim_drivers/test_sim_stability.py). A bound
 # leaves every ordinary trajectory as it was; implicitfast would cure it too, but re-rolls every seeded scene.
 MAX_SPIN = 100.0
 

@@ -58,7 +58,7 @@ PRESETS = {
         picks={"consumer": 2000, "adversarial": 2000}, camera_px=128, n_items=(6, 10), test_picks=1500,
         test_episodes=20, collections=2,
         # Whole frames at 64 px, not crops of the native 128 px: networks trained on 64 px crops did worse on
-        # whole frames than whole-frame training (tests/test_model_crops.py: 23.6-24.6 against 14.3-15.2 mm),
+        # whole frames than whole-frame training (tests/model/test_model_crops.py: 23.6-24.6 against 14.3-15.2 mm),
         # and a 128 px frame is only four stride-32 cells across. Crops pay at frames well above 128 px.
         # 45 minutes: 2,600 pokes and 6 epochs were on course for 60 on 2 quiet cores (trainings of 175-320 s, 2 at a time).
         train=dict(backbone="small", image_size=64, epochs=4, batch_size=32, lr=3e-3, num_workers=0, cache="always",

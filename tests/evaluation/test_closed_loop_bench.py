@@ -45,7 +45,7 @@ def test_every_overshoot_of_an_oracle_too_low_is_counted(tmp_path):
     assert (tmp_path / "audit.png").stat().st_size > 10_000
     assert s["overshoot_speeds"] == [cfg.policy.approach.speed] and s["overshoot_above_standoff_mm_max"] > 0
     assert not loop_run.errors  # at 0.25 m/s the arm presses ~90 N into the item: under its 150 N force limit
-    # (Over it, at 0.5 m/s, the sim arm protective-stops: tests/test_guided_approach.py::test_the_sim_arm_...)
+    # (Over it, at 0.5 m/s, the sim arm protective-stops: tests/cell/test_guided_approach.py::test_the_sim_arm_...)
 
 
 def test_the_guided_approach_takes_less_simulated_cell_time_per_poke(tmp_path):

@@ -1,6 +1,6 @@
 """`cell web` through FastAPI's TestClient: what the page is served, what it shows of a real daemon (instant
 drivers, on a thread) and who may command it (cell/tools/web/security.py). The real server and a real browser:
-tests/test_web_browser.py."""
+tests/tools/test_web_browser.py."""
 
 import os
 import re

@@ -1,5 +1,5 @@
 """Vacuum that takes time, and a release that is checked (instant drivers and the sim cell; the UR driver's
-part against the emulator is in tests/test_ur_vacuum.py).
+part against the emulator is in tests/drivers/test_ur_vacuum.py).
 
 The seal input lags the contact (ejector, hose and switch: 50-300 ms), so `y` is decided at the contact pose
 after `gripper.seal_wait_s`; a seal read with the cup in free air (before the descent, at the rim) pauses the

@@ -47,7 +47,7 @@ def cfg_path(tmp_path_factory):
 
 # The default installation: TCP at the flange, no payload, while the config's 0.4 kg tool hangs on it. Exact
 # force readings: the payload's few newtons are what these tests look at, and the F/T noise and drift (on by
-# default) would blur them; tests/test_ur_driver.py checks the noisy reading.
+# default) would blur them; tests/drivers/test_ur_driver.py checks the noisy reading.
 cfg, emu = emulator_fixtures(time_scale=2.0, settings={"force_noise_n": 0.0, "force_drift_n": 0.0, "clear_force_bias": True})
 
 

@@ -28,7 +28,7 @@ def write_cfg(tmp_path, **arm):
 
 def test_arm_check_prints_the_state_without_moving(tmp_path):
     cfg = write_cfg(tmp_path)
-    # an installation with the config's tool as TCP (check fails otherwise: tests/test_ur_strict.py) and payload
+    # an installation with the config's tool as TCP (check fails otherwise: tests/drivers/test_ur_strict.py) and payload
     # (else the 0.4 kg tool reads as -3.9 N)
     with EmulatorProcess(cfg, extra=["--installation-tcp", "0", "0", "0.15", "0", "0", "0",
                                      "--installation-payload", "0.4"]) as em:

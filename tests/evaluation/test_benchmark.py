@@ -10,7 +10,7 @@ from cell.evaluation.benchmark import Preset, run_benchmark
 from cell.evaluation.report import METHODS, validate_results
 
 # A whole benchmark run, even a tiny one, takes 1.5-3 minutes on 2 cores: the slow run has it
-# (`python -m pytest -m slow`); tests/test_stats.py and tests/test_eval_baselines.py cover its parts by default.
+# (`python -m pytest -m slow`); tests/model/test_stats.py and tests/model/test_eval_baselines.py cover its parts by default.
 pytestmark = pytest.mark.slow
 
 BASELINES = {"sls_raw", "sls_bc", "sls_bc_median", "sls_gf", "sls_gf_bc", "sls_gf_bc_median", "const_mean",

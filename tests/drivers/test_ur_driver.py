@@ -42,7 +42,7 @@ def ur(emu, cfg):
 def fresh(emu, ur):
     """Each test starts at home, nothing stopped, valve closed, the box back in the pick bin."""
     # A fast vacuum (10 ms to the switch): these tests are of the driver's seal stop; the rise time the loop
-    # waits out (sim.vacuum_rise_s, 150 ms) is tests/test_ur_vacuum.py's.
+    # waits out (sim.vacuum_rise_s, 150 ms) is tests/drivers/test_ur_vacuum.py's.
     emu.admin("set", holdoff=HOLDOFF, force_limit=150.0, vacuum_rise_s=0.01)
     arm, gripper = ur
     if arm.is_protective_stopped():
