@@ -19,6 +19,9 @@ from model.synthetic import write_synthetic_store
 from model.train import train
 from store import Store
 
+# One torch thread (conftest.torch_one_thread): two oversubscribe on a shared 2-core machine.
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
+
 
 def _check(m: dict, ratio: float) -> None:
     assert m["test_rmse_mm"] < ratio * m["sensor_rmse_mm"], m

@@ -5,10 +5,17 @@ sensor at the test grasp points, and its variance must rank its errors."""
 import subprocess
 import sys
 
+import pytest
+
 from conftest import ROOT, sim_dict, write_config
 from model.config import TrainConfig
 from model.train import train
 from store import Store
+
+# One torch thread (conftest.torch_one_thread): two oversubscribe on a shared 2-core machine. Under load on
+# 2026-12-24 this test took 380 s of CPU with two threads, its collection ~20 s of it; the training alone took
+# 30 s of CPU on one thread.
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 def test_small_model_beats_the_raw_sensor_on_simulated_adversarial_pokes(tmp_path):

@@ -20,6 +20,9 @@ from model.synthetic import write_synthetic_store
 from model.train import train
 from store import Store
 
+# One torch thread (conftest.torch_one_thread): two oversubscribe on a shared 2-core machine.
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
+
 SIM = str(ROOT / "config" / "sim.yaml")
 QUICK = dict(image_size=32, epochs=2, batch_size=16, num_workers=0, min_train=8, lr=3e-3)
 
