@@ -138,6 +138,7 @@ def _free_port() -> int:
 def _ddp_worker(rank, world, port, store, out, dump):
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world),
                       LOCAL_RANK=str(rank), LOCAL_WORLD_SIZE=str(world))
+    torch.set_num_threads(1)  # one thread a rank, as torchrun sets OMP_NUM_THREADS=1: two ranks on two cores
     cfg = TrainConfig(**{**QUICK, "epochs": 3, "batch_size": 8, "device": "cpu"})
     train(store, cfg, out, progress=False,
           on_finish=lambda net: torch.save(net.state_dict(), f"{dump}/rank{rank}.pt"))
