@@ -20,7 +20,7 @@ schema, re-exported here) lists every one with its default and meaning (defaults
 sensor at its native 1280x720 resolution).
 
 What the defaults must give over bin piles at ~0.85 m (valid returns against the true surface; holes apart):
-the ranges tests/test_sim_sensor.py holds them to. Typical values (`python bench/sim.py --rmse`) are in
+the ranges tests/sim_drivers/test_sim_sensor.py holds them to. Typical values (`python bench/sim.py --rmse`) are in
 docs/measurements.md.
 
     class        RMSE range     holes range

@@ -1,0 +1,59 @@
+"""The daemon's retraining hook with the real trainer: training runs in its own process while the cell
+keeps poking, the promoted model is hot-loaded, and `cell status` reports its RMSE beside the sensor's."""
+
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from cell.control import ControlError, request
+from conftest import ROOT, sim_dict, write_config
+
+
+@pytest.fixture(scope="module")
+def retrained(tmp_path_factory):
+    """A sim daemon run until it hot-loads the model its retrain promoted: its last status, the pick counts it
+    reported while training, and `cell status` then."""
+    tmp_path = tmp_path_factory.mktemp("retrain")
+    d = sim_dict()
+    d["camera"].update(width=64, height=64, intrinsics={"fx": 67.5, "fy": 67.5, "ppx": 31.5, "ppy": 31.5})
+    d["cell"]["data_dir"] = str(tmp_path / "data")
+    d["sim"].update(n_items=[3, 4], auto_reset_after_swaps=1)
+    d["retrain"].update(enabled=True, every=450)
+    d["training"].update(epochs=2, image_size=16, num_workers=0, min_train=8)
+    p = subprocess.Popen([sys.executable, "-m", "cell.cli", "run", "--config", str(write_config(tmp_path, d))],
+                         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        end, s, picks_while_training = time.time() + 240, {}, set()
+        while time.time() < end:
+            try:
+                s = request(tmp_path / "data", "status")
+            except ControlError:
+                s = {}
+            if s.get("retrain", {}).get("running"):
+                picks_while_training.add(s["picks"])
+            if s.get("model_loaded"):
+                break
+            time.sleep(0.2)
+        out = subprocess.run([sys.executable, "-m", "cell.cli", "status", "--data", str(tmp_path / "data")],
+                             capture_output=True, text=True, cwd=ROOT)
+    finally:
+        p.send_signal(signal.SIGTERM)
+        p.wait(30)
+    return s, picks_while_training, out.stdout
+
+
+def test_the_daemon_hot_loads_the_model_it_trained_while_poking(retrained):
+    s, picks_while_training, _ = retrained
+    assert s.get("model_loaded") == "v0001", s
+    assert len(picks_while_training) > 1  # the loop kept poking while the model trained
+
+
+def test_the_status_reports_the_promoted_models_rmse_beside_the_sensors(retrained):
+    s, _, stdout = retrained
+    m = s["retrain"]["model_metrics"]
+    assert m["val_n"] > 0 and m["val_rmse_mm"] > 0  # what promoted it
+    assert m["test_n"] > 0 and m["test_rmse_mm"] > 0 and m["sensor_rmse_mm"] > 0  # the report
+    assert "model v0001: validation RMSE" in stdout and "test RMSE" in stdout and "raw sensor" in stdout
