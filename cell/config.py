@@ -87,6 +87,9 @@ class BinSection(Section):
 class BinsSection(Section):
     pick: BinSection
     place: BinSection
+    # The highest a pile of items reaches above a bin's floor (m): a nearer sensor reading is implausible and
+    # becomes a hole for training (model/geometry.py); null: that module's conservative default.
+    max_item_height: float | None = Field(default=None, gt=0, le=2.0)
 
 
 class WorkspaceSection(Section):

@@ -25,7 +25,7 @@ from cell.control import ControlServer, check_control_path
 from cell.hardware import Hardware, build_hardware
 from cell.loop import CameraFault, PickLoop
 from cell.retrain import RetrainScheduler
-from cell.safety import check_config
+from cell.safety import cell_geometry, check_config
 from drivers.base import DriverError, EndOfRecording, ProgramStopped, ProtectiveStop, SafetyViolation, VacuumFault
 from kinematics import build_robot
 from store import Store, StoreError, is_disk_full
@@ -139,6 +139,11 @@ class Daemon:
         self.store = Store.open(self.data_dir, cell_id=cfg.cell.id)
         try:
             os.chmod(self.data_dir, 0o700)
+            # What calibration knows, for training (model/geometry.py): rewritten at every start, so a store
+            # always holds the geometry of the config that collected its latest records.
+            from model.geometry import META_KEY as GEOMETRY_KEY  # torch: not imported before it is needed
+
+            self.store.set_meta(GEOMETRY_KEY, cell_geometry(cfg).to_meta())
             self.log = JsonLog(self.data_dir / "logs" / "cell.jsonl")
             if any(self.store.swept.values()):
                 self.log("swept", **self.store.swept)

@@ -90,6 +90,20 @@ def bin_box(bin_cfg) -> Box:
     return Box(c + [-sx / 2, -sy / 2, 0.0], c + [sx / 2, sy / 2, sz], float(bin_cfg.pose.rpy[2]))
 
 
+def cell_geometry(cfg: Config):
+    """The cell's geometry as training reads it from the store's meta (model.geometry.META_KEY): both bins'
+    inner boxes by the records' bin names (A: the config's pick bin, B: its place bin, as `SafetyLimits.bins`),
+    the camera's pose and the tallest pile of items, where the config knows one."""
+    from model.geometry import BinBox, CellGeometry
+
+    def box(b) -> BinBox:
+        (x, y, z), (sx, sy, sz) = b.pose.xyz, b.size
+        return BinBox(float(x), float(y), sx / 2, sy / 2, float(b.pose.rpy[2]), float(z), float(z) + sz)
+
+    return CellGeometry({"A": box(cfg.bins.pick), "B": box(cfg.bins.place)}, cfg.camera.T_base_cam.matrix(),
+                        cfg.bins.max_item_height)
+
+
 class SafetyLimits:
     """The workspace, the bins and the limits, from config."""
 

@@ -91,6 +91,38 @@ def _recover(args) -> int:
     return 0
 
 
+def _geometry(args) -> int:
+    """Writes the config's cell geometry into a store's meta (a store collected before the daemon wrote it)."""
+    from cell.config import load_config
+    from cell.errors import UserError
+    from cell.safety import cell_geometry
+    from model.geometry import META_KEY
+
+    cfg = load_config(args.config)
+    geom = cell_geometry(cfg)
+    if args.max_item_height is not None:
+        if not 0 < args.max_item_height <= 2.0:
+            raise UserError(f"--max-item-height: must be in (0, 2] m (got {args.max_item_height})", 2)
+        geom = type(geom)(geom.bins, geom.T_base_cam, args.max_item_height)
+    try:
+        with Store.open(args.dir) as store:
+            if not len(store):
+                raise UserError(f"{args.dir}: holds no records; a store gets its geometry when `cell run` starts on it", 2)
+            rows = list(store.rows(("T_base_cam",)))
+            import numpy as np
+
+            off = max(float(np.abs(np.asarray(r["T_base_cam"], float).reshape(4, 4) - geom.T_base_cam).max()) for r in rows)
+            if off > 1e-6 and not args.force:
+                raise UserError(f"{args.dir}: its records' T_base_cam differ from {args.config}'s camera.T_base_cam by up to "
+                                f"{off:.4g}: not this cell's config? (--force writes it anyway)", 2)
+            store.set_meta(META_KEY, geom.to_meta())
+    except StoreError as exc:
+        raise UserError(str(exc), 2) from None
+    print(f"{args.dir}: {META_KEY} written from {args.config} (bins A, B; max item height "
+          f"{'default' if geom.max_item_height is None else f'{geom.max_item_height:g} m'})")
+    return 0
+
+
 def register(sub) -> None:
     p = sub.add_parser("data", help="inspect and verify a dataset store")
     dsub = p.add_subparsers(dest="data_command", metavar="ACTION", required=True)
@@ -105,6 +137,14 @@ def register(sub) -> None:
                                         "(a damaged or lost database); the cell must be stopped")
     q.add_argument("dir", help="the store directory")
     q.set_defaults(func=_recover)
+    q = dsub.add_parser("geometry", help="write a config's cell geometry (bins, camera pose) into a store's meta, for a "
+                                         "store collected before the daemon wrote it; the cell must be stopped")
+    q.add_argument("dir", help="the store directory (work on a copy of a store you share)")
+    q.add_argument("--config", required=True, help="the cell config the store was collected with")
+    q.add_argument("--max-item-height", type=float, default=None, help="m above the floor (default: the config's "
+                   "bins.max_item_height, else model.geometry's default)")
+    q.add_argument("--force", action="store_true", help="write it even where the records' camera pose differs")
+    q.set_defaults(func=_geometry)
     from cell.commands.export_cmds import register_data
 
     register_data(dsub)
