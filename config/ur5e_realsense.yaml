@@ -77,7 +77,7 @@ bins:                         # inner floor centre and inner size (x, y, z) of e
     pose: {xyz: [0.45, 0.2, 0.0], rpy: [0, 0, 0]}
     size: [0.30, 0.34, 0.12]
   # max_item_height: 0.25      # m: the highest a pile of your items reaches over a floor; a nearer reading is a hole for
-  #                            # training (model/geometry.py). Unset: 0.30 m
+  #                            # training (model/geometry.py). Unset: 0.35 m
 
 safety:                       # enforced in one place (cell/safety.py) before any command reaches the arm
   workspace: {min: [0.20, -0.45, -0.005], max: [0.75, 0.45, 0.60]}  # box the tooltip must stay inside

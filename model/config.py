@@ -85,6 +85,13 @@ class TrainConfig:
     # the base the network predicts a residual over. Needs use_depth.
     prior: Literal["none", "cup_min_channel", "cup_min_residual"] = "none"
     cup_diameter: _bounded(float, gt=0, le=0.2) = 0.034  # m: the prior's cup (the cell's gripper.cup_diameter)
+    # What calibration knows (model/geometry.py, from the stores' meta `cell_geometry`; a store without it trains
+    # without both, which the run says once): sensor readings the cell's geometry rules out (behind the empty bin's
+    # surface, nearer than the tallest item allows, each past plausible_margin) become holes for the network and its
+    # prior; geometry_channels adds the empty bin's surface depth, floor mask, wall distance and ray direction as inputs.
+    plausibility: bool = True
+    plausible_margin: _bounded(float, ge=0, le=0.5) = 0.015  # m: the sensor's noise allowed past a bound
+    geometry_channels: bool = False
 
     @model_validator(mode="before")
     @classmethod

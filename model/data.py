@@ -285,6 +285,7 @@ def augment(batch: dict, gen: torch.Generator, flips: bool = True, jitter: float
     b, dev = rgb.shape[0], rgb.device
     x = rgb.float() / 255.0 if rgb.dtype == torch.uint8 else rgb.float()
     g = g.clone()
+    flipped = torch.zeros(b, 2, dtype=torch.bool, device=dev)
     if flips:
         for axis, col in ((-1, 0), (-2, 1)):
             m = (torch.rand(b, generator=gen) < 0.5).to(dev)
@@ -292,6 +293,7 @@ def augment(batch: dict, gen: torch.Generator, flips: bool = True, jitter: float
             x = torch.where(mm, x.flip(axis), x)
             depth = torch.where(mm, depth.flip(axis), depth)
             g[:, col] = torch.where(m, -g[:, col], g[:, col])
+            flipped[:, col] = m
     if jitter:
         f = (1 + jitter * (2 * torch.rand(3, b, 1, 1, 1, generator=gen) - 1)).to(dev)
         x = x * f[0]
@@ -300,7 +302,7 @@ def augment(batch: dict, gen: torch.Generator, flips: bool = True, jitter: float
         gray = (0.299 * x[:, :1] + 0.587 * x[:, 1:2] + 0.114 * x[:, 2:]).expand_as(x)
         x = ((x - gray) * f[2] + gray).clamp(0, 1)
     out = dict(batch)
-    out.update(rgb=x, depth=depth, g=g)
+    out.update(rgb=x, depth=depth, g=g, flip=flipped)  # flip (B, 2): (horizontal, vertical), for the geometry's maps
     return out
 
 
@@ -348,7 +350,7 @@ def crop_origins(pos: torch.Tensor, size: int, crop: int, gen: torch.Generator, 
 def crop_batch(batch: dict, crop_px: int, gen: torch.Generator, align: int = 32, margin: int | None = None) -> dict:
     """A batch of whole frames (rgb (B,3,H,W), depth (B,1,H,W), g normalised) -> the same batch cropped to
     min(crop_px, H) x min(crop_px, W) around each g, g in crop coordinates and `ref` (B,) the whole frames'
-    depth reference. Other keys are kept. Runs on the batch's device."""
+    depth reference and `origin` (B, 2) the crops' (x0, y0). Other keys are kept. Runs on the batch's device."""
     rgb, depth, g = batch["rgb"], batch["depth"], batch["g"]
     b, _, h, w = rgb.shape
     ch, cw = min(crop_px, h), min(crop_px, w)
@@ -363,6 +365,7 @@ def crop_batch(batch: dict, crop_px: int, gen: torch.Generator, align: int = 32,
     gy = 2 * (v - y0.to(v.device) + 0.5) / ch - 1
     out["g"] = torch.stack([gx, gy], 1).to(g.dtype)
     out["ref"] = valid_median(depth)
+    out["origin"] = torch.stack([x0, y0], 1).to(rgb.device)  # native (x0, y0): where the crop's geometry maps start
     return out
 
 

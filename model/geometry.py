@@ -33,7 +33,7 @@ import torch
 
 META_KEY = "cell_geometry"
 META_VERSION = 1
-DEFAULT_MAX_ITEM_HEIGHT = 0.30  # m above the floor: a pile of the tallest items the sims and cells hold
+DEFAULT_MAX_ITEM_HEIGHT = 0.35  # m above the floor: a pile of the tallest items (0.27 m seen in the consumer sim)
 DEFAULT_MARGIN = 0.015  # m: the sensor's noise allowed past either bound
 MAP_NAMES = ("surface", "inside", "wall", "ray_x", "ray_y", "near", "far")
 
@@ -217,3 +217,36 @@ def frame_maps(geom: CellGeometry, record: dict, h: int | None = None, w: int | 
     T = record.get("T_base_cam")
     maps = geometry_maps(geom, record["intrinsics"], u, v, T_base_cam=None if T is None else np.asarray(T, float).reshape(4, 4))
     return {k: m[0] for k, m in maps.items()}
+
+
+# ------------------------------------------------------------------------------------------- training
+def training_geometry(roots, records: list[dict]) -> tuple[dict | None, dict | None, str | None]:
+    """What a training run knows of the cell: (the geometry's meta with the records' camera pose, the native
+    camera {fx, fy, ppx, ppy, width, height}, None) for stores that hold `META_KEY`; (None, None, why not)
+    where a store lacks it. Stores of different geometries or camera poses are refused (GeometryError): a
+    model is trained for one cell's camera."""
+    from model.data import open_store
+
+    metas, poses = [], []
+    for root in roots:
+        with open_store(root) as s:
+            get = getattr(s, "get_meta_json", None)  # an export carries no store meta
+            meta = get(META_KEY) if get else None
+            if meta is None:
+                return None, None, f"{root} has no {META_KEY} in its meta (collected before the daemon wrote it; `cell data geometry` adds it)"
+            metas.append(CellGeometry.from_meta(meta))
+            poses += [np.asarray(r["T_base_cam"], float).reshape(4, 4) for r in s.rows(("T_base_cam",))]
+    first = metas[0]
+    if any(m.bins != first.bins or m.max_item_height != first.max_item_height for m in metas[1:]):
+        raise GeometryError(f"the stores' {META_KEY} differ: train one cell's stores at a time")
+    if not records or not poses:
+        return None, None, "no records"
+    T = poses[0]
+    off = max(float(np.abs(p - T).max()) for p in poses)
+    if off > 1e-6:
+        raise GeometryError(f"the records' camera poses (T_base_cam) differ by up to {off:.3g}: train one camera pose at a time")
+    cams = {(*(float(r["intrinsics"][k]) for k in ("fx", "fy", "ppx", "ppy")), int(r["width"]), int(r["height"])) for r in records}
+    if len(cams) > 1:
+        raise GeometryError("the records' camera intrinsics differ: train one camera at a time")
+    camera = dict(zip(("fx", "fy", "ppx", "ppy", "width", "height"), cams.pop()))
+    return CellGeometry(first.bins, T, first.max_item_height).to_meta(), camera, None

@@ -21,6 +21,12 @@ Any input size works: inputs are padded to a multiple of 32 (the deepest stride)
   the reference +- DEPTH_CLIP scale, as the depth input is) with the depth
   head starting at zero, so an untrained network predicts the prior. `prior_fx_px` is the focal length in
   pixels at the network's input resolution (model.pt's `input_size`).
+- The cell's geometry (`geometry`, model/geometry.py: the bins' boxes, the camera's pose, with `camera` its native
+  intrinsics and size): with `plausibility` the sensor readings it rules out become holes before anything reads the
+  depth (the reference, the prior, the encoder); with `geometry_channels` the depth encoder also sees the empty bin's
+  surface depth (normalised like depth), the floor mask, the wall distance (clipped at WALL_SCALE) and the ray's
+  direction. The maps are computed for the input's pixels: a resize of the native frame, or with `origin` (B, 2)
+  native crops at (x0, y0), and `flip` (B, 2) says which samples an augmentation flipped.
 """
 
 from __future__ import annotations
@@ -35,11 +41,14 @@ from torch import nn
 from torchvision.models.detection.backbone_utils import BackboneWithFPN
 from torchvision.models.resnet import BasicBlock, conv1x1
 
+from model.geometry import CellGeometry, geometry_maps, native_grid, plausible
 from model.prior import PRIORS, footprint_min
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 DEPTH_CLIP = 5.0  # normalised depth input range: +-5 depth_scale around the reference
+WALL_SCALE = 0.05  # m: the wall-distance channel is wall / WALL_SCALE, clipped to +-1 (the cup's reach and a bit)
+GEOMETRY_CHANNELS = 5  # surface depth, floor mask, wall distance, ray x, ray y
 _RETURN_LAYERS = {"layer1": "0", "layer2": "1", "layer3": "2", "layer4": "3"}
 # name: (stage channels of layer1..layer4, FPN width)
 BACKBONES = {
@@ -64,6 +73,11 @@ class NetConfig:
     prior: str = "none"  # none | cup_min_channel | cup_min_residual (model/prior.py)
     prior_fx_px: float = 0.0  # focal length (px) at the input resolution; needed by a prior
     cup_radius: float = 0.017  # m: half the suction cup's diameter
+    geometry: dict | None = None  # the cell's geometry (model.geometry.CellGeometry.to_meta, T_base_cam set)
+    camera: dict | None = None  # the native frame: fx, fy, ppx, ppy (px), width, height
+    plausibility: bool = False  # readings the geometry rules out become holes (needs geometry)
+    plausible_margin: float = 0.015  # m past either bound that a reading may lie (the sensor's noise)
+    geometry_channels: bool = False  # the geometry's maps as depth-encoder channels (needs geometry)
 
     def __post_init__(self):
         if self.backbone not in BACKBONES:
@@ -75,6 +89,8 @@ class NetConfig:
         if self.prior != "none" and not (self.use_depth and self.prior_fx_px > 0 and self.cup_radius > 0):
             raise ValueError(f"prior {self.prior} needs use_depth, prior_fx_px > 0 and cup_radius > 0 "
                              f"(got {self.use_depth}, {self.prior_fx_px}, {self.cup_radius})")
+        if (self.plausibility or self.geometry_channels) and not (self.use_depth and self.geometry and self.camera):
+            raise ValueError("plausibility and geometry_channels need use_depth, the cell's geometry and the camera")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -155,6 +171,9 @@ class DbPNet(nn.Module):
         super().__init__()
         self.cfg = cfg
         depth_channels = 4 if cfg.prior == "cup_min_channel" else 2  # (depth, valid) [+ (prior, valid)]
+        depth_channels += GEOMETRY_CHANNELS if cfg.geometry_channels else 0
+        self.geom = CellGeometry.from_meta(cfg.geometry) if cfg.geometry else None
+        self._maps_cache: dict = {}
         self.rgb_encoder = make_encoder(cfg.backbone, 3)
         self.depth_encoder = make_encoder(cfg.backbone, depth_channels) if cfg.use_depth else None
         self.skip = cfg.input_skip
@@ -183,11 +202,46 @@ class DbPNet(nn.Module):
         med = torch.nanmedian(d, dim=1).values
         return torch.where(torch.isnan(med), self.depth_ref.float(), med)
 
+    def maps(self, h: int, w: int, device, origin: torch.Tensor | None = None,
+             flip: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """The geometry's maps (model/geometry.py) for an (h, w) input, each (1 or B, 1, h, w) on `device`: the whole
+        native frame resized, or crops of it at `origin` (B, 2) native (x0, y0); `flip` (B, 2) bool: the samples an
+        augmentation flipped (horizontally, vertically), whose maps flip with them. Whole-frame maps are cached."""
+        key = (h, w, str(device))
+        if origin is None and key in self._maps_cache:
+            maps = self._maps_cache[key]
+        else:
+            cam = self.cfg.camera
+            u, v = native_grid(h, w, (int(cam["height"]), int(cam["width"])), origin, device=device)
+            maps = {k: m[:, None] for k, m in geometry_maps(self.geom, cam, u, v).items()}
+            if origin is None:
+                self._maps_cache = {key: maps}
+        if flip is not None and bool(flip.any()):
+            f = flip.to(device)
+            out = {}
+            for k, m in maps.items():
+                m = m.expand(len(f), -1, -1, -1)
+                for col, axis in ((0, -1), (1, -2)):
+                    m = torch.where(f[:, col].view(-1, 1, 1, 1), m.flip(axis), m)
+                out[k] = m
+            maps = out
+        return maps
+
+    def plausible_depth(self, depth: torch.Tensor, origin: torch.Tensor | None = None,
+                        flip: torch.Tensor | None = None) -> torch.Tensor:
+        """(B,1,H,W) m -> the same with the readings the cell's geometry rules out as NaN (`plausibility`),
+        else unchanged."""
+        if not self.cfg.plausibility:
+            return depth
+        m = self.maps(depth.shape[-2], depth.shape[-1], depth.device, origin, flip)
+        return plausible(depth, m["near"], m["far"], self.cfg.plausible_margin)
+
     def prior_map(self, depth: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
         """(B,1,H,W) m: the sensor depth's minimum over the cup's footprint (NaN where the disc is all holes)."""
         return footprint_min(depth, self.cfg.prior_fx_px, self.cfg.cup_radius, fallback_z=ref)
 
-    def forward(self, rgb: torch.Tensor, depth: torch.Tensor | None = None, ref: torch.Tensor | None = None):
+    def forward(self, rgb: torch.Tensor, depth: torch.Tensor | None = None, ref: torch.Tensor | None = None,
+                origin: torch.Tensor | None = None, flip: torch.Tensor | None = None):
         if rgb.dim() != 4 or rgb.shape[1] != 3:
             raise ValueError(f"rgb must be (B, 3, H, W), got {tuple(rgb.shape)}")
         b, _, h, w = rgb.shape
@@ -197,6 +251,8 @@ class DbPNet(nn.Module):
                                  f"got {None if depth is None else tuple(depth.shape)}")
         x = rgb.float() / 255.0 if rgb.dtype == torch.uint8 else rgb.float()
         x = (x - self.mean) / self.std
+        if self.cfg.use_depth:
+            depth = self.plausible_depth(depth, origin, flip)
         if ref is None or not self.cfg.use_depth:
             ref = self.reference(depth).expand(b)
         else:  # a crop's reference: its whole frame's median (NaN: the frame had no valid depth)
@@ -222,6 +278,11 @@ class DbPNet(nn.Module):
                 else:  # bounded like the depth input, so one spurious near reading cannot set the base
                     lim = DEPTH_CLIP * self.cfg.depth_scale
                     base = torch.where(p_ok, torch.minimum(torch.maximum(p, base - lim), base + lim), base)
+            if self.cfg.geometry_channels:
+                m = self.maps(h, w, d.device, origin, flip)
+                sn = ((m["surface"] - ref.view(b, 1, 1, 1)) / self.cfg.depth_scale).clamp(-DEPTH_CLIP, DEPTH_CLIP)
+                wall = (m["wall"] / WALL_SCALE).clamp(-1, 1)
+                chans += [t.expand(b, 1, h, w).to(dn.dtype) for t in (sn, m["inside"], wall, m["ray_x"], m["ray_y"])]
             xd = F.pad(torch.cat(chans, 1), (0, pw, 0, ph))  # padding reads as holes
             fd = self.depth_encoder(xd)
             feats = [f + fd[k] for f, k in zip(feats, ("0", "1", "2", "3"))]
@@ -272,7 +333,7 @@ def load_encoder_weights(encoder: BackboneWithFPN, sd: dict, what: str) -> int:
     for k, v in mapped.items():
         if k not in own:
             continue  # e.g. FrozenBatchNorm extras, fc
-        if k == "body.conv1.weight" and v.shape[1] == 3 and own[k].shape[1] in (2, 4):
+        if k == "body.conv1.weight" and v.shape[1] == 3 and own[k].shape[1] != 3:
             # depth channels get the RGB mean, validity (and the prior, which then starts unused) zeros
             v = torch.cat([v.mean(1, keepdim=True), torch.zeros_like(v[:, :1].expand(-1, own[k].shape[1] - 1, -1, -1))], 1)
         if v.shape != own[k].shape:
@@ -302,9 +363,10 @@ def load_pretrained(net: DbPNet, path: str | Path) -> dict:
 
 def build_network(backbone: str = "small", use_depth: bool = True, depth_scale: float = 0.1,
                   depth_ref: float = 1.0, pretrained: str | Path | None = None, input_skip: bool = True,
-                  prior: str = "none", prior_fx_px: float = 0.0, cup_radius: float = 0.017) -> DbPNet:
+                  prior: str = "none", prior_fx_px: float = 0.0, cup_radius: float = 0.017, **geometry) -> DbPNet:
+    """`geometry`: NetConfig's geometry, camera, plausibility, plausible_margin and geometry_channels."""
     net = DbPNet(NetConfig(backbone=backbone, use_depth=use_depth, depth_scale=depth_scale, depth_ref=depth_ref,
-                           input_skip=input_skip, prior=prior, prior_fx_px=prior_fx_px, cup_radius=cup_radius))
+                           input_skip=input_skip, prior=prior, prior_fx_px=prior_fx_px, cup_radius=cup_radius, **geometry))
     if pretrained:
         load_pretrained(net, pretrained)
     return net

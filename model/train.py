@@ -47,8 +47,9 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
 
 from model.config import ConfigError, TrainConfig, load_train_config
-from model.data import DataError, PokeDataset, TensorSet, augment, crop_batch, focal_px, loader
+from model.data import DataError, PokeDataset, TensorSet, augment, crop_batch, focal_px, loader, valid_median
 from model.distributed import Dist, distributed
+from model.geometry import GeometryError, training_geometry
 from model.io import atomic_torch_save, load_model, save_model
 from model.losses import dbp_loss, gather_at
 from model.metrics import point_metrics, predict_points, summarise
@@ -179,6 +180,9 @@ class Data:
     train_set: TensorSet | None = None  # `load` fills these in
     val_set: TensorSet | None = None  # rank 0 only, and only with validation pokes
     train_loader: DataLoader | None = None
+    geometry: dict | None = None  # the cell's geometry and camera (model.geometry.training_geometry), or None
+    camera: dict | None = None
+    geometry_note: str | None = None  # why there is none
 
     @property
     def max_ids(self) -> dict:
@@ -235,8 +239,15 @@ def build_data(roots: list[str], *, cfg: TrainConfig, dd: Dist, max_ids: dict | 
     per_rank = len(sampler)
     drop_last = per_rank > cfg.batch_size
     steps = per_rank // cfg.batch_size if drop_last else math.ceil(per_rank / cfg.batch_size)
+    geometry, camera, note = None, None, None
+    if cfg.use_depth and (cfg.plausibility or cfg.geometry_channels):
+        try:
+            geometry, camera, note = training_geometry(roots, train_ds.records)
+        except GeometryError as exc:
+            raise DataError(str(exc)) from None
     return Data(roots=roots, train=train_ds, val=val_ds, sampler=sampler, batch_size=cfg.batch_size,
-                drop_last=drop_last, steps_per_epoch=steps, nbytes=nbytes, cached=cached, snaps=snaps)
+                drop_last=drop_last, steps_per_epoch=steps, nbytes=nbytes, cached=cached, snaps=snaps,
+                geometry=geometry, camera=camera, geometry_note=note)
 
 
 def _describe(data: Data, net: torch.nn.Module, *, cfg: TrainConfig, dd: Dist) -> str:
@@ -246,7 +257,18 @@ def _describe(data: Data, net: torch.nn.Module, *, cfg: TrainConfig, dd: Dist) -
             f"split waits for the end) from {len(data.roots)} store(s) "
             f"(max ids {list(data.max_ids.values())}); {w}x{h} px; {where}; device {dd.device}; "
             f"world {dd.world}; backbone {cfg.backbone} ({count_parameters(net) / 1e6:.2f}M params); loss {cfg.loss}"
-            + (f"; {cfg.crop_px} px crops" if cfg.crop_px else "") + (f"; prior {cfg.prior}" if cfg.prior != "none" else ""))
+            + (f"; {cfg.crop_px} px crops" if cfg.crop_px else "") + (f"; prior {cfg.prior}" if cfg.prior != "none" else "")
+            + _describe_geometry(data, cfg))
+
+
+def _describe_geometry(data: Data, cfg: TrainConfig) -> str:
+    """The run's use of the cell's geometry, said once in the data line (and why not, where a store lacks it)."""
+    if not cfg.use_depth or not (cfg.plausibility or cfg.geometry_channels):
+        return ""
+    if data.geometry is None:
+        return f"; no cell geometry, so no plausibility mask and no geometry channels: {data.geometry_note}"
+    used = [w for w, on in (("plausibility mask", cfg.plausibility), ("geometry channels", cfg.geometry_channels)) if on]
+    return "; " + " and ".join(used) + " from the cell's geometry"
 
 
 # ------------------------------------------------------------------------------------------- model
@@ -256,8 +278,12 @@ def build_model(cfg: TrainConfig, data: Data, *, device: torch.device, pretraine
     depth_ref = float(sum(r["z_cam"] for r in data.train.records) / len(data.train))
     torch.manual_seed(cfg.seed)
     fx = focal_px(data.train.records, data.size) if cfg.prior != "none" else 0.0
+    geometry = {}
+    if data.geometry is not None:
+        geometry = dict(geometry=data.geometry, camera=data.camera, plausibility=cfg.plausibility,
+                        plausible_margin=cfg.plausible_margin, geometry_channels=cfg.geometry_channels)
     return build_network(cfg.backbone, cfg.use_depth, cfg.depth_scale, depth_ref, pretrained,
-                         cfg.input_skip, cfg.prior, fx, cfg.cup_diameter / 2).to(device)
+                         cfg.input_skip, cfg.prior, fx, cfg.cup_diameter / 2, **geometry).to(device)
 
 
 def adamw(net: torch.nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
@@ -305,11 +331,13 @@ def train_step(model, opt, sched, batch: dict, cfg: TrainConfig, device, gen: to
     """One optimisation step on a batch (dict from `model.data`); returns the loss (not synchronised)."""
     b = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
     if cfg.crop_px:
+        full = getattr(model, "module", model).plausible_depth(b["depth"])  # the whole frame's reference, masked as its forward masks it
         b = crop_batch(b, cfg.crop_px, gen)
+        b["ref"] = valid_median(full)
     if cfg.augment:
         b = augment(b, gen, flips=True, jitter=cfg.jitter)
     with torch.autocast("cuda", dtype=torch.bfloat16, enabled=cfg.amp and torch.device(device).type == "cuda"):
-        zh, vh = model(b["rgb"], b["depth"], ref=b.get("ref"))
+        zh, vh = model(b["rgb"], b["depth"], ref=b.get("ref"), origin=b.get("origin"), flip=b.get("flip"))
     zg, vg = gather_at(zh, b["g"])[:, 0], gather_at(vh, b["g"])[:, 0]
     loss = dbp_loss(cfg.loss, zg, vg, b["z"], b["y"], cfg.depth_scale, cfg.lambda_pos, cfg.lambda_neg,
                     cfg.lambda_v, cfg.nll_beta, warm)

@@ -31,7 +31,7 @@ def test_a_pixel_over_the_bins_floor_sees_the_floor_at_the_cameras_height():
     m = maps_at(63.5, 93.5)
     assert m["surface"] == pytest.approx(0.9 - 0.0, abs=1e-6)  # camera height - floor z
     assert m["inside"] == 1.0 and m["far"] == pytest.approx(0.9, abs=1e-6)
-    assert m["near"] == pytest.approx(0.9 - 0.30, abs=1e-6)  # floor depth - the default max item height
+    assert m["near"] == pytest.approx(0.9 - 0.35, abs=1e-6)  # floor depth - the default max item height
     assert m["wall"] == pytest.approx(0.15, abs=1e-6)  # the floor point is 0.15 m from the x walls, 0.17 from the y walls
     assert (m["ray_x"], m["ray_y"]) == pytest.approx((0.0, 0.2 / 0.9), abs=1e-6)
     higher = CellGeometry(GEOM.bins, T_DOWN, 0.2)
@@ -79,7 +79,7 @@ def test_the_grid_of_a_resized_frame_and_of_a_crop():
 def test_readings_the_geometry_rules_out_become_holes():
     u, v = torch.tensor([[63.5, 63.5]]), torch.tensor([[93.5, 63.5]])  # over bin A's floor; between the bins
     m = geometry_maps(GEOM, INTR, u, v)
-    for reading, kept_in_bin in ((0.9, True), (0.91, True), (0.92, False), (3.0, False), (0.6, True), (0.58, False)):
+    for reading, kept_in_bin in ((0.9, True), (0.91, True), (0.92, False), (3.0, False), (0.55, True), (0.53, False)):
         d = torch.tensor([[reading, reading]])
         out = plausible(d, m["near"], m["far"], margin=0.015)
         assert bool(torch.isfinite(out[0, 0])) == kept_in_bin, reading
