@@ -3,7 +3,9 @@
 The test pokes are every usable poke of the item set's own test collection (`cell.bench_collect`); every
 parameter of a baseline is fitted on the training stores' train split, and every choice is made without the
 test pokes: the DbP RGB-D variant the headline ratio and the learning curve use on the validation split, the
-best sensor baseline on the train and validation pokes together (`best_baseline` says why).
+best baseline (of every sensor row, plain and plausibility-masked, the prior alone and the constant) on the train and
+validation pokes together (`best_baseline` says why). The masked rows need the training stores' `cell_geometry`
+(model/geometry.py); without it there are none.
 Every RMSE carries a 95 % two-stage cluster bootstrap interval (test episodes, then pokes: `model.stats`);
 a DbP row with several training seeds is the RMSE of all its seeds' predictions pooled (the root of their
 mean squared error), its interval that statistic's, and the standard deviation of the per-seed RMSEs its
@@ -33,6 +35,7 @@ class SetData:
     train: object
     val: object | None
     test_split: str | None = None  # the test store's records read (None: all of a test collection)
+    geometry: object | None = None  # the training stores' model.geometry.CellGeometry (None: no masked rows)
     _tensors: dict = field(default_factory=dict)
 
     @property
@@ -58,14 +61,17 @@ class SetData:
 def load_set(name: str, train_roots: list[Path], test_root: Path, exclude) -> SetData:
     from model.baselines import split_from_records
     from model.data import read_records
+    from model.geometry import stores_geometry
     exclude = tuple(exclude)
+    geom, _ = stores_geometry(train_roots)
     test_records = read_records(test_root, None, exclude_reasons=exclude)
     train = [r for root in train_roots for r in read_records(root, "train", exclude_reasons=exclude)]
     val = [r for root in train_roots for r in read_records(root, "val", exclude_reasons=exclude)]
     if len(test_records) < 5 or not train:
         raise ValueError(f"[{name}] {len(train)} train and {len(test_records)} test pokes: collect more")
     return SetData(name, [str(r) for r in train_roots], str(test_root), exclude, test_records,
-                   split_from_records(test_records), split_from_records(train), split_from_records(val) if val else None)
+                   split_from_records(test_records, geom), split_from_records(train, geom),
+                   split_from_records(val, geom) if val else None, geometry=geom)
 
 
 # ---------------------------------------------------------------------------------------- rows
@@ -107,14 +113,15 @@ def baseline_rows(d: SetData, cup_diameter: float, n_boot: int, seed: int) -> tu
 
 
 def best_baseline(rows: dict, n_train: int, n_val: int) -> tuple[str, str]:
-    """The sensor baseline (sls_*) with the lowest RMSE over the train and validation pokes together (fitted
-    on train; each has one or two parameters, so its train RMSE is next to unbiased, and the validation split
-    alone is too small a sample of heavy-tailed errors to choose on: one mirror more or less decides)."""
+    """The baseline with the lowest RMSE over the train and validation pokes together, among every row: the sensor's
+    (sls_*, plain and masked), the prior alone (prior_*) and the constant (const_mean). Each is fitted on train with
+    one or two parameters, so its train RMSE is next to unbiased, and the validation split alone is too small a
+    sample of heavy-tailed errors to choose on: one mirror more or less decides."""
     def pooled(r: dict) -> float:
         parts = [(n_train, r.get("train_rmse_mm")), (n_val, r.get("val_rmse_mm"))]
         parts = [(n, e) for n, e in parts if n and e is not None]
         return float(np.sqrt(sum(n * e**2 for n, e in parts) / sum(n for n, _ in parts))) if parts else np.inf
-    scored = {k: pooled(r) for k, r in rows.items() if k.startswith("sls_")}
+    scored = {k: pooled(r) for k, r in rows.items() if k.startswith(("sls_", "prior_", "const_"))}
     return min(scored, key=scored.get), "RMSE over the train and validation pokes"
 
 
@@ -207,7 +214,7 @@ def refit_baseline(d: SetData, subset_roots: list[Path], key: str, cup_diameter:
     from model.baselines import sensor_baselines, split_from_records
     from model.data import read_records
     recs = [r for root in subset_roots for r in read_records(root, "train", exclude_reasons=d.exclude)]
-    row = sensor_baselines(split_from_records(recs), d.test, cup_diameter=cup_diameter, with_pred=True)[key]
+    row = sensor_baselines(split_from_records(recs, d.geometry), d.test, cup_diameter=cup_diameter, with_pred=True)[key]
     return row, row.pop("pred")
 
 

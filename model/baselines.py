@@ -6,18 +6,28 @@ a median. And the baselines a reviewer asks for: a constant (the train mean labe
 of the sensor over the whole image, and the sensor reduced over the suction cup's footprint: the cup stops
 where its rim first touches, so the minimum (or a low percentile) of the sensor depth within the cup's
 disc around g is a physically informed reading. Everything works on sensor depth maps and grasp pixels.
+
+Fair baselines (issue 24): a sensor reading the cell's geometry rules out (behind the empty bin's surface, nearer
+than the tallest item allows; model/geometry.py) is a hole for the model, so it is one for the baselines too.
+Where the splits carry their plausibility-masked depths (`split_from_records(..., geometry)`), every sensor row
+has a `_masked` twin fitted the same way on them, and `prior_cup_min` (and `_bc`) is the prior alone, untrained:
+what a `cup_min_residual` network predicts before training (model/prior.py's footprint minimum of the masked
+depth at g, the image's masked median where the disc is all holes, bounded as the network bounds it).
+`best_baseline` chooses among every row, the constant included.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
 from kinematics.footprint import CUP_DIAMETER_M, cup_radius_px, footprint_values  # noqa: F401 (model.baselines' public names)
 from model.data import load_frame, open_store, sensor_at
+from model.geometry import DEFAULT_MARGIN, masked_depths
 from model.metrics import point_metrics
+from model.prior import footprint_min_np
 
 GF_SIGMAS_PX = tuple(float(0.5 * 2 ** (k / 2)) for k in range(17))  # 0.5 .. 128 px, a factor sqrt(2) apart
 CUP_REDUCTIONS = {"min": 0.0, "p10": 0.1, "median": 0.5}  # row suffix -> quantile of the footprint's depths
@@ -30,21 +40,24 @@ class Split:
     z: np.ndarray  # (N,) labels: contact depth along the optical axis (m)
     fx: np.ndarray | None = None  # (N,) focal length (px) of each frame: needed for the cup-footprint rows
     episodes: np.ndarray | None = None  # (N,) episode labels, for the cluster bootstrap (model.stats)
+    masked: list[np.ndarray] | None = None  # `depths` with the readings the cell's geometry rules out as NaN
 
 
-def split_from_records(records: list[dict]) -> Split:
+def split_from_records(records: list[dict], geometry=None, margin: float = DEFAULT_MARGIN) -> Split:
     """A Split of store records (model.data.read_records / PokeDataset.records): full-resolution depth,
     grasp pixel, label, the frame's fx from its row's intrinsics, and episodes numbered uniquely across
-    the stores the records come from."""
+    the stores the records come from; with `geometry` (model.geometry.CellGeometry) also the masked depths."""
     fx_by_store: dict[str, dict[int, float]] = {}
     for root in {r["root"] for r in records}:
         with open_store(root) as store:
             fx_by_store[root] = {int(row["id"]): float(row["intrinsics"]["fx"]) for row in store.rows(("id", "intrinsics"))}
     episode_ids: dict[tuple[str, int], int] = {}
     episodes = [episode_ids.setdefault((r["root"], int(r["episode"])), len(episode_ids)) for r in records]
-    return Split([load_frame(r)[1] for r in records], np.array([(r["g_u"], r["g_v"]) for r in records], np.float64).reshape(-1, 2),
+    depths = [load_frame(r)[1] for r in records]
+    return Split(depths, np.array([(r["g_u"], r["g_v"]) for r in records], np.float64).reshape(-1, 2),
                  np.array([r["z_cam"] for r in records], np.float64),
-                 fx=np.array([fx_by_store[r["root"]][int(r["id"])] for r in records], np.float64), episodes=np.array(episodes))
+                 fx=np.array([fx_by_store[r["root"]][int(r["id"])] for r in records], np.float64), episodes=np.array(episodes),
+                 masked=None if geometry is None else masked_depths(geometry, records, depths, margin))
 
 
 def _valid(depth: np.ndarray) -> np.ndarray:
@@ -154,7 +167,51 @@ def sensor_baselines(train: Split, test: Split, sigmas=GF_SIGMAS_PX, cup_diamete
 
     Rows: sls_raw; sls_bc, sls_bc_median; sls_gf, sls_gf_bc, sls_gf_bc_median (each its own width, with
     `sigma_px`, `sigma_grid_px` and `at_grid_edge`); const_mean; sls_image_median(_bc); and, when both
-    splits carry fx, sls_cup_min, sls_cup_p10, sls_cup_median, each also with _bc (mean bias)."""
+    splits carry fx, sls_cup_min, sls_cup_p10, sls_cup_median, each also with _bc (mean bias). Where both splits
+    carry masked depths, each sls_ row again on them as sls_..._masked, and prior_cup_min(_bc) (the module's doc)."""
+    rows = _sensor_rows(train, test, sigmas, cup_diameter, with_pred)
+    if train.masked is not None and test.masked is not None:
+        mtr, mte = replace(train, depths=train.masked, masked=None), replace(test, depths=test.masked, masked=None)
+        for k, row in _sensor_rows(mtr, mte, sigmas, cup_diameter, with_pred).items():
+            if k.startswith("sls_"):
+                rows[f"{k}_masked"] = {**row, "plausibility": "masked"}
+        if mtr.fx is not None and mte.fx is not None:
+            rows.update(_prior_rows(mtr, mte, cup_diameter, with_pred))
+    return rows
+
+
+def prior_at_points(split: Split, cup_diameter: float = CUP_DIAMETER_M, clip: float = 0.5) -> np.ndarray:
+    """What an untrained `cup_min_residual` network predicts at each grasp pixel of `split` (its depths as given,
+    masked for the fair row): the footprint minimum (model/prior.py) at g, the image's valid median where the
+    disc is all holes, bounded to that median +- `clip` m (DEPTH_CLIP x the default depth_scale)."""
+    out = np.full(len(split.depths), np.nan)
+    for i, (depth, (u, v), f) in enumerate(zip(split.depths, split.g, split.fx)):
+        ok = _valid(depth)
+        if not ok.any():
+            continue
+        ref = float(np.median(depth[ok]))
+        c, r = _pixel(u, v, depth.shape[1], depth.shape[0])
+        p = float(footprint_min_np(depth, float(f), cup_diameter / 2)[r, c])
+        out[i] = min(max(p, ref - clip), ref + clip) if np.isfinite(p) else ref
+    return out
+
+
+def _prior_rows(train: Split, test: Split, cup_diameter: float, with_pred: bool) -> dict[str, dict]:
+    tr, te = prior_at_points(train, cup_diameter), prior_at_points(test, cup_diameter)
+    rows = {}
+    for name, bc in (("prior_cup_min", None), ("prior_cup_min_bc", "mean")):
+        b = fit_bias(tr, train.z, bc) if bc else 0.0
+        row = {**point_metrics(te + b, test.z), "train_rmse_mm": point_metrics(tr + b, train.z)["rmse_mm"],
+               "plausibility": "masked", "cup_diameter_mm": cup_diameter * 1000.0}
+        if bc:
+            row["bias_correction_mm"] = b * 1000.0
+        if with_pred:
+            row["pred"] = te + b
+        rows[name] = row
+    return rows
+
+
+def _sensor_rows(train: Split, test: Split, sigmas, cup_diameter: float, with_pred: bool) -> dict[str, dict]:
     rows: dict[str, dict] = {}
 
     def add(name: str, tr: np.ndarray, te: np.ndarray, bc: str | None = None, **params) -> None:

@@ -220,27 +220,46 @@ def frame_maps(geom: CellGeometry, record: dict, h: int | None = None, w: int | 
 
 
 # ------------------------------------------------------------------------------------------- training
-def training_geometry(roots, records: list[dict]) -> tuple[dict | None, dict | None, str | None]:
-    """What a training run knows of the cell: (the geometry's meta with the records' camera pose, the native
-    camera {fx, fy, ppx, ppy, width, height}, None) for stores that hold `META_KEY`; (None, None, why not)
-    where a store lacks it. Stores of different geometries or camera poses are refused (GeometryError): a
-    model is trained for one cell's camera."""
+def stores_geometry(roots) -> tuple[CellGeometry | None, str | None]:
+    """The stores' cell geometry (`META_KEY`), or (None, why not) where a store lacks it; stores of different
+    geometries are refused (GeometryError): a model is trained for one cell."""
     from model.data import open_store
 
-    metas, poses = [], []
+    metas = []
     for root in roots:
         with open_store(root) as s:
             get = getattr(s, "get_meta_json", None)  # an export carries no store meta
             meta = get(META_KEY) if get else None
-            if meta is None:
-                return None, None, f"{root} has no {META_KEY} in its meta (collected before the daemon wrote it; `cell data geometry` adds it)"
-            metas.append(CellGeometry.from_meta(meta))
-            poses += [np.asarray(r["T_base_cam"], float).reshape(4, 4) for r in s.rows(("T_base_cam",))]
+        if meta is None:
+            return None, f"{root} has no {META_KEY} in its meta (collected before the daemon wrote it; `cell data geometry` adds it)"
+        metas.append(CellGeometry.from_meta(meta))
     first = metas[0]
     if any(m.bins != first.bins or m.max_item_height != first.max_item_height for m in metas[1:]):
         raise GeometryError(f"the stores' {META_KEY} differ: train one cell's stores at a time")
-    if not records or not poses:
+    return first, None
+
+
+def record_poses(roots) -> dict[tuple[str, int], np.ndarray]:
+    """Each record's T_base_cam (4 x 4) by (root, id): the training rows do not carry it."""
+    from model.data import open_store
+
+    out = {}
+    for root in roots:
+        with open_store(root) as s:
+            out.update({(str(root), int(r["id"])): np.asarray(r["T_base_cam"], float).reshape(4, 4) for r in s.rows(("id", "T_base_cam"))})
+    return out
+
+
+def training_geometry(roots, records: list[dict]) -> tuple[dict | None, dict | None, str | None]:
+    """What a training run knows of the cell: (the geometry's meta with the records' camera pose, the native
+    camera {fx, fy, ppx, ppy, width, height}, None) for stores that hold `META_KEY`; (None, None, why not)
+    where a store lacks it. Records of different camera poses or intrinsics are refused (GeometryError)."""
+    geom, why = stores_geometry(roots)
+    if geom is None:
+        return None, None, why
+    if not records:
         return None, None, "no records"
+    poses = list(record_poses(roots).values())
     T = poses[0]
     off = max(float(np.abs(p - T).max()) for p in poses)
     if off > 1e-6:
@@ -249,4 +268,20 @@ def training_geometry(roots, records: list[dict]) -> tuple[dict | None, dict | N
     if len(cams) > 1:
         raise GeometryError("the records' camera intrinsics differ: train one camera at a time")
     camera = dict(zip(("fx", "fy", "ppx", "ppy", "width", "height"), cams.pop()))
-    return CellGeometry(first.bins, T, first.max_item_height).to_meta(), camera, None
+    return CellGeometry(geom.bins, T, geom.max_item_height).to_meta(), camera, None
+
+
+def masked_depths(geom: CellGeometry, records: list[dict], depths: list[np.ndarray], margin: float = DEFAULT_MARGIN) -> list[np.ndarray]:
+    """`plausible` of each record's native depth map (records as model.data.read_records gives them, `depths`
+    aligned with them), each with its own camera's maps (computed once per camera)."""
+    poses = record_poses(sorted({r["root"] for r in records}))
+    cache: dict = {}
+    out = []
+    for r, d in zip(records, depths, strict=True):
+        T = poses[(str(r["root"]), int(r["id"]))]
+        intr = r["intrinsics"]
+        key = (int(r["width"]), int(r["height"]), *(float(intr[k]) for k in ("fx", "fy", "ppx", "ppy")), T.tobytes())
+        if key not in cache:
+            cache[key] = frame_maps(geom, {**r, "T_base_cam": T})
+        out.append(plausible_np(d, cache[key], margin))
+    return out

@@ -48,6 +48,14 @@ METHODS = {  # results.json key -> (group, row label), in the paper's order, the
     "lldbp_beta_rgbd": ("DbP (ours)", "beta-NLL DbP, RGB-D"),
     "mdbp_prior_rgbd": ("DbP (ours)", "M-DbP, RGB-D, cup prior"),
 }
+# Fair baselines (model/baselines.py): each sensor row again on plausibility-masked depth, and the prior alone,
+# listed before the autoencoder and DbP rows.
+_FAIR = {**{f"{k}_masked": (f"{g}, plausibility-masked", f"{name} (masked)") for k, (g, name) in METHODS.items()
+            if k.startswith("sls_")},
+         "prior_cup_min": ("The prior alone (untrained, masked)", "footprint min"),
+         "prior_cup_min_bc": ("The prior alone (untrained, masked)", "footprint min/BC")}
+_CUT = list(METHODS).index("autoencoder")
+METHODS = dict(list(METHODS.items())[:_CUT] + list(_FAIR.items()) + list(METHODS.items())[_CUT:])
 DATASETS = ("consumer", "adversarial")
 PAPER = {"consumer": (13.09, 17.80), "adversarial": (20.05, 145.41)}  # Table I: best DbP RGB-D, best sensor (mm)
 TARGETS = {"adversarial": (0.45, 0.6), "consumer": (0.90, 1.0)}  # ratio at most, interval wholly below

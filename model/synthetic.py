@@ -142,3 +142,15 @@ def write_synthetic_store(store, n: int, **kwargs) -> int:
     for meta, rgb, depth, gt, seg in synthetic_records(n, **kwargs):
         store.append(meta, rgb, depth, gt_depth=gt, gt_seg=seg)
     return n
+
+
+def synthetic_geometry(width: int):
+    """The cell geometry (model.geometry.CellGeometry) of the synthetic scenes at `width` x `width` px: the
+    camera straight down 0.9 m over the bin's floor centre, whose inner pixels [rim, width - rim) at fx = 1.05
+    width are the footprint at floor level; rim 0.12 m; items up to 0.09 m, so a max item height of 0.2 m."""
+    from model.geometry import BinBox, CellGeometry
+
+    rim = max(2, width // 12)
+    half = (width / 2 - rim) / (1.05 * width) * CAMERA_HEIGHT
+    T = np.array([[1, 0, 0, 0], [0, -1, 0, 0], [0, 0, -1, CAMERA_HEIGHT], [0, 0, 0, 1]], float)
+    return CellGeometry({"A": BinBox(0.0, 0.0, half, half, 0.0, 0.0, 0.12)}, T, 0.2)

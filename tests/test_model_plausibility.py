@@ -9,22 +9,15 @@ import torch
 
 from conftest import synthetic_store
 from model.config import TrainConfig
-from model.geometry import META_KEY, BinBox, CellGeometry
+from model.geometry import META_KEY, CellGeometry
 from model.io import load_model, save_model
 from model.network import GEOMETRY_CHANNELS, build_network
-from model.synthetic import CAMERA_HEIGHT
+from model.synthetic import CAMERA_HEIGHT, synthetic_geometry
 from model.train import train
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 QUICK = dict(image_size=32, epochs=1, batch_size=16, num_workers=0, min_train=8, lr=3e-3)
 T_DOWN = np.array([[1.0, 0, 0, 0], [0, -1, 0, 0], [0, 0, -1, CAMERA_HEIGHT], [0, 0, 0, 1]])  # model.synthetic's camera
-
-
-def synthetic_geometry(size: int) -> CellGeometry:
-    """model.synthetic's bin: floor 0.9 m below the camera, inner pixels [rim, size - rim) at fx = 1.05 size."""
-    rim = max(2, size // 12)
-    half = (size / 2 - rim) / (1.05 * size) * CAMERA_HEIGHT
-    return CellGeometry({"A": BinBox(0.0, 0.0, half, half, 0.0, 0.0, 0.12)}, T_DOWN, 0.2)
 
 
 def geometry_net(size: int = 32, **kw) -> torch.nn.Module:
