@@ -26,9 +26,9 @@ BASE = dict(backbone="small", image_size=64, batch_size=32, lr=3e-3, num_workers
             eval_every=1, loss="mdbp", use_depth=True)
 RECIPES = {  # name -> the settings over BASE
     "residual_plain": dict(prior="cup_min_residual", plausibility=False),  # today's best recipe
+    "channel_masked_geom": dict(prior="cup_min_channel", plausibility=True, geometry_channels=True),
     "none_plain": dict(prior="none", plausibility=False),
     "residual_masked": dict(prior="cup_min_residual", plausibility=True),
-    "channel_masked_geom": dict(prior="cup_min_channel", plausibility=True, geometry_channels=True),
     "residual_masked_geom": dict(prior="cup_min_residual", plausibility=True, geometry_channels=True),
 }
 
@@ -52,7 +52,7 @@ def main(argv=None) -> int:
     a.add_argument("--name", nargs="+", required=True, metavar=("NAME", "DIR"))
     a.add_argument("--epochs", type=int, default=6)
     a.add_argument("--seed", type=int, default=0)
-    a.add_argument("--recipes", default=",".join(RECIPES))
+    a.add_argument("--recipes", default="residual_plain,channel_masked_geom,none_plain,residual_masked")
     a.add_argument("--boot", type=int, default=2000)
     args = a.parse_args(argv)
     import torch
@@ -71,10 +71,15 @@ def main(argv=None) -> int:
     runs = {}
     for r in recipes:
         cfg = TrainConfig.from_dict({**BASE, **RECIPES[r], "epochs": args.epochs, "seed": args.seed})
+        done = out / r / "run.json"
+        if done.is_file() and json.loads(done.read_text())["config"] == cfg.to_dict():  # a rerun scores what is trained
+            runs[r] = json.loads(done.read_text())["run"]
+            continue
         t0 = time.monotonic()
         res = train(roots, cfg, out / r, registry=False, progress=False)
         runs[r] = {"seconds": round(time.monotonic() - t0, 1), "threads": torch.get_num_threads(),
                    "best_epoch": res["metrics"].get("best_epoch"), "val_rmse_mm_train": res["metrics"].get("val_rmse_mm")}
+        done.write_text(json.dumps({"config": cfg.to_dict(), "run": runs[r]}))
         print(f"[{name}] {r}: trained in {runs[r]['seconds']} s, val {runs[r]['val_rmse_mm_train']:.2f} mm "
               f"(best epoch {runs[r]['best_epoch']})", flush=True)
     pts = {r: val_points(out / r / "model.pt", roots, None) for r in recipes}

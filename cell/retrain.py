@@ -135,10 +135,23 @@ class RetrainScheduler:
             self.last["version"] = model.get("version")
             if self.on_model is not None:
                 self.on_model(model)
+        registered = self._registered() if rc == 0 else None
+        if registered is not None:  # the version this retrain registered, promoted or not, and why
+            self.last.update(registered=registered.get("version"), promoted=bool(registered.get("promoted")),
+                             promotion=registered.get("reason"))
         self.store.set_meta("retrain", self.last)
         m = (model or {}).get("metrics") or {}
         self.log("retrain_done", rc=rc, seconds=round(took, 1), model=(model or {}).get("version"),
-                 val_rmse_mm=m.get("val_rmse_mm"), test_rmse_mm=m.get("test_rmse_mm"))
+                 val_rmse_mm=m.get("val_rmse_mm"), test_rmse_mm=m.get("test_rmse_mm"),
+                 registered=self.last.get("registered"), promoted=self.last.get("promoted"), promotion=self.last.get("promotion"))
+
+    def _registered(self) -> dict | None:
+        """The registry's newest version if this retrain made it (newer than the retrain's start), else None."""
+        try:
+            versions = Registry(self.data_dir / "registry").versions()
+        except (OSError, ValueError, RegistryError):
+            return None
+        return versions[-1] if versions and float(versions[-1].get("created", 0)) >= self.started_at else None
 
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:

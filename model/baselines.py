@@ -252,3 +252,28 @@ def _sensor_rows(train: Split, test: Split, sigmas, cup_diameter: float, with_pr
             add(f"sls_cup_{suffix}", cup_tr[j], cup_te[j], cup_diameter_mm=cup_diameter * 1000.0)
             add(f"sls_cup_{suffix}_bc", cup_tr[j], cup_te[j], "mean", cup_diameter_mm=cup_diameter * 1000.0)
     return rows
+
+
+def validation_baseline(train: Split, val: Split, z_hat: np.ndarray, cup_diameter: float = CUP_DIAMETER_M) -> dict:
+    """The bar a trained model must clear to be promoted (model.registry): every baseline of `sensor_baselines`
+    (sensor rows plain and masked, the prior alone, the constant) fitted on `train`, the one with the lowest
+    validation RMSE chosen, and the model's RMSE (`z_hat`, aligned with `val.z`) on the same validation pokes
+    (those where that baseline has a reading). Keys as the registry's metrics: `val_baseline`,
+    `val_baseline_rmse_mm`, `val_baseline_model_rmse_mm`, `val_baseline_n`; empty with no validation pokes."""
+    if not len(val.z):
+        return {}
+    rows = sensor_baselines(train, val, cup_diameter=cup_diameter, with_pred=True)
+    best, best_rmse, best_ok = None, np.inf, None
+    z_hat = np.asarray(z_hat, np.float64)
+    for key, row in rows.items():
+        ok = np.isfinite(row["pred"]) & np.isfinite(z_hat) & np.isfinite(val.z)
+        if not ok.any():
+            continue
+        r = point_metrics(row["pred"][ok], val.z[ok])["rmse_mm"]
+        if r < best_rmse:
+            best, best_rmse, best_ok = key, r, ok
+    if best is None:
+        return {}
+    return {"val_baseline": best, "val_baseline_rmse_mm": best_rmse,
+            "val_baseline_model_rmse_mm": point_metrics(z_hat[best_ok], val.z[best_ok])["rmse_mm"],
+            "val_baseline_n": int(best_ok.sum())}

@@ -13,7 +13,10 @@ registry/
 version is promoted only when its validation RMSE (`metrics.val_rmse_mm`) is below the current one's; the
 test split is for reports and decides nothing. The trainer scores both models on the same validation pokes,
 those neither trained on (`model.train.compare_with_current`), and passes that as `comparison`; without it
-the recorded metrics are compared. A version registered before the validation split existed has only
+the recorded metrics are compared. Before either, a model must beat the best sensor baseline on the same
+validation pokes (`metrics.val_baseline*`, model.train.baseline_bar: every baseline fitted on the train split, the
+plausibility-masked ones and the constant among them): a model the sensor alone beats is kept, not promoted.
+A version registered before the validation split existed has only
 `metrics.test_rmse_mm` (no `val_rmse_mm` key): the number it was promoted on, which stands in for its validation RMSE
 (`score`). A version with neither is kept but never promoted.
 """
@@ -43,6 +46,17 @@ def score(metrics: dict | None) -> tuple[float | None, str]:
     if METRIC in metrics:
         return metrics[METRIC], METRIC
     return metrics.get(LEGACY_METRIC), LEGACY_METRIC
+
+
+def _baseline_verdict(metrics: dict) -> tuple[bool, str] | None:
+    """Whether the model beats the best sensor baseline on the same validation pokes (`metrics.val_baseline*`,
+    model.train.baseline_bar), and why; None where the metrics hold no such comparison."""
+    name, b, m, n = (metrics.get(k) for k in ("val_baseline", "val_baseline_rmse_mm", "val_baseline_model_rmse_mm", "val_baseline_n"))
+    if name is None or b is None or m is None:
+        return None
+    if m < b:
+        return True, f"val RMSE {m:.2f} mm beats the best sensor baseline {name}'s {b:.2f} mm on the same {n} validation pokes"
+    return False, f"val RMSE {m:.2f} mm does not beat the best sensor baseline {name}'s {b:.2f} mm on the same {n} validation pokes"
 
 
 class RegistryError(RuntimeError):
@@ -209,6 +223,15 @@ class Registry:
             return True, "promoted on request"
         if new is None:
             return False, "no validation RMSE (no validation pokes yet)"
+        # First the bar every model must clear (the sensor alone could do as well), then the current model.
+        bar = _baseline_verdict(metrics)
+        if bar is not None and not bar[0]:
+            return bar
+        promoted, reason = Registry._against_current(metrics, cur, comparison, new, name)
+        return promoted, reason + (f"; {bar[1]}" if bar is not None and promoted else "")
+
+    @staticmethod
+    def _against_current(metrics: dict, cur: dict | None, comparison: dict | None, new: float, name: str) -> tuple[bool, str]:
         if cur is None:
             return True, f"first model: {name} RMSE {new:.2f} mm"
         c = comparison or {}

@@ -385,6 +385,28 @@ def evaluate_test(net: torch.nn.Module, data: Data, *, cfg: TrainConfig, device:
     return summarise(predict_points(net, loader(test, 64, num_workers=cfg.num_workers), device))
 
 
+def baseline_bar(net: torch.nn.Module, data: Data, *, cfg: TrainConfig, device: torch.device, say) -> dict:
+    """The best baseline on this run's validation pokes (fitted on its train split; masked rows where the stores hold
+    the cell's geometry, whatever the network's own settings) and the network's RMSE on the same pokes
+    (`model.baselines.validation_baseline`): promotion asks the network to beat it. An RGB-only network is held to
+    it too: it is what the cell could do with its sensor alone. Empty without validation pokes."""
+    from model.baselines import split_from_records, validation_baseline
+    from model.geometry import stores_geometry
+
+    if not len(data.val):
+        return {}
+    geom, _ = stores_geometry(data.roots)
+    pts = predict_points(net, data.val_batches(cfg.num_workers), device)
+    z_hat = np.full(len(data.val), np.nan)
+    z_hat[pts["index"].astype(int)] = pts["z_hat"]
+    bar = validation_baseline(split_from_records(data.train.records, geom), split_from_records(data.val.records, geom),
+                              z_hat, cfg.cup_diameter)
+    if bar:
+        say(f"best sensor baseline on validation: {bar['val_baseline']} {bar['val_baseline_rmse_mm']:.2f} mm, the model "
+            f"{bar['val_baseline_model_rmse_mm']:.2f} mm on the same {bar['val_baseline_n']} pokes")
+    return bar
+
+
 def best_epoch(history: list[dict]) -> dict:
     """The evaluated epoch with the lowest validation RMSE (`best_epoch`, `best_val_rmse_mm`), for choosing
     epochs; empty when no epoch had a validation RMSE."""
@@ -514,6 +536,8 @@ def finish(net, data: Data, state: RunState, *, cfg: TrainConfig, dd: Dist, out:
         metrics = evaluate(net, data, cfg=cfg, device=dd.device)
     if finished:
         metrics = {**metrics, **evaluate_test(net, data, cfg=cfg, device=dd.device)}
+        if registry and promote == "if_better":
+            metrics.update(baseline_bar(net, data, cfg=cfg, device=dd.device, say=say))
     metrics = {**metrics, "train_n": len(data.train), "val_by": data.val_by(), **best_epoch(state.history),
                "train_loss": state.history[-1]["train_loss"] if state.history else None}
     result["metrics"] = metrics

@@ -103,9 +103,16 @@ def _status(args) -> int:
         f"pick bin: {s['pick_bin']}   place bin: {s['place_bin']}   episode: {s['episode']}   swaps: {s['swaps']}",
         f"training: {'running' if r['running'] else 'idle'}   last retrain: {r['last'].get('status', 'never')}",
     ]
+    last = r.get("last") or {}
+    if last.get("registered"):  # why the last retrain's model is or is not the one the cell uses
+        lines.append(f"last retrain's model {last['registered']}: {'promoted' if last.get('promoted') else 'not promoted'}"
+                     f" ({last.get('promotion') or 'no reason recorded'})")
     if "val_rmse_mm" in m:  # what promotion decided on; the test split is the report's
         lines.append(f"model {r['model_version']}: validation RMSE {m['val_rmse_mm']:.1f} mm (raw sensor "
                      f"{m.get('val_sensor_rmse_mm', float('nan')):.1f} mm on the same {m.get('val_n', '?')} picks)")
+        if m.get("val_baseline_rmse_mm") is not None:
+            lines.append(f"  best sensor baseline {m['val_baseline']}: {m['val_baseline_rmse_mm']:.1f} mm against the model's "
+                         f"{m['val_baseline_model_rmse_mm']:.1f} mm on the same {m.get('val_baseline_n', '?')} validation picks")
     if "test_rmse_mm" in m:
         lines.append(("  " if "val_rmse_mm" in m else f"model {r['model_version']}: ") + f"test RMSE {m['test_rmse_mm']:.1f} "
                      f"mm (raw sensor {m.get('sensor_rmse_mm', float('nan')):.1f} mm on the same {m.get('test_n', '?')} picks)")
