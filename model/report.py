@@ -205,7 +205,7 @@ def _pct(x) -> str:
 
 def headline_markdown(results: dict) -> list[str]:
     """The ratio DbP RGB-D / best sensor baseline per item set against the issue's targets and the paper's."""
-    lines = ["## DbP RGB-D against the best sensor baseline (same test pokes)", ""]
+    lines = ["## DbP RGB-D against the best baseline: sensor, plausibility-masked sensor, prior alone or constant (same test pokes)", ""]
     for ds, p in results.get("paired", {}).items():
         rows = results["datasets"][ds]
         text = (f"- **{ds}**: {label(p['dbp'])} ({_f(rows[p['dbp']]['rmse_mm'])} mm) / {label(p['baseline'])} "
@@ -317,7 +317,8 @@ def data_markdown(results: dict) -> list[str]:
                      f"{', '.join(map(str, d['train_seeds']))} | {d['test_seed']} |")
     return lines + ["", "The test pokes are a collection of their own (its own sim seed); the training stores' own test "
                         "episodes are not read. The DbP variant of the headline is chosen on the training stores' validation "
-                        "split, the best sensor baseline on their train and validation pokes.", ""]
+                        "split, the best baseline (of every sensor row, plain and plausibility-masked, the prior alone and "
+                        "the constant) on their train and validation pokes.", ""]
 
 
 def write_report(out: Path, results: dict, figures: dict[str, list[Path]], notes: list[str]) -> Path:

@@ -15,7 +15,9 @@ def test_daemon_trains_promotes_and_hot_loads(tmp_path):
     d["camera"].update(width=64, height=64, intrinsics={"fx": 67.5, "fy": 67.5, "ppx": 31.5, "ppy": 31.5})
     d["cell"]["data_dir"] = str(tmp_path / "data")
     d["sim"].update(n_items=[3, 4], auto_reset_after_swaps=1)
-    d["retrain"].update(enabled=True, every=450)
+    # promoted whatever its RMSE: a 2-epoch model at 16 px does not beat the sensor (tests/test_model_promotion_bar.py)
+    d["retrain"].update(enabled=True, every=450, command=["{python}", "-m", "model.train", "--data", "{data}", "--registry",
+                                                          "--config", "{config}", "--promote", "always"])
     d["training"].update(epochs=2, image_size=16, num_workers=0, min_train=8)
     p = subprocess.Popen([sys.executable, "-m", "cell.cli", "run", "--config", str(write_config(tmp_path, d))],
                          cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)

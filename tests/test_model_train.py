@@ -50,7 +50,11 @@ def test_training_settings_of_the_cell_config_and_bad_values(tmp_path):
     assert "training.lr: must be > 0" in str(err.value) and "training.loss: must be mdbp or lldbp" in str(err.value)
 
 
-def test_a_run_writes_model_metrics_checkpoint_and_registry_entry(store, tmp_path):
+def test_a_run_writes_model_metrics_checkpoint_and_registry_entry(store, tmp_path, monkeypatch):
+    import model.train as train_mod
+
+    # a 2-epoch model does not beat this store's sensor: without the bar (tests/test_model_promotion_bar.py) it is promoted
+    monkeypatch.setattr(train_mod, "baseline_bar", lambda *a, **k: {})
     out = tmp_path / "run"
     res = train(store, TrainConfig(**QUICK), out, registry=True, progress=False)
     assert res["status"] == "trained" and res["promoted"] and res["version"] == "v0001"

@@ -120,6 +120,9 @@ def test_training_never_reads_the_test_split_before_it_is_over(episodes_store, t
 
 
 def test_promotion_compares_both_models_on_validation_pokes_neither_trained_on(tmp_path, monkeypatch):
+    # tiny models do not beat the sensor: the comparison with the current model is tested without that bar
+    # (tests/test_model_promotion_bar.py tests it)
+    monkeypatch.setattr(train_mod, "baseline_bar", lambda *a, **k: {})
     data = tmp_path / "data"
     with Store.open(data, cell_id="synthetic") as s:
         write_synthetic_store(s, 100, width=16, height=16, pokes_per_episode=5)
@@ -148,7 +151,8 @@ def new_store(tmp_path_factory):
     return tmp / "data"
 
 
-def test_a_new_store_gets_a_promoted_model_from_cell_train(new_store, tmp_path, capsys):
+def test_a_new_store_gets_a_promoted_model_from_cell_train(new_store, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(train_mod, "baseline_bar", lambda *a, **k: {})  # a 1-epoch model against the instant cell's sensor
     with Store.open(new_store, readonly=True) as s:
         assert len(s) == 300 and {r.episode for r in s.records()} == {0}
     sets = [x for k, v in TINY.items() for x in ("--set", f"{k}={v}")]
