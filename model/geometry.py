@@ -21,15 +21,20 @@ Maps (`geometry_maps`), each (..., H, W):
 - `near`, `far`: the plausible range of a reading (`plausible`): from the plane of floor + max item height
   to the empty surface; 0 and inf outside the bins (no bound).
 Lens distortion is ignored (pinhole): the aligned depth streams the cell uses are undistorted or nearly so.
+The schema (`CellGeometry`) needs numpy only; the maps import torch where they are computed, so the daemon, which
+writes the meta at start, does not pay torch's import.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
+
+if TYPE_CHECKING:
+    import torch
 
 META_KEY = "cell_geometry"
 META_VERSION = 1
@@ -117,6 +122,8 @@ def native_grid(h: int, w: int, native_hw: tuple[int, int] | None = None, origin
     """(u, v) pixel coordinates in the native frame of an (h, w) input: a resize of the whole native frame
     (`native_hw`, pixel centres mapped as F.interpolate's align_corners=False does), or with `origin`
     ((B, 2) native (x0, y0) of crops at native resolution) crops of it. Returns (1 or B, h, w) each."""
+    import torch
+
     vv, uu = torch.meshgrid(torch.arange(h, dtype=torch.float64, device=device),
                             torch.arange(w, dtype=torch.float64, device=device), indexing="ij")
     if origin is not None:
@@ -131,6 +138,8 @@ def geometry_maps(geom: CellGeometry, intrinsics: dict, u: torch.Tensor, v: torc
     """The maps of the module's docstring at native pixel coordinates (u, v) (any equal shapes, e.g. from
     `native_grid`), for a camera of `intrinsics` (fx, fy, ppx, ppy at native resolution) at `T_base_cam`
     (default the geometry's). float32 tensors of u's shape, on u's device."""
+    import torch
+
     T = geom.T_base_cam if T_base_cam is None else T_base_cam
     if T is None:
         raise GeometryError("no camera pose: neither the geometry nor the record gives T_base_cam")
@@ -183,6 +192,8 @@ def geometry_maps(geom: CellGeometry, intrinsics: dict, u: torch.Tensor, v: torc
 
 def _slab_exit(o, dx, dy, b: BinBox, c: float, s: float) -> torch.Tensor:
     """Depth along the optical axis where the ray leaves the bin's footprint (an infinite prism about z)."""
+    import torch
+
     px, py = o[0] - b.cx, o[1] - b.cy
     lx0, ly0 = c * px + s * py, -s * px + c * py
     ldx, ldy = c * dx + s * dy, -s * dx + c * dy
@@ -198,6 +209,8 @@ def plausible(depth: torch.Tensor, near: torch.Tensor, far: torch.Tensor, margin
     """Sensor depth (m; NaN, 0 or negative = hole) with the readings the cell's geometry rules out made
     holes (NaN): deeper than the empty bin's surface along the ray plus `margin` (a mirror's reflection, say),
     or nearer than the tallest item allows less `margin`. `near`/`far` broadcast against `depth`."""
+    import torch
+
     d = depth.float()
     ok = torch.isfinite(d) & (d > 0) & (d <= far + margin) & (d >= near - margin)
     return torch.where(ok, d, torch.nan)
@@ -205,6 +218,8 @@ def plausible(depth: torch.Tensor, near: torch.Tensor, far: torch.Tensor, margin
 
 def plausible_np(depth: np.ndarray, maps: dict[str, torch.Tensor], margin: float = DEFAULT_MARGIN) -> np.ndarray:
     """`plausible` of one (H, W) numpy depth map with (1, H, W) or (H, W) maps: float32, NaN holes."""
+    import torch
+
     near, far = maps["near"].reshape(depth.shape), maps["far"].reshape(depth.shape)
     return plausible(torch.from_numpy(np.asarray(depth, np.float32)), near, far, margin).numpy()
 

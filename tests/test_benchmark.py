@@ -16,6 +16,8 @@ pytestmark = pytest.mark.slow
 BASELINES = {"sls_raw", "sls_bc", "sls_bc_median", "sls_gf", "sls_gf_bc", "sls_gf_bc_median", "const_mean",
              "sls_image_median", "sls_image_median_bc", "sls_cup_min", "sls_cup_min_bc", "sls_cup_p10", "sls_cup_p10_bc",
              "sls_cup_median", "sls_cup_median_bc"}
+# the daemon writes its geometry into the stores: every sensor row has a plausibility-masked twin, and the prior alone
+BASELINES |= {f"{k}_masked" for k in BASELINES if k.startswith("sls_")} | {"prior_cup_min", "prior_cup_min_bc"}
 DBP = {"mdbp_rgb", "lldbp_rgb", "mdbp_rgbd", "lldbp_rgbd"}
 TINY = Preset(picks={"consumer": 300, "adversarial": 300}, camera_px=64, n_items=(3, 4), test_picks=60, test_episodes=4,
               seeds=2, rgb_seeds=1, ae_epochs=2, curve=(80,), bootstrap=300,
