@@ -267,9 +267,13 @@ def record_poses(roots) -> dict[tuple[str, int], np.ndarray]:
 
 def training_geometry(roots, records: list[dict]) -> tuple[dict | None, dict | None, str | None]:
     """What a training run knows of the cell: (the geometry's meta with the records' camera pose, the native
-    camera {fx, fy, ppx, ppy, width, height}, None) for stores that hold `META_KEY`; (None, None, why not)
-    where a store lacks it. Records of different camera poses or intrinsics are refused (GeometryError)."""
-    geom, why = stores_geometry(roots)
+    camera {fx, fy, ppx, ppy, width, height}, None) for stores that hold `META_KEY`; (None, None, why not) where a
+    store lacks it, or where one model cannot hold it: stores of different geometries (a fleet's), records of
+    different camera poses (a recalibrated camera) or intrinsics. The run then trains without it, and says why."""
+    try:
+        geom, why = stores_geometry(roots)
+    except GeometryError as exc:
+        return None, None, str(exc)
     if geom is None:
         return None, None, why
     if not records:
@@ -278,10 +282,10 @@ def training_geometry(roots, records: list[dict]) -> tuple[dict | None, dict | N
     T = poses[0]
     off = max(float(np.abs(p - T).max()) for p in poses)
     if off > 1e-6:
-        raise GeometryError(f"the records' camera poses (T_base_cam) differ by up to {off:.3g}: train one camera pose at a time")
+        return None, None, f"the records' camera poses (T_base_cam) differ by up to {off:.3g}: one model holds one camera pose"
     cams = {(*(float(r["intrinsics"][k]) for k in ("fx", "fy", "ppx", "ppy")), int(r["width"]), int(r["height"])) for r in records}
     if len(cams) > 1:
-        raise GeometryError("the records' camera intrinsics differ: train one camera at a time")
+        return None, None, "the records' camera intrinsics differ: one model holds one camera"
     camera = dict(zip(("fx", "fy", "ppx", "ppy", "width", "height"), cams.pop()))
     return CellGeometry(geom.bins, T, geom.max_item_height).to_meta(), camera, None
 

@@ -119,13 +119,15 @@ def test_training_on_a_store_without_geometry_says_so_once_and_trains(stores, tm
     assert sum("no cell geometry" in m for m in said) == 1
 
 
-def test_stores_of_two_geometries_are_refused(stores, tmp_path):
-    from model.data import DataError
+def test_stores_of_two_geometries_train_without_it_and_say_why(stores, tmp_path):
     from store import Store
 
     other = synthetic_store(tmp_path / "other", 20, 32, 4)
     g = synthetic_geometry(32)
     with Store.open(other) as s:
         s.set_meta(META_KEY, CellGeometry(g.bins, g.T_base_cam, 0.3).to_meta())
-    with pytest.raises(DataError, match="differ"):
-        train([stores[1], other], TrainConfig(**QUICK), tmp_path / "run", registry=False, progress=False)
+    said = []
+    res = train([stores[1], other], TrainConfig(**QUICK), tmp_path / "run", registry=False, progress=False, log=said.append)
+    assert res["status"] == "trained"
+    assert load_model(tmp_path / "run" / "model.pt")[1]["net"]["geometry"] is None
+    assert sum("no cell geometry" in m and "differ" in m for m in said) == 1
