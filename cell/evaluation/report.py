@@ -48,6 +48,14 @@ METHODS = {  # results.json key -> (group, row label), in the paper's order, the
     "lldbp_beta_rgbd": ("DbP (ours)", "beta-NLL DbP, RGB-D"),
     "mdbp_prior_rgbd": ("DbP (ours)", "M-DbP, RGB-D, cup prior"),
 }
+# Fair baselines (model/baselines.py): each sensor row again on plausibility-masked depth, and the prior alone,
+# listed before the autoencoder and DbP rows.
+_FAIR = {**{f"{k}_masked": (f"{g}, plausibility-masked", f"{name} (masked)") for k, (g, name) in METHODS.items()
+            if k.startswith("sls_")},
+         "prior_cup_min": ("The prior alone (untrained, masked)", "footprint min"),
+         "prior_cup_min_bc": ("The prior alone (untrained, masked)", "footprint min/BC")}
+_CUT = list(METHODS).index("autoencoder")
+METHODS = dict(list(METHODS.items())[:_CUT] + list(_FAIR.items()) + list(METHODS.items())[_CUT:])
 DATASETS = ("consumer", "adversarial")
 PAPER = {"consumer": (13.09, 17.80), "adversarial": (20.05, 145.41)}  # Table I: best DbP RGB-D, best sensor (mm)
 TARGETS = {"adversarial": (0.45, 0.6), "consumer": (0.90, 1.0)}  # ratio at most, interval wholly below
@@ -197,7 +205,7 @@ def _pct(x) -> str:
 
 def headline_markdown(results: dict) -> list[str]:
     """The ratio DbP RGB-D / best sensor baseline per item set against the issue's targets and the paper's."""
-    lines = ["## DbP RGB-D against the best sensor baseline (same test pokes)", ""]
+    lines = ["## DbP RGB-D against the best baseline: sensor, plausibility-masked sensor, prior alone or constant (same test pokes)", ""]
     for ds, p in results.get("paired", {}).items():
         rows = results["datasets"][ds]
         text = (f"- **{ds}**: {label(p['dbp'])} ({_f(rows[p['dbp']]['rmse_mm'])} mm) / {label(p['baseline'])} "
@@ -309,7 +317,8 @@ def data_markdown(results: dict) -> list[str]:
                      f"{', '.join(map(str, d['train_seeds']))} | {d['test_seed']} |")
     return lines + ["", "The test pokes are a collection of their own (its own sim seed); the training stores' own test "
                         "episodes are not read. The DbP variant of the headline is chosen on the training stores' validation "
-                        "split, the best sensor baseline on their train and validation pokes.", ""]
+                        "split, the best baseline (of every sensor row, plain and plausibility-masked, the prior alone and "
+                        "the constant) on their train and validation pokes.", ""]
 
 
 def write_report(out: Path, results: dict, figures: dict[str, list[Path]], notes: list[str]) -> Path:
