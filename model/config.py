@@ -58,6 +58,7 @@ class TrainConfig:
     lambda_pos: _bounded(float, ge=0) = 1.0  # weight of successful picks in J_Z (and LL-DbP)
     lambda_neg: _bounded(float, ge=0) = 1.0  # weight of failed picks
     lambda_v: _bounded(float, ge=0) = 1.0  # M-DbP: weight of J_V
+    var_target: Literal["r2", "log_r2"] = "r2"  # M-DbP: J_V regresses r^2 (the paper's) or log r^2 (model/losses.py)
     nll_beta: _bounded(float, ge=0, le=1) = 0.5  # LL-DbP: beta-NLL exponent (0 = plain Gaussian NLL)
     warmup_epochs: _bounded(int, ge=0, le=100_000) = 0  # LL-DbP: epochs of J_Z alone before the likelihood
     depth_scale: _bounded(float, gt=0) = 0.1  # m: the network's output unit (see model/network.py)
@@ -73,6 +74,9 @@ class TrainConfig:
     # Early stopping on validation: at the end, keep the weights of the evaluated epoch with the lowest
     # validation RMSE (every `eval_every` epochs and the last); false: the last epoch's.
     restore_best: bool = True
+    # Stop when this many evaluations in a row have not lowered the validation RMSE below the best so far
+    # (0: run all `epochs`). The schedule still spans `epochs`, so a run that stops early ends at a higher rate.
+    patience: _bounded(int, ge=0, le=100_000) = 0
     seed: Seed = 0
     min_train: _bounded(int, ge=1, le=10**9) = 16  # fewer usable train pokes than this is an error (exit status 3)
     exclude_reasons: tuple[str, ...] = ("travel_limit", "timeout")  # stops that touched nothing

@@ -11,6 +11,9 @@ whatever the camera distance: `r = (z_hat - z) / s`, `v_n = v_hat / s^2`.
   remedies are offered: `beta` (beta-NLL, Seitzer et al. 2022: each term times stopgrad(v_n)^beta;
   beta = 0 is plain NLL, 0.5 works well) and a warm-up on `J_Z` alone (`lldbp_loss(..., warmup=True)`).
 - M-DbP: `J_Z + l_V * mean((stopgrad(r^2) - v_n)^2)`: the stop-gradient keeps `J_V` out of the depth head.
+  `var_target="log_r2"` regresses logs instead, `mean((stopgrad(log(r^2 + eps)) + LOG_CHI2_BIAS - log v_n)^2)`:
+  r^2 is heavy-tailed (a few edge misses dominate the squared J_V, so V_hat learns the tails, not the ranking);
+  for r ~ N(0, sigma^2), E[log r^2] = log sigma^2 - 1.27, so adding 1.27 puts the fixed point at v_n = sigma^2.
 """
 
 from __future__ import annotations
@@ -62,22 +65,33 @@ def lldbp_loss(z_hat, v_hat, z, y, scale: float = 1.0, lam_pos: float = 1.0, lam
     return (_pick_weights(y, lam_pos, lam_neg) * nll_terms(z_hat, v_hat, z, scale, beta)).sum()
 
 
-def jv_loss(z_hat, v_hat, z, scale: float = 1.0) -> torch.Tensor:
-    """`J_V = mean((stopgrad(v) - v_hat)^2)`, `v` the squared residual: no gradient reaches `z_hat`."""
+LOG_CHI2_BIAS = 1.2703628454614782  # -E[log chi^2_1] = gamma + log 2
+LOG_R2_EPS_M2 = 1e-8  # m^2: (0.1 mm)^2, below any residual that matters; keeps log(r^2) finite at r = 0
+VAR_TARGETS = ("r2", "log_r2")
+
+
+def jv_loss(z_hat, v_hat, z, scale: float = 1.0, target: str = "r2") -> torch.Tensor:
+    """`J_V = mean((stopgrad(v) - v_hat)^2)`, `v` the squared residual (`target="r2"`), or the same between
+    logs with the chi-square bias corrected (`"log_r2"`, see the module doc): no gradient reaches `z_hat`."""
     v = (((z_hat - z) / scale) ** 2).detach()
-    return ((v - v_hat / scale**2) ** 2).mean()
+    vn = v_hat / scale**2
+    if target == "log_r2":
+        return ((torch.log(v + LOG_R2_EPS_M2 / scale**2) + LOG_CHI2_BIAS - torch.log(vn)) ** 2).mean()
+    if target != "r2":
+        raise ValueError(f"var_target: unknown {target!r}; choose one of {', '.join(VAR_TARGETS)}")
+    return ((v - vn) ** 2).mean()
 
 
 def mdbp_loss(z_hat, v_hat, z, y, scale: float = 1.0, lam_pos: float = 1.0, lam_neg: float = 1.0,
-              lam_v: float = 1.0) -> torch.Tensor:
-    return jz_loss(z_hat, z, y, scale, lam_pos, lam_neg) + lam_v * jv_loss(z_hat, v_hat, z, scale)
+              lam_v: float = 1.0, var_target: str = "r2") -> torch.Tensor:
+    return jz_loss(z_hat, z, y, scale, lam_pos, lam_neg) + lam_v * jv_loss(z_hat, v_hat, z, scale, var_target)
 
 
 def dbp_loss(kind: str, z_hat, v_hat, z, y, scale: float, lam_pos: float = 1.0, lam_neg: float = 1.0,
-             lam_v: float = 1.0, beta: float = 0.0, warmup: bool = False) -> torch.Tensor:
-    """Dispatch on the configured loss name (`mdbp` or `lldbp`)."""
+             lam_v: float = 1.0, beta: float = 0.0, warmup: bool = False, var_target: str = "r2") -> torch.Tensor:
+    """Dispatch on the configured loss name (`mdbp` or `lldbp`); `var_target` is M-DbP's."""
     if kind == "mdbp":
-        return mdbp_loss(z_hat, v_hat, z, y, scale, lam_pos, lam_neg, lam_v)
+        return mdbp_loss(z_hat, v_hat, z, y, scale, lam_pos, lam_neg, lam_v, var_target)
     if kind == "lldbp":
         return lldbp_loss(z_hat, v_hat, z, y, scale, lam_pos, lam_neg, beta, warmup)
     raise ValueError(f"loss: unknown {kind!r}; choose mdbp or lldbp")

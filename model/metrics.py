@@ -28,6 +28,16 @@ def discard_curve(pred, z, var, fractions=(0.0, 0.1, 0.2, 0.3, 0.5)) -> dict[flo
     return {f: float(np.sqrt(e2[: max(1, int(round(n * (1 - f))))].mean())) for f in fractions}
 
 
+def coverage(pred, z, var, k: float = 2.0) -> float | None:
+    """The fraction of finite points whose error lies within +-k predicted standard deviations (a calibrated
+    Gaussian V_hat covers 95.4 % at k = 2)."""
+    pred, z, var = (np.asarray(a, np.float64) for a in (pred, z, var))
+    ok = np.isfinite(pred) & np.isfinite(z) & np.isfinite(var)
+    if not ok.any():
+        return None
+    return float(np.mean(np.abs(pred[ok] - z[ok]) <= k * np.sqrt(np.maximum(var[ok], 0.0))))
+
+
 @torch.no_grad()
 def predict_points(net: torch.nn.Module, batches, device) -> dict[str, np.ndarray]:
     """Run `net` (eval mode) over batches (dicts from `model.data`) and read Z_hat, V_hat at each `g`.
@@ -61,6 +71,8 @@ def summarise(points: dict[str, np.ndarray]) -> dict:
     if m["n"] >= 5:
         curve = discard_curve(points["z_hat"], points["z"], points["v_hat"])
         out["test_rmse_mm_discard20"] = curve[0.2]
+        out["test_discard20_gain"] = 1.0 - curve[0.2] / curve[0.0] if curve[0.0] > 0 else None  # > 0: V_hat ranks errors
+        out["test_cover2"] = coverage(points["z_hat"], points["z"], points["v_hat"])
     if np.isfinite(points["gt"]).any():
         out["test_gt_rmse_mm"] = point_metrics(points["z_hat"], points["gt"])["rmse_mm"]
     return out

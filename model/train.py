@@ -105,7 +105,14 @@ class RunState:
                      "net": {k: v.detach().to("cpu", copy=True) for k, v in net.state_dict().items()}}
 
     def finished(self, cfg: TrainConfig) -> bool:
-        return bool(self.history) and self.history[-1]["epoch"] == cfg.epochs
+        return bool(self.history) and (self.history[-1]["epoch"] == cfg.epochs or plateaued(self.history, cfg.patience))
+
+
+def plateaued(history: list[dict], patience: int) -> bool:
+    """Early stopping: the last `patience` evaluations (rows with a validation RMSE) all came after the best
+    one (the first of equal minima). Read from the history alone, so a resumed run decides as the first would."""
+    rmse = [r["val_rmse_mm"] for r in history if r.get("val_rmse_mm") is not None and np.isfinite(r["val_rmse_mm"])]
+    return patience > 0 and bool(rmse) and len(rmse) - 1 - int(np.argmin(rmse)) >= patience
 
 
 def _run(roots: list[str], *, cfg: TrainConfig, out: Path, dd: Dist, registry, promote: str, resume: bool,
@@ -134,6 +141,9 @@ def _run(roots: list[str], *, cfg: TrainConfig, out: Path, dd: Dist, registry, p
     for epoch in range(start, cfg.epochs):
         if stop_after is not None and epoch - start >= stop_after:
             break
+        if plateaued(state.history, cfg.patience):
+            say(f"early stop after epoch {state.epoch}: {cfg.patience} evaluations without a lower validation RMSE")
+            break
         row = train_one_epoch(model, opt, sched, data.train_batches(epoch), cfg=cfg, dd=dd, epoch=epoch,
                               state=state, progress=prog)
         if dd.main and (state.epoch % cfg.eval_every == 0 or state.epoch == cfg.epochs):
@@ -147,7 +157,7 @@ def _run(roots: list[str], *, cfg: TrainConfig, out: Path, dd: Dist, registry, p
                 f.write(json.dumps(row) + "\n")
             prog.update(0, 0, epoch_text(row, cfg.epochs), force=True)
             save_checkpoint(out / CHECKPOINT, state=state, identity=identity, max_ids=data.max_ids, net=net,
-                            opt=opt, sched=sched, finished=state.epoch == cfg.epochs)
+                            opt=opt, sched=sched, finished=state.finished(cfg))
         dd.barrier()
     if state.finished(cfg) and state.best is not None and state.best["epoch"] != state.epoch:
         # Early stopping as a choice on validation: the model kept is the best evaluated epoch's.
@@ -312,7 +322,7 @@ def train_step(model, opt, sched, batch: dict, cfg: TrainConfig, device, gen: to
         zh, vh = model(b["rgb"], b["depth"], ref=b.get("ref"))
     zg, vg = gather_at(zh, b["g"])[:, 0], gather_at(vh, b["g"])[:, 0]
     loss = dbp_loss(cfg.loss, zg, vg, b["z"], b["y"], cfg.depth_scale, cfg.lambda_pos, cfg.lambda_neg,
-                    cfg.lambda_v, cfg.nll_beta, warm)
+                    cfg.lambda_v, cfg.nll_beta, warm, cfg.var_target)
     if warm:
         loss = loss + 0.0 * vg.sum()  # keep the variance head in the graph (DDP expects every param)
     return optimise(model, opt, sched, loss, cfg.grad_clip)

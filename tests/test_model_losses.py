@@ -2,10 +2,11 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
-from model.losses import dbp_loss, gather_at, jv_loss, jz_loss, lldbp_loss, mdbp_loss
+from model.losses import LOG_CHI2_BIAS, dbp_loss, gather_at, jv_loss, jz_loss, lldbp_loss, mdbp_loss
 from model.network import build_network
 
 T = torch.tensor
@@ -49,6 +50,37 @@ def test_mdbp_adds_lambda_v_times_jv():
     assert dbp_loss("mdbp", z_hat, v_hat, z, y, 1.0, lam_v=0.5).item() == pytest.approx(7.25)
     with pytest.raises(ValueError, match="unknown 'l2'"):
         dbp_loss("l2", z_hat, v_hat, z, y, 1.0)
+
+
+def test_log_r2_jv_has_its_fixed_point_at_the_true_variance_and_ignores_the_tails():
+    """J_V on log r^2: the value and gradient by hand, the minimiser over Gaussian residuals is sigma^2 (the
+    chi-square bias corrected), and one huge residual moves it far less than it moves the r^2 target's."""
+    z_hat, z = T([0.3]), T([0.0])
+    v_hat = T([0.04], requires_grad=True)
+    loss = jv_loss(z_hat, v_hat, z, scale=0.1, target="log_r2")
+    d = math.log(9.0 + 1e-6) + LOG_CHI2_BIAS - math.log(4.0)  # r^2 = 9, v_n = 4 (units of 0.1 m)
+    assert loss.item() == pytest.approx(d * d, rel=1e-5)
+    loss.backward()
+    assert v_hat.grad.item() == pytest.approx(-2 * d / 0.04, rel=1e-4)  # d/dv of (c - log v)^2 = -2 (c - log v) / v
+    assert LOG_CHI2_BIAS == pytest.approx(0.5772156649 + math.log(2))
+    r = torch.randn(200_000, generator=torch.Generator().manual_seed(0)) * 0.02  # sigma 20 mm
+    logv = torch.zeros((), requires_grad=True)
+    opt = torch.optim.Adam([logv], lr=0.05)
+    for _ in range(400):
+        opt.zero_grad()
+        jv_loss(r, 0.01 * torch.exp(logv).expand(len(r)), torch.zeros_like(r), scale=0.1, target="log_r2").backward()
+        opt.step()
+    assert 0.01 * math.exp(logv.item()) == pytest.approx(0.02**2, rel=0.02)
+    # the r^2 target's minimiser is the mean r^2: one 1 m miss in 1,000 triples it; log r^2 barely moves
+    tail = torch.cat([r[:999], T([1.0])])
+    for target, most in (("r2", None), ("log_r2", 1.1)):
+        grid = torch.logspace(-5, -1, 400)
+        costs = [jv_loss(tail, v.expand(len(tail)), torch.zeros_like(tail), scale=0.1, target=target).item() for v in grid]
+        best = float(grid[int(np.argmin(costs))]) / float((r[:999] ** 2).mean())
+        assert (best > 2.0) if most is None else (best < most), (target, best)
+    with pytest.raises(ValueError, match="unknown 'r4'"):
+        jv_loss(z_hat, v_hat, z, target="r4")
+    assert dbp_loss("mdbp", z_hat, v_hat, z, T([1.0]), 0.1, var_target="log_r2").item() == pytest.approx(9.0 + d * d, rel=1e-5)
 
 
 def test_jv_sends_no_gradient_into_the_depth_head():

@@ -169,6 +169,37 @@ def test_the_model_kept_is_the_best_validation_epochs(store, tmp_path, monkeypat
     assert "restored_epoch" not in res["metrics"]  # (the scores ran out: the real evaluation's RMSE)
 
 
+def test_patience_stops_on_a_plateau_and_keeps_the_best_epoch(store, tmp_path, monkeypatch):
+    """patience 2: validation RMSE 30, 20, 25, 21, ... stops after epoch 4 (two evaluations without a new
+    best) of 8, a finished run (model.pt, status trained) with epoch 2's weights; patience 0 runs all epochs."""
+    import model.train as mt
+    real, seen = mt.evaluate, {}
+
+    def scored(scores):
+        it = iter(scores)
+
+        def evaluate(net, data, *, cfg, device):
+            m = real(net, data, cfg=cfg, device=device)
+            m["val_rmse_mm"] = next(it)
+            seen[len(seen) + 1] = {k: v.clone() for k, v in net.state_dict().items()}
+            return m
+        return evaluate
+    monkeypatch.setattr(mt, "evaluate", scored([30.0, 20.0, 25.0, 21.0] + [22.0] * 4))
+    out = tmp_path / "patient"
+    res = train(store, TrainConfig(**{**QUICK, "epochs": 8, "patience": 2}), out, progress=False)
+    assert res["status"] == "trained" and res["epochs_done"] == 4 and (out / "model.pt").is_file()
+    assert res["metrics"]["restored_epoch"] == 2 and res["metrics"]["val_rmse_mm"] == 20.0
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == [1, 2, 3, 4]
+    saved, _ = load_model(out / "model.pt", torch.device("cpu"))
+    assert _states_equal(saved.state_dict(), seen[2])
+    assert not mt.plateaued(rows[:3], 2) and mt.plateaued(rows, 2) and not mt.plateaued(rows, 0)
+    seen.clear()
+    monkeypatch.setattr(mt, "evaluate", scored([30.0, 20.0, 25.0, 21.0, 22.0, 23.0]))
+    res = train(store, TrainConfig(**{**QUICK, "epochs": 6, "seed": 2}), tmp_path / "impatient", progress=False)
+    assert res["epochs_done"] == 6
+
+
 def test_data_info_shows_the_splits_training_reads(store, capsys):
     """`cell data info`: the validation split training carves out of the stored train split, beside the store's."""
     assert cell_main(["data", "info", str(store)]) == 0
