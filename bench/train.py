@@ -12,6 +12,12 @@ which should stay >= 90 %. Then the latency of one 512x512 RGB-D frame through `
 Without --data a synthetic store (model/synthetic.py, 128x128 like config/sim.yaml) is written to a
 temporary directory. On a CUDA machine (`--device auto`) the same table is measured on the GPU.
 
+Recipe mode (`--runs OUT [OUT ...]`, the work directories of finished `model.train` runs on the same stores):
+per recipe, its median training samples/s, the epoch it stopped and the epoch kept (the best on validation),
+the minutes to that epoch (`elapsed_s`), and on the validation pokes (re-predicted with OUT/model.pt): n, the
+RMSE with its cluster-bootstrap interval (episodes), the raw sensor's, the gain from discarding the 20 % most
+uncertain with its interval, the +-2 sigma coverage, and the paired RMSE ratio to the first run.
+
 Crop mode (`--crop-px N`): training samples/s on N x N crops around the poke (`training.crop_px`) against
 whole frames, both at the store's native resolution, from the same in-memory batches with the same network
 and batch size (the rounds rotate between the two), and their ratio; nothing else is measured.
@@ -117,8 +123,11 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--crop-px", type=int, help="crop mode: crops of this size against whole frames, native resolution")
     ap.add_argument("--prior", default="none", help="crop mode: training.prior for both (none, cup_min_channel, ...)")
+    ap.add_argument("--runs", nargs="+", metavar="OUT", help="recipe mode: finished model.train work directories")
     args = ap.parse_args()
     device = pick_device(args.device)
+    if args.runs:
+        return recipe_mode(args.runs, device)
     torch.manual_seed(0)
     data = Path(args.data) if args.data else make_store(args.records, 128)
     if args.crop_px:
@@ -154,6 +163,48 @@ def main() -> int:
     worst = min(min(st, ca) / mem for _, _, mem, st, ca, _ in rows)
     print(f"load average at the end {os.getloadavg()[0]:.1f} (other processes skew CPU figures)")
     print(f"data path keeps the model busy >= 90 %: {'yes' if worst >= 0.9 else 'NO'} (worst {100 * worst:.0f} %)")
+    return 0
+
+
+def recipe_mode(runs: list[str], device) -> int:
+    """The recipe table of the module doc; runs that differ in their validation pokes are refused."""
+    import json
+
+    from model.io import load_model
+    from model.metrics import coverage, predict_points
+    from model.stats import bootstrap_rmse, discard_band, paired_ratio
+
+    print(f"| run | samples/s | epochs run / kept | minutes to kept | n | val RMSE mm [95 %] | sensor mm | "
+          f"ratio to {Path(runs[0]).name} | discard-20 % gain [95 %] | +-2 sigma |")
+    print("|" + "---|" * 10)
+    first = None
+    for out in map(Path, runs):
+        rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines() if x.strip()]
+        status = json.loads((out / "status.json").read_text())
+        net, header = load_model(out / "model.pt", device)
+        info = header["info"]
+        roots = [d["path"] for d in info["data"]]
+        ds = PokeDataset(roots, "val", info["config"]["image_size"], {d["path"]: d["max_id"] for d in info["data"]},
+                         info["config"]["exclude_reasons"], size=tuple(header["input_size"]))
+        p = predict_points(net, loader(ds, 64), device)
+        episodes = [f"{r['root']}#{r['episode']}" for r in ds.records]
+        err, s_err = p["z_hat"] - p["z"], p["sensor"] - p["z"]
+        if first is None:
+            first = (ds.records, err)
+        elif [r["uid"] for r in first[0]] != [r["uid"] for r in ds.records]:
+            raise SystemExit(f"{out}: other validation pokes than {runs[0]}'s")
+        m, s_m = bootstrap_rmse(err * 1000, episodes), bootstrap_rmse(s_err * 1000, episodes)
+        ratio = paired_ratio(err, first[1], episodes)
+        gain = discard_band(err, p["v_hat"], episodes, (0.0, 0.2))["reduction"][0.2]
+        best = info["metrics"].get("restored_epoch", status.get("epochs_done"))
+        t_best = next((r.get("elapsed_s") for r in rows if r["epoch"] == best), None)
+        sps = statistics.median(r["samples_per_s"] for r in rows)
+        print(f"| {out.name} | {sps:.0f} | {status.get('epochs_done')} / {best} | "
+              f"{'?' if t_best is None else f'{t_best / 60:.1f}'} | {len(err)} | {m.value:.2f} [{m.lo:.2f}, {m.hi:.2f}] | "
+              f"{s_m.value:.2f} | {ratio.value:.3f} [{ratio.lo:.3f}, {ratio.hi:.3f}] | "
+              f"{100 * gain.value:.0f} % [{100 * gain.lo:.0f}, {100 * gain.hi:.0f}] | "
+              f"{100 * coverage(p['z_hat'], p['z'], p['v_hat']):.0f} % |", flush=True)
+    print(f"load average at the end {os.getloadavg()[0]:.1f}")
     return 0
 
 

@@ -138,6 +138,8 @@ def _run(roots: list[str], *, cfg: TrainConfig, out: Path, dd: Dist, registry, p
 
     prog = Progress(data.steps_per_epoch * cfg.epochs, state.step, progress and dd.main)
     start = state.epoch
+    # seconds of training and evaluation so far (a resumed run goes on from its checkpoint's): time to convergence
+    t_run, done_s = time.monotonic(), (state.history[-1].get("elapsed_s", 0.0) if state.history else 0.0)
     for epoch in range(start, cfg.epochs):
         if stop_after is not None and epoch - start >= stop_after:
             break
@@ -151,6 +153,7 @@ def _run(roots: list[str], *, cfg: TrainConfig, out: Path, dd: Dist, registry, p
             row.update(state.metrics)
             if cfg.restore_best:
                 state.keep_if_best(net)
+        row["elapsed_s"] = done_s + time.monotonic() - t_run
         state.history.append(row)
         if dd.main:
             with open(out / METRICS, "a") as f:
