@@ -16,7 +16,8 @@ Recipe mode (`--runs OUT [OUT ...]`, the work directories of finished `model.tra
 per recipe, its median training samples/s, the epoch it stopped and the epoch kept (the best on validation),
 the minutes to that epoch (`elapsed_s`), and on the validation pokes (re-predicted with OUT/model.pt): n, the
 RMSE with its cluster-bootstrap interval (episodes), the raw sensor's, the gain from discarding the 20 % most
-uncertain with its interval, the +-2 sigma coverage, and the paired RMSE ratio to the first run.
+uncertain with its interval, the +-2 sigma coverage, and the paired RMSE ratio to the first run. `--last`: the
+last epoch's weights (OUT/checkpoint.pt) in place of the kept epoch's.
 
 Crop mode (`--crop-px N`): training samples/s on N x N crops around the poke (`training.crop_px`) against
 whole frames, both at the store's native resolution, from the same in-memory batches with the same network
@@ -124,10 +125,11 @@ def main() -> int:
     ap.add_argument("--crop-px", type=int, help="crop mode: crops of this size against whole frames, native resolution")
     ap.add_argument("--prior", default="none", help="crop mode: training.prior for both (none, cup_min_channel, ...)")
     ap.add_argument("--runs", nargs="+", metavar="OUT", help="recipe mode: finished model.train work directories")
+    ap.add_argument("--last", action="store_true", help="recipe mode: the last epoch's weights, not the kept epoch's")
     args = ap.parse_args()
     device = pick_device(args.device)
     if args.runs:
-        return recipe_mode(args.runs, device)
+        return recipe_mode(args.runs, device, args.last)
     torch.manual_seed(0)
     data = Path(args.data) if args.data else make_store(args.records, 128)
     if args.crop_px:
@@ -166,8 +168,9 @@ def main() -> int:
     return 0
 
 
-def recipe_mode(runs: list[str], device) -> int:
-    """The recipe table of the module doc; runs that differ in their validation pokes are refused."""
+def recipe_mode(runs: list[str], device, last: bool = False) -> int:
+    """The recipe table of the module doc; runs that differ in their validation pokes are refused. `last`: the
+    last epoch's weights (OUT/checkpoint.pt) instead of the kept ones (OUT/model.pt)."""
     import json
 
     from model.io import load_model
@@ -183,6 +186,8 @@ def recipe_mode(runs: list[str], device) -> int:
         status = json.loads((out / "status.json").read_text())
         net, header = load_model(out / "model.pt", device)
         info = header["info"]
+        if last:
+            net.load_state_dict(torch.load(out / "checkpoint.pt", map_location=device, weights_only=True)["net"])
         roots = [d["path"] for d in info["data"]]
         ds = PokeDataset(roots, "val", info["config"]["image_size"], {d["path"]: d["max_id"] for d in info["data"]},
                          info["config"]["exclude_reasons"], size=tuple(header["input_size"]))
@@ -196,7 +201,7 @@ def recipe_mode(runs: list[str], device) -> int:
         m, s_m = bootstrap_rmse(err * 1000, episodes), bootstrap_rmse(s_err * 1000, episodes)
         ratio = paired_ratio(err, first[1], episodes)
         gain = discard_band(err, p["v_hat"], episodes, (0.0, 0.2))["reduction"][0.2]
-        best = info["metrics"].get("restored_epoch", status.get("epochs_done"))
+        best = status.get("epochs_done") if last else info["metrics"].get("restored_epoch", status.get("epochs_done"))
         t_best = next((r.get("elapsed_s") for r in rows if r["epoch"] == best), None)
         sps = statistics.median(r["samples_per_s"] for r in rows)
         print(f"| {out.name} | {sps:.0f} | {status.get('epochs_done')} / {best} | "
