@@ -60,14 +60,19 @@ PRESETS = {
         # Whole frames at 64 px, not crops of the native 128 px: networks trained on 64 px crops did worse on
         # whole frames than whole-frame training (tests/test_model_crops.py: 23.6-24.6 against 14.3-15.2 mm),
         # and a 128 px frame is only four stride-32 cells across. Crops pay at frames well above 128 px.
-        # 45 minutes: 2,600 pokes and 6 epochs were on course for 60 on 2 quiet cores (trainings of 175-320 s, 2 at a time).
-        train=dict(backbone="small", image_size=64, epochs=4, batch_size=32, lr=3e-3, num_workers=0, cache="always",
-                   warmup_epochs=1, eval_every=2),
-        seeds=3, rgb_seeds=1, prior="cup_min_residual", extra_seeds=1, ae_epochs=4, ae_image_size=64,
-        curve=(125, 250, 500, 1000), curve_epoch_cap=1.0, workers=2,
-        note="2 CPU cores in <= 45 minutes: 2,000 training pokes per item set from two collection seeds, a "
-             "1,500-poke test collection, a 128 px sensor trained on whole frames at 64 px, 3 seeds for the RGB-D "
-             "rows, the best validation epoch kept"),
+        # Converged training (docs/model-recipe.md): the cosine schedule decays to 5 % over 10-12 epochs and the
+        # last epoch is kept (the validation minima at the peak rate are noise, and the variance head is not yet
+        # trained there); J_V on log r^2 (var_target) ranks errors: discarding 20 % gained 30 % [11, 50] on
+        # validation against 14 % [-3, 35] for r^2 at the same RMSE. Three seeds for the headline (the prior row),
+        # one for the others; the learning curve at equal optimiser steps (curve_epoch_cap 8).
+        train=dict(backbone="small", image_size=64, epochs=10, batch_size=32, lr=3e-3, num_workers=0, cache="always",
+                   warmup_epochs=1, eval_every=2, restore_best=False, var_target="log_r2"),
+        seeds=1, rgb_seeds=1, prior="cup_min_residual", extra_seeds=3, ae_epochs=4, ae_image_size=64,
+        curve=(250, 1000), curve_epoch_cap=8.0, workers=2,
+        note="2 CPU cores in about 60 minutes (an estimate: not yet run end to end): 2,000 training pokes per item "
+             "set from two collection seeds, a 1,500-poke test collection, a 128 px sensor trained on whole frames "
+             "at 64 px to convergence (10 epochs, the last kept), 3 seeds for the headline (the prior row), the "
+             "learning curve at equal optimiser steps"),
     "paper-sim": Preset(
         picks={"consumer": 12000, "adversarial": 6000}, camera_px=512, n_items=(15, 25), test_picks=3000,
         test_episodes=40, collections=2,
@@ -105,7 +110,9 @@ def dbp_methods(preset: Preset) -> dict[str, tuple[Method, int]]:
 def objective(method: Method, train: dict) -> str:
     """What a DbP row's network was trained to minimise, in words (report.md's objectives)."""
     if method.loss == "mdbp":
-        text = f"J_Z + lambda_V J_V (M-DbP, lambda_V = {train.get('lambda_v', 1.0):g}; J_V = mean((stopgrad(r^2) - V_hat)^2))"
+        jv = ("mean((stopgrad(log(r^2 + eps)) + 1.27 - log V_hat)^2), the log-chi-square bias corrected"
+              if train.get("var_target") == "log_r2" else "mean((stopgrad(r^2) - V_hat)^2)")
+        text = f"J_Z + lambda_V J_V (M-DbP, lambda_V = {train.get('lambda_v', 1.0):g}; J_V = {jv})"
     else:
         warm = int(train.get("warmup_epochs", 0))
         name = "the paper's Gaussian NLL (beta = 0)" if not method.beta else f"beta-NLL (Seitzer et al. 2022, beta = {method.beta:g})"

@@ -69,13 +69,23 @@ policy:
 retrain:
   every: 500
 
+# The benchmark's recipe (cell/benchmark.py PRESETS["standard"], docs/model-recipe.md), so that the model the
+# daemon promotes is the one the benchmark measures: 10 epochs decaying to 5 % of lr, the last kept, J_V on
+# log r^2, Z_hat a residual over the cup-footprint minimum (cup_diameter: the gripper's). One thread on a 2-core
+# cell: about 1 minute per 1,000 pokes per epoch, so ~12 minutes at 2,000 pokes, against ~80 minutes of poking
+# between retrainings at retrain.every 500 (about 9.5 s a poke at config/ur5e_realsense.yaml's speeds).
 training:
   backbone: small
   image_size: 64
-  epochs: 20
+  epochs: 10
   batch_size: 32
+  lr: 0.003
   loss: mdbp
+  var_target: log_r2
   use_depth: true
+  prior: cup_min_residual
+  cup_diameter: 0.034
+  restore_best: false
 
 sim:
   seed: 0
