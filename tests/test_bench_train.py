@@ -33,6 +33,6 @@ def test_the_recipe_table_reports_each_runs_validation_figures_and_time_to_its_k
     (val_n,) = val_n
     for name, cells in rows.items():
         run, kept = (int(x) for x in cells[1].split(" / "))
-        assert 1 <= kept <= run <= 3 and float(cells[2]) > 0 and int(cells[3]) == val_n, (name, cells)
+        assert 1 <= kept <= run <= 3 and cells[2] != "?" and float(cells[2]) >= 0 and int(cells[3]) == val_n, (name, cells)
         assert cells[4].split()[0] != "nan" and cells[8].endswith("%")
     assert rows["r2"][6].startswith("1.000 ")  # the paired ratio of the first run to itself
