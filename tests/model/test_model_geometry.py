@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import instant_dict, write_config
 from model.geometry import META_KEY, BinBox, CellGeometry, GeometryError, geometry_maps, native_grid, plausible, read_geometry
-from tests.conftest import instant_dict, write_config
 
 # config/sim.yaml: straight down from 0.9 m over (0.45, 0): rpy (pi, 0, 0), so cam x = base x, cam y = -base y.
 T_DOWN = np.array([[1.0, 0, 0, 0.45], [0, -1, 0, 0.0], [0, 0, -1, 0.9], [0, 0, 0, 1]])
@@ -117,8 +117,7 @@ def test_the_daemon_writes_its_geometry_into_the_store(tmp_path):
 
 
 def _store_with_a_record(path, T=T_DOWN):
-    from tests.test_store_record import make_poke
-
+    from conftest import make_poke
     from store import Store
 
     with Store.open(path, cell_id="c1") as s:

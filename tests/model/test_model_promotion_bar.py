@@ -74,8 +74,8 @@ def test_training_records_the_bar_and_keeps_a_model_worse_than_the_sensor(tmp_pa
 def test_the_daemons_log_and_status_say_why_a_model_was_not_promoted(tmp_path, monkeypatch):
     from cell.config import load_config
     from cell.retrain import RetrainScheduler
+    from conftest import META, frame
     from store import Store
-    from test_store import META, frame
 
     data = tmp_path / "data"
     f = tmp_path / "model.pt"
