@@ -26,7 +26,16 @@ from cell.hardware import Hardware, build_hardware
 from cell.loop import CameraFault, PickLoop
 from cell.retrain import RetrainScheduler
 from cell.safety import check_config
-from drivers.base import DriverError, EndOfRecording, ProgramStopped, ProtectiveStop, SafetyViolation, VacuumFault
+from drivers.base import (
+    ArmUnreachable,
+    DriverError,
+    EndOfRecording,
+    ProgramStopped,
+    ProtectiveStop,
+    SafetyViolation,
+    StoppedOnController,
+    VacuumFault,
+)
 from kinematics import build_robot
 from store import Store, StoreError, is_disk_full
 
@@ -163,6 +172,7 @@ class Daemon:
         self._pending_cmds: list[str] = []  # accepted by `handle`, not yet applied by `_apply`
         self._disk_full: str | None = None
         self._paused_for_disk = False
+        self._recover_on_resume = False  # the program was stopped on the controller: `cell resume` restarts it
         self._program_stops = 0  # attempts in a row that the controller ended by stopping its program
         self._swaps_in_a_row = 0  # attempts in a row that found the pick bin empty and swapped
         self._lock = threading.Lock()
@@ -324,9 +334,12 @@ class Daemon:
 
     def _resume(self) -> None:
         try:
-            if self.hw.arm.is_protective_stopped():
+            # A person resumes: a protective stop, or a program stopped or paused on the controller (which the driver
+            # never restarts by itself), is cleared now.
+            if self._recover_on_resume or self.hw.arm.is_protective_stopped():
                 self.log("recover")
                 self.loop.recover()  # the next motion is a joint move home, the run's first again
+                self._recover_on_resume = False
             self._park()
         except DriverError as exc:
             self._set_state(DaemonState.PAUSED, f"cannot resume: {exc}")
@@ -497,6 +510,13 @@ class Daemon:
         except SafetyViolation as exc:
             self._park()
             self._set_state(DaemonState.PAUSED, f"safety: {exc}")
+            return
+        except StoppedOnController as exc:  # a person's Stop or Pause: the arm stays where it is, a person decides
+            self._recover_on_resume = True
+            self._set_state(DaemonState.PAUSED, f"{exc}. Make the cell safe, then `cell resume`")
+            return
+        except ArmUnreachable as exc:  # no motion can arrive: the controller's watchdog and travel limit hold the arm
+            self._set_state(DaemonState.PAUSED, f"connection lost: {exc}. Check the network, then `cell resume`")
             return
         except ProgramStopped as exc:  # a stalled host: the controller stopped the arm, the next motion restarts
             self._program_stops += 1

@@ -35,6 +35,11 @@ class Disconnected(DriverError, ConnectionError):
     """The device is gone (unplugged, network down, controller rebooted)."""
 
 
+class ArmUnreachable(Disconnected):
+    """The arm's controller does not answer (network down, cable pulled): no command can arrive, so none is
+    sent; the controller's own bounds (its watchdog, the motion's travel limit) hold the arm."""
+
+
 class ProtectiveStop(DriverError):
     """The arm is in protective (or emergency) stop; motion is refused until `recover()`."""
 
@@ -43,6 +48,12 @@ class ProgramStopped(DriverError):
     """The controller ended the motion program by itself mid-motion (its watchdog saw this host fall silent
     for longer than it allows, a stalled host). The arm has stopped; the next motion starts the program
     again. The motion's result, if any, is lost."""
+
+
+class StoppedOnController(DriverError):
+    """The motion program was stopped or paused on the controller by something other than this host's own
+    silence (a person's Stop or Pause on the teach pendant, the dashboard, another client): the host does not
+    restart it, a person decides (`cell resume`, which calls `recover()`). The arm stays where it stopped."""
 
 
 class SafetyViolation(DriverError):

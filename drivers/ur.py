@@ -50,6 +50,7 @@ import numpy as np
 
 from drivers.base import (
     Arm,
+    ArmUnreachable,
     ContactResult,
     DriverError,
     DriverTimeout,
@@ -57,6 +58,7 @@ from drivers.base import (
     ProgramStopped,
     ProtectiveStop,
     SafetyViolation,
+    StoppedOnController,
     StopReason,
 )
 from drivers.ur_connection import POWER_STEP_S, SAFETY_MODES, ArmNotReady, URConnection, matrix_to_pose, pose_to_matrix
@@ -122,6 +124,9 @@ class URArm(Arm):
                                                 tcp_offset=tcp_offset, holdoff=holdoff, payload=payload,
                                                 upper_range=upper_range, robot_model=robot_model)
         self._last_contact: str | None = None  # how the last motion, a descent, ended on a contact (see _ready)
+        # Why the program is stopped or paused by something other than this host (the pendant): until recover(),
+        # nothing restarts it (see _ready).
+        self._foreign_stop: str | None = None
 
     @classmethod
     def from_config(cls, a: URArmSection, tool_offset, read_only: bool = False, robot_model: str | None = None) -> URArm:
@@ -188,11 +193,36 @@ class URArm(Arm):
                     "arm.frequency_hz)") if contact else ""
             raise ProtectiveStop(f"{what} refused: the arm is stopped ({c.describe_state()}); call recover(){hint}")
         c.check_ready()  # powered off or brakes engaged (the pendant, a power failure): say so
-        if not c.control.isProgramRunning():  # e.g. ended by a reconnect or a runtime error: start it again
-            c.restart_script(what)  # sets our TCP and payload: the new program has the installation's
+        if self._foreign_stop is not None:
+            raise StoppedOnController(f"{what} refused: {self._foreign_stop}")
+        if c.paused():
+            raise self._stopped_by_other(f"{what} refused: the program is paused on the controller ({c.describe_state()})")
+        if not c.program_running():
+            if not c.ended_by_host:  # the pendant's Stop, the dashboard, another client, a runtime error
+                raise self._stopped_by_other(f"{what} refused: the program was stopped on the controller, not by "
+                                             f"this host's watchdog ({c.silence()}; {c.describe_state()})")
+            c.restart_script(what)  # its own watchdog stopped it; the new program has the installation's TCP: set ours
         else:
             c.verify_tool(f"before {what}", reapply=True)
         return c
+
+    def _stopped_by_other(self, message: str) -> StoppedOnController:
+        """Note a stop or pause this host did not cause (nothing restarts the program until recover())."""
+        self._foreign_stop = (f"program stopped on the controller: {message}; a person decides (the pendant's Play, "
+                              "or `cell resume`)")
+        return StoppedOnController(self._foreign_stop)
+
+    def _gone(self, what: str) -> None:
+        """Raise if the controller has gone quiet or the program is no longer ours to run: paused, lost."""
+        c = self._conn
+        since = c.lost_since()
+        if since is not None:
+            c.lost = c.lost or (f"{what}: the UR controller at {c.host} sent nothing for {since:.1f} s (network down "
+                                "or cable pulled?); the arm is left to its watchdog and travel limit")
+            raise ArmUnreachable(c.lost)
+        if c.paused():
+            raise self._stopped_by_other(f"{what}: the program was paused on the controller mid-motion "
+                                         f"({c.describe_state()})")
 
     @staticmethod
     def _wait(cond, timeout: float, message: str) -> None:
@@ -261,18 +291,19 @@ class URArm(Arm):
         scaled, zero_since, t0 = 0.0, None, time.monotonic()
         last = t0
         while True:
-            ctl.kickWatchdog()
+            self._kick(what)
             if self._async_done(ctl, before):
                 return
             if during is not None:
                 try:
                     during()
                 except BaseException:
-                    ctl.stopJ(MOVE_STOP_DECELERATION, False)
+                    self._stop(MOVE_STOP_DECELERATION)
                     raise
+            self._gone(what)
             if c.stopped():
                 raise ProtectiveStop(f"{what}: the arm stopped mid-move ({c.describe_state()}); call recover()")
-            if not ctl.isProgramRunning():
+            if not c.program_running():
                 raise self._program_ended(f"{what}: the control script stopped mid-move (its RTDE watchdog stops it "
                                           "when this host sends nothing for too long)")
             now = time.monotonic()
@@ -281,13 +312,43 @@ class URArm(Arm):
             last = now
             zero_since = None if s >= MIN_SCALING else (zero_since or now)
             if zero_since is not None and now - zero_since > STALLED_S:
-                ctl.stopJ(MOVE_STOP_DECELERATION, False)
+                self._stop(MOVE_STOP_DECELERATION)
                 raise DriverTimeout(self._zero_scaling(f"{what} stalled for {STALLED_S:g} s"))
             if scaled > budget:
-                ctl.stopJ(MOVE_STOP_DECELERATION, False)
+                self._stop(MOVE_STOP_DECELERATION)
                 raise DriverTimeout(f"{what} did not finish in {budget:.1f} s of scaled time ({now - t0:.1f} s at "
                                     f"speed scaling {s:.2f}); stopped it")
             time.sleep(POLL_S)
+
+    def _kick(self, what: str) -> None:
+        """Feed the RTDE watchdog; not into a program that has ended or paused (ur_rtde would wait on it)."""
+        c = self._conn
+        self._gone(what)
+        if c.program_running():
+            self._command(what, "kickWatchdog", c.control.kickWatchdog)
+
+    def _command(self, what: str, name: str, fn, *args):
+        """A command of a motion: a program that ended under it (between the look in _ready and the command)
+        is said as such (whose stop it was), not as a bare False."""
+        try:
+            return self._conn.call(name, fn, *args)
+        except (ProtectiveStop, StoppedOnController, ArmUnreachable, SafetyViolation):
+            raise
+        except DriverError:
+            if not self._conn.program_running():
+                raise self._program_ended(f"{what}: the control script stopped before {name} ran") from None
+            raise
+
+    def _stop(self, deceleration: float) -> bool | None:
+        """stopJ, when it can arrive: not to a controller that has gone quiet or a program that is paused or
+        over (its watchdog or its stop has stopped the arm already). Returns stopJ's result, or None if skipped."""
+        c = self._conn
+        if c.lost is not None or c.lost_since() is not None or c.paused() or not c.program_running():
+            return None
+        try:
+            return c.call("stopJ", c.control.stopJ, deceleration, False, check=False)
+        except ArmUnreachable:
+            return None
 
     def _program_ended(self, message: str, reading: str = "") -> DriverError:
         """What to raise when the control script ended mid-motion: a protective stop ends it too, and the
@@ -295,12 +356,17 @@ class URArm(Arm):
         so look again for STOP_SETTLE_S before calling it a program stop (which the daemon rides out).
         `reading` (", reading 31 N after 4.2 mm") goes into a protective stop's message."""
         c = self._conn
+        c.program_running()  # decides whose stop it was, if no look has yet
+        silent = bool(c.ended_by_host)
         deadline = time.monotonic() + STOP_SETTLE_S
         while time.monotonic() < deadline:
             if c.stopped():
                 return ProtectiveStop(f"{message.split(':', 1)[0]}: the arm stopped mid-motion{reading} "
                                       f"({c.describe_state()}); call recover()")
             time.sleep(POLL_S)
+        if not silent:  # this host kicked its watchdog in time: someone else stopped the program
+            return self._stopped_by_other(f"{message.split(':', 1)[0]}: the program stopped mid-motion{reading}, and not "
+                                          f"by this host's watchdog ({c.silence()}; {c.describe_state()})")
         return ProgramStopped(message)
 
     @staticmethod
@@ -326,7 +392,7 @@ class URArm(Arm):
         turn = np.arccos(np.clip((np.trace(start[:3, :3].T @ goal[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))
         length = max(float(np.linalg.norm(goal[:3, 3] - start[:3, 3])), 0.1 * float(turn))  # a turn: 0.1 m/rad
         before = c.control.getAsyncOperationProgressEx().operationId()
-        c.call("moveL", c.control.moveL, target, float(speed), float(acceleration), True)
+        self._command("move_to", "moveL", c.control.moveL, target, float(speed), float(acceleration), True)
         self._follow("moveL", nominal_duration(length, float(speed), float(acceleration)), before, during)
         self._check_reached("moveL", np.asarray(target[:3]), lambda: np.asarray(c.receive.getActualTCPPose()[:3]))
 
@@ -339,7 +405,7 @@ class URArm(Arm):
         self._require_scaling("move_joints")
         length = float(np.max(np.abs(q - np.asarray(c.receive.getActualQ()))))
         before = c.control.getAsyncOperationProgressEx().operationId()
-        c.call("moveJ", c.control.moveJ, q.tolist(), float(speed), float(acceleration), True)
+        self._command("move_joints", "moveJ", c.control.moveJ, q.tolist(), float(speed), float(acceleration), True)
         self._follow("moveJ", nominal_duration(length, float(speed), float(acceleration)), before)
         self._check_reached("moveJ", q, lambda: np.asarray(c.receive.getActualQ()))
 
@@ -351,25 +417,25 @@ class URArm(Arm):
         c = self._ready("descend_until_contact")
         r, ctl = c.receive, c.control
         self._require_scaling("descend_until_contact")
-        c.call("zeroFtSensor", ctl.zeroFtSensor)
+        self._command("descend_until_contact", "zeroFtSensor", ctl.zeroFtSensor)
         start = list(r.getActualTCPPose())
         z0, limit = start[2], [*start[:2], start[2] - float(max_travel), *start[3:]]
         budget = (nominal_duration(max_travel, speed, DESCENT_ACCELERATION) * DESCENT_TIME_FACTOR
                   + DESCENT_TIME_MARGIN)
         hz = descent_watchdog_hz(speed)
         reason, stopped = None, None
-        c.call("setWatchdog", ctl.setWatchdog, hz)  # from here the host must kick at least every 1/hz s
+        self._command("descend_until_contact", "setWatchdog", ctl.setWatchdog, hz)  # from here the host must kick at least every 1/hz s
         try:
-            ctl.kickWatchdog()
+            self._kick("descend_until_contact")
             before = ctl.getAsyncOperationProgressEx().operationId()
-            c.call("moveL", ctl.moveL, limit, float(speed), DESCENT_ACCELERATION, True)
+            self._command("descend_until_contact", "moveL", ctl.moveL, limit, float(speed), DESCENT_ACCELERATION, True)
             scaled, zero_since = 0.0, None
             last = time.monotonic()
             latency = float(getattr(gripper, "seal_latency_s", 0.0) or 0.0)
             seen: deque = deque(maxlen=max(2, int(latency * self._conn.frequency * 2) + 8))  # (stamp, q, pose)
             while reason is None:
                 cycle = ctl.initPeriod()
-                ctl.kickWatchdog()
+                self._kick("descend_until_contact")
                 q, pose, wrench = r.getActualQ(), r.getActualTCPPose(), r.getActualTCPForce()
                 seen.append((r.getTimestamp(), q, pose))
                 force, travel = float(np.linalg.norm(wrench[:3])), z0 - pose[2]
@@ -389,7 +455,7 @@ class URArm(Arm):
                 elif c.stopped():
                     raise ProtectiveStop(f"descend_until_contact: the arm stopped mid-descent, reading {force:.0f} N "
                                          f"after {travel * 1000:.1f} mm ({c.describe_state()})")
-                elif not ctl.isProgramRunning():
+                elif not c.program_running():
                     raise self._program_ended("descend_until_contact: the control script stopped mid-descent (its RTDE "
                                               f"watchdog stops it when this host sends nothing for {1.0 / hz:.3f} s)",
                                               f", reading {force:.0f} N after {travel * 1000:.1f} mm")
@@ -398,11 +464,16 @@ class URArm(Arm):
                 else:
                     ctl.waitPeriod(cycle)
         finally:
-            # On an error the watchdog stays fast: unless the host kicks it, it stops the program soon.
-            stopped = ctl.stopJ(STOP_DECELERATION, False)
+            # On an error the watchdog stays fast: unless the host kicks it, it stops the program soon. No stopJ
+            # to a controller gone quiet or a program paused or over: it cannot arrive, and the arm has stopped.
+            stopped = self._stop(STOP_DECELERATION)
         if stopped is False:
             c.fail("stopJ")
-        if ctl.isProgramRunning():  # a stop while braking ended the program, and its watchdog: the result stands
+        if stopped is None:  # skipped: the program ended (or paused) while the descent ended
+            self._gone("descend_until_contact")
+            if not c.program_running():
+                raise self._program_ended("descend_until_contact: the control script stopped as the descent ended")
+        if c.program_running():  # a stop while braking ended the program, and its watchdog: the result stands
             c.call("setWatchdog", ctl.setWatchdog, IDLE_WATCHDOG_HZ)
         vacuum = gripper.vacuum_level() if gripper is not None else 0.0
         back = 0.0
@@ -445,7 +516,11 @@ class URArm(Arm):
             except DriverError:
                 raise ProtectiveStop(f"recover: still stopped after unlocking ({c.describe_state()})") from None
         c.check_ready()
-        if not c.control.isProgramRunning():
+        if c.paused():
+            c.dash("stop")  # a person chose to resume the cell: end the paused program, start ours again
+            self._wait(lambda: not c.program_running(), 2.0, "recover: the paused program did not stop")
+        self._foreign_stop = None
+        if not c.program_running():
             try:
                 c.restart_script("recover")  # a protective stop ended the program; the new one needs our TCP
             except DriverError:
@@ -470,8 +545,7 @@ class URArm(Arm):
                                               ("brake release", "Brake releasing", (5,), (7,))):
             if int(r.getRobotMode()) not in modes:
                 continue
-            c.dashboard.send(command + "\n")
-            answer = str(c.dashboard.receive()).strip()
+            answer = c.dash_text(command)
             if not answer.startswith(reply):
                 raise ArmNotReady(f"UR controller at {c.host}: `{command}` refused: {answer}")
             deadline = time.monotonic() + timeout
@@ -498,7 +572,7 @@ class URArm(Arm):
         c = self._conn
         c.require("end_teach_mode", control=True)
         c.ensure()
-        if c.control.isProgramRunning():
+        if c.program_running():
             c.call("endTeachMode", c.control.endTeachMode)
 
 

@@ -4,7 +4,16 @@ vector) and the contract's 4x4 T_base_tool.
 
 ur_rtde 1.6 reports most failures as a False return rather than an exception (the control script is
 not running, the arm is stopped), so every call goes through `call()`, which turns False or an exception
-into the right `drivers.base` error. Its interfaces heal differently after a network drop: the control
+into the right `drivers.base` error. A command call can also block: ur_rtde waits for the script's answer
+and, when its socket breaks, reconnects from inside the call, which against a pulled cable hangs for
+minutes (a stopJ was seen to take more than 55 s). So `call()` runs each command on the connection's
+worker thread with a hard deadline (ur_rtde releases the GIL while it waits): a call still blocked at its
+deadline is abandoned, the connection counts as lost, and every later call fails at once with
+`Disconnected` until `resync()` reaches the controller again (commands that cannot arrive are skipped; a
+motion in progress is bounded by the controller: its travel limit and the RTDE watchdog). Getters that
+read what ur_rtde's receive threads stored (getActualQ, isProgramRunning, getAsyncOperationProgressEx, ...)
+return at once whatever the network does and are called directly; `lost_since()` tells from their
+timestamps that nothing new came in. Its interfaces heal differently after a network drop: the control
 interface reconnects by itself, the receive interface's thread dies (isConnected() turns False), the IO
 interface only notices on its next write (which is lost), and the dashboard on its next reply. `ensure()`
 and the gripper's read-back cover all four.
@@ -18,6 +27,7 @@ import ctypes
 import logging
 import re
 import socket
+import threading
 import time
 import weakref
 from collections.abc import Callable
@@ -25,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.base import Disconnected, DriverError, ProtectiveStop, SafetyViolation
+from drivers.base import ArmUnreachable, Disconnected, DriverError, DriverTimeout, ProtectiveStop, SafetyViolation, StoppedOnController
 
 SAFETY_MODES = {1: "NORMAL", 2: "REDUCED", 3: "PROTECTIVE_STOP", 4: "RECOVERY", 5: "SAFEGUARD_STOP",
                 6: "SYSTEM_EMERGENCY_STOP", 7: "ROBOT_EMERGENCY_STOP", 8: "VIOLATION", 9: "FAULT",
@@ -40,7 +50,15 @@ log = logging.getLogger(__name__)
 STALE_S = 0.5  # s without a new RTDE timestamp before the receive stream counts as dead
 TCP_TOL = 1e-6  # m and rad: the controller's TCP must be the one set (it echoes the doubles back)
 POWER_STEP_S = 30.0  # s to wait for power on -> IDLE and brake release -> RUNNING (a few seconds on a real arm)
-
+# s a command may take before it is abandoned. The controller answers one within a few 2 ms cycles; a blocking
+# stop takes its braking time (< 0.5 s at the driver's decelerations). A script upload waits for the program.
+CALL_TIMEOUT_S = 1.0
+UPLOAD_TIMEOUT_S = 6.0
+PROBE_TIMEOUT_S = 1.0  # s a port probe waits for the dashboard's welcome line
+# A silence of this fraction of the watchdog's period counts as this host's: packages also wait in the network and
+# in the controller's input queue (an emulator on a loaded machine trips on a 30-50 ms host gap at 60 ms), and a
+# gap that long is far outside a healthy host's cycle (2-4 ms). Longer gaps than this are the host's doing.
+SILENCE_SHARE = 0.5
 
 class RemoteControlOff(DriverError):
     """The controller is in local mode: it ignores uploaded scripts and refuses remote commands."""
@@ -60,6 +78,41 @@ class ToolMismatch(DriverError):
 
 class ModelMismatch(DriverError):
     """The controller is not the robot model the config names."""
+
+
+class _Worker:
+    """One thread that runs ur_rtde commands in order, so a caller can stop waiting for one (the call itself
+    cannot be interrupted: an abandoned worker is left to finish, or hang, on its own)."""
+
+    def __init__(self):
+        self._jobs: list = []
+        self._cv = threading.Condition()
+        self.busy_since: float | None = None
+        threading.Thread(target=self._run, name="ur-rtde-call", daemon=True).start()
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while not self._jobs:
+                    self._cv.wait()
+                fn, args, box, done = self._jobs.pop(0)
+                self.busy_since = time.monotonic()
+            try:
+                box.append((True, fn(*args)))
+            except BaseException as exc:  # handed to the caller
+                box.append((False, exc))
+            self.busy_since = None
+            done.set()
+
+    def run(self, fn, args, timeout: float):
+        """(finished, (ok, value)) of fn(*args) within `timeout` s."""
+        box, done = [], threading.Event()
+        with self._cv:
+            self._jobs.append((fn, args, box, done))
+            self._cv.notify()
+        if not done.wait(timeout):
+            return False, None
+        return True, box[0]
 
 
 def expected_dashboard_model(model: str) -> tuple[str, str] | None:
@@ -165,6 +218,13 @@ class URConnection:
         self._stamp = (None, 0.0)
         self.stop_seen: float | None = None  # when this client first saw the current stop (monotonic)
         self._io_dirty = False  # the IO interface's socket died and it has not been reconnected since
+        self._worker = _Worker()
+        self.lost: str | None = None  # why the connection counts as lost (a call was abandoned), until resync()
+        self._abandoned: list = []  # interfaces a blocked call still uses: never touched or freed again
+        self.watchdog_period: float | None = None  # 1/f of the RTDE watchdog this host set on the running program
+        self.last_sent, self.missed_kick = time.monotonic(), False
+        self.ended_by_host: bool | None = None  # whose stop ended the program: see program_running()
+        self.longest_gap = 0.0  # s: this host's longest silence since it last set the watchdog
 
     # ---------------------------------------------------------------------------- open / close
     def open(self) -> None:
@@ -209,6 +269,7 @@ class URConnection:
                                          self.upper_range)
             # The program just started with the installation's TCP: note it, then set ours (also after a
             # reconnect: every upload starts a new program).
+            self.program_started()
             self.installation_tcp = [float(v) for v in self.call("getTCPOffset", self.control.getTCPOffset)]
             self.apply_tool()
         self._stale()  # the first timestamp: staleness is measured from here
@@ -331,9 +392,10 @@ class URConnection:
         """Upload the control script again (it ended: a protective stop, a runtime error, a reconnect), wait
         for it, and set our TCP and payload on the new program."""
         self.check_remote()  # in local mode the upload is dropped without a word: say why instead
-        self.call("reuploadScript", self.control.reuploadScript)
+        self.call("reuploadScript", self.control.reuploadScript, timeout=UPLOAD_TIMEOUT_S)
+        self.program_started()
         deadline = time.monotonic() + 5.0
-        while not self.control.isProgramRunning():
+        while not self.program_running():
             if time.monotonic() > deadline:
                 raise DriverError(f"{what}: the control script did not restart ({self.describe_state()})")
             time.sleep(0.005)
@@ -345,8 +407,10 @@ class URConnection:
             self._close_all()
 
     def _close_all(self, stop_script: bool = True) -> None:
+        if self.lost is not None:
+            self._abandon_interfaces()
         if self.control is not None and stop_script:
-            self._quietly(self.control.stopScript)
+            self.call_quietly("stopScript", self.control.stopScript)
         if self.io is not None:
             if self._io_dirty or not self._reachable():
                 # Its socket is dead: disconnect() would fail half-way and the destructor then throw and
@@ -359,11 +423,16 @@ class URConnection:
                 self._quietly(iface.disconnect)
         self.dashboard = self.receive = self.control = self.io = None
         self._io_dirty = False
+        self.lost = None
 
-    @staticmethod
-    def _quietly(fn: Callable) -> None:
-        with contextlib.suppress(Exception):  # closing must not hide the error that brought us here
-            fn()
+    def _quietly(self, fn: Callable, timeout: float = 2.0) -> None:
+        """Close or disconnect something on the worker, errors swallowed (closing must not hide the error that
+        brought us here); one that blocks past `timeout` is left to the worker, and the worker replaced."""
+        finished, _ = self._worker.run(fn, (), timeout)
+        if not finished:
+            self._abandoned.append(fn)  # the bound method keeps its interface alive
+            ctypes.pythonapi.Py_IncRef(ctypes.py_object(fn))
+            self._worker = _Worker()
 
     @property
     def is_open(self) -> bool:
@@ -395,11 +464,29 @@ class URConnection:
         if self.receive is None and self.users > 0:  # an earlier reconnect gave up: try again
             self.resync()
         self.require("ensure")
-        dropped = not self.receive.isConnected() or self._stale()
+        dropped = self.lost is not None or not self.receive.isConnected() or self._stale()
         if self.control is not None and not self.control.isConnected():
             dropped = True
         if dropped:
             self.resync()
+
+    def lost_since(self) -> float | None:
+        """Seconds since the receive stream last brought a new package, if that is longer than STALE_S or the
+        stream is down (a silent network: ur_rtde's cached state still looks fine); None while it flows."""
+        if self.lost is not None or not self.receive.isConnected():
+            return STALE_S if self._stamp[0] is None else time.monotonic() - self._stamp[1]
+        return time.monotonic() - self._stamp[1] if self._stale() else None
+
+    def _abandon_interfaces(self) -> None:
+        """A call into the control interface is blocked for good: keep that interface (and the IO interface,
+        whose destructor aborts the process on a dead socket) alive and untouched for ever, and open new ones."""
+        for iface in (self.control, self.io, self.dashboard):
+            if iface is not None:
+                self._abandoned.append(iface)
+                ctypes.pythonapi.Py_IncRef(ctypes.py_object(iface))
+        self.control = self.io = self.dashboard = None
+        self._io_dirty = False
+        self._worker = _Worker()
 
     def resync(self) -> None:
         """Reopen the interfaces once the controller answers again (a plain TCP probe of its ports comes
@@ -407,19 +494,24 @@ class URConnection:
         part-way (the heap ends up corrupted), so those are rebuilt; the IO interface is reconnected in
         place instead, since discarding it while its socket is dead aborts the process (its destructor
         sends a pause on that socket and throws)."""
+        if self.lost is not None:
+            self._abandon_interfaces()
         self._io_dirty = self.io is not None or self._io_dirty
         last = None
         for attempt in range(self.retries + 1):
             if self._reachable():
                 try:
                     if self.io is not None:
-                        self.io.reconnect()
+                        ok, out = self._run("io reconnect", self.io.reconnect, (), UPLOAD_TIMEOUT_S)
+                        if not ok:
+                            raise out
                         self._io_dirty = False
                     for iface in (self.control, self.receive, self.dashboard):
                         if iface is not None:
                             self._quietly(iface.disconnect)
                     self.dashboard = self.receive = self.control = None
                     self._open_all()
+                    self.lost = None
                     return
                 except DriverError:
                     raise
@@ -428,30 +520,51 @@ class URConnection:
             else:
                 last = "its ports refuse connections"
             time.sleep(min(self.backoff * 2 ** attempt, 5.0))
-        raise Disconnected(f"UR controller at {self.host}: lost the connection and could not reconnect "
+        raise ArmUnreachable(f"UR controller at {self.host}: lost the connection and could not reconnect "
                            f"after {self.retries + 1} tries ({last})")
 
     def _reachable(self) -> bool:
+        """The controller answers: its ports accept, and its dashboard says its welcome (behind a silent network
+        a connection may be accepted on the way and then hear nothing; ur_rtde's constructors, which hold
+        the GIL, would hang on it)."""
         for port in (29999, 30003, 30004):
             try:
-                socket.create_connection((self.host, port), timeout=1.0).close()
+                with socket.create_connection((self.host, port), timeout=PROBE_TIMEOUT_S) as sock:
+                    if port == 29999:
+                        sock.settimeout(PROBE_TIMEOUT_S)
+                        if not sock.recv(64):
+                            return False
             except OSError:
                 return False
         return True
 
     def dash(self, name: str, *args) -> Any:
-        """A dashboard command, reconnecting the dashboard once if its connection broke."""
-        try:
-            return getattr(self.dashboard, name)(*args)
-        except RuntimeError as exc:
-            if "failure" in str(exc).lower():  # the controller answered, and said no
-                raise
-        try:
-            self.dashboard.disconnect()
-            self.dashboard.connect()
-        except Exception as exc:
-            raise Disconnected(f"UR dashboard at {self.host}: cannot reconnect ({exc})") from None
-        return getattr(self.dashboard, name)(*args)
+        """A dashboard command (on the worker, with its deadline), reconnecting the dashboard once if its
+        connection broke."""
+        if self.dashboard is None:
+            self.resync()
+        ok, out = self._run(name, getattr(self.dashboard, name), args, CALL_TIMEOUT_S)
+        if ok:
+            return out
+        if not isinstance(out, RuntimeError) or "failure" in str(out).lower():  # the controller answered: no
+            raise out
+        for step in ("disconnect", "connect"):
+            ok, exc = self._run(f"dashboard {step}", getattr(self.dashboard, step), (), CALL_TIMEOUT_S)
+            if not ok:
+                raise Disconnected(f"UR dashboard at {self.host}: cannot reconnect ({exc})") from None
+        ok, out = self._run(name, getattr(self.dashboard, name), args, CALL_TIMEOUT_S)
+        if not ok:
+            raise out
+        return out
+
+    def dash_text(self, line: str) -> str:
+        """A raw dashboard command line and its reply (`power on`), with the calls' deadline."""
+        for name, fn, args in (("dashboard send", self.dashboard.send, (line + "\n",)),
+                               ("dashboard receive", self.dashboard.receive, ())):
+            ok, out = self._run(name, fn, args, CALL_TIMEOUT_S)
+            if not ok:
+                raise Disconnected(f"UR dashboard at {self.host}: {name} failed ({out})") from None
+        return str(out).strip()
 
     # ------------------------------------------------------------------------------- state
     def safety_mode(self) -> int:
@@ -466,6 +579,10 @@ class URConnection:
             self.stop_seen = time.monotonic()
         return s
 
+    def paused(self) -> bool:
+        """The program is paused or pausing (the pendant's or the dashboard's Pause): it answers no command."""
+        return int(self.receive.getRuntimeState()) in (3, 4)
+
     def describe_state(self) -> str:
         r = self.receive
         return (f"robot mode {ROBOT_MODES.get(r.getRobotMode(), r.getRobotMode())}, safety mode "
@@ -473,17 +590,86 @@ class URConnection:
                 f"{RUNTIME_STATES.get(r.getRuntimeState(), r.getRuntimeState())}")
 
     # ------------------------------------------------------------------------------- calls
-    def call(self, name: str, fn: Callable, *args) -> Any:
-        """Run one ur_rtde call; a False return or an exception becomes the matching driver error."""
-        try:
-            out = fn(*args)
-        except ValueError as exc:  # ur_rtde's own range checks (speed, acceleration, NaN)
-            raise SafetyViolation(f"{name}: ur_rtde refused the arguments: {exc}") from None
-        except RuntimeError as exc:
-            self.fail(name, str(exc))
-        if out is False:
+    def call(self, name: str, fn: Callable, *args, timeout: float = CALL_TIMEOUT_S, check: bool = True) -> Any:
+        """Run one ur_rtde command on the worker thread, abandoning it after `timeout` s (the connection is
+        then lost: see the module docstring); a False return (unless not `check`) or an exception becomes the
+        matching driver error."""
+        ok, out = self._run(name, fn, args, timeout)
+        if name == "setWatchdog" and ok and out is not False:
+            self.watchdog_period, self.missed_kick = 1.0 / float(args[0]), False  # a new bound from here
+            self.longest_gap = 0.0
+        if not ok:
+            if isinstance(out, ValueError):  # ur_rtde's own range checks (speed, acceleration, NaN)
+                raise SafetyViolation(f"{name}: ur_rtde refused the arguments: {out}") from None
+            if isinstance(out, RuntimeError):
+                self.fail(name, str(out))
+            raise out
+        if out is False and check:
             self.fail(name)
         return out
+
+    def _run(self, name: str, fn: Callable, args, timeout: float) -> tuple[bool, Any]:
+        """(ok, result or exception) of fn(*args) on the worker, within `timeout` s; marks the connection lost
+        and raises Disconnected if it does not return. Notes when a command went out (the watchdog's kicks:
+        any package carrying the command register feeds it)."""
+        if self.lost is not None:
+            raise ArmUnreachable(f"{name} skipped: {self.lost}")
+        start = time.monotonic()
+        finished, result = self._worker.run(fn, args, timeout)
+        end = time.monotonic()
+        if finished and result[0] and result[1] is not False:  # a package went out as it returned
+            self.longest_gap = max(self.longest_gap, end - self.last_sent)
+            if self.watchdog_period is not None and end - self.last_sent > SILENCE_SHARE * self.watchdog_period:
+                self.missed_kick = True  # this host was silent longer than its own watchdog allows
+            self.last_sent = end
+        elif self.control is not None:  # nothing went out; an ended program: whose stop, decided by the silence
+            with contextlib.suppress(Exception):  # up to this call's start (its wait was the controller's)
+                self.program_running(at=start)
+        if not finished:
+            self._worker = _Worker()  # the blocked call keeps the old one
+            if self.receive is not None and self.lost_since() is None:
+                # The controller still streams: ur_rtde waits on a script that ended or paused under the call
+                # (it gives up by itself after a few seconds). Not a lost connection: say what the program does.
+                raise DriverTimeout(f"{name} blocked for more than {timeout:g} s while the controller answers "
+                                    f"({self.describe_state()})")
+            self.lost = (f"the UR controller at {self.host} stopped answering ({name} blocked for more than "
+                         f"{timeout:g} s: network down or cable pulled?)")
+            raise ArmUnreachable(self.lost)
+        return result
+
+    def host_went_silent(self, at: float | None = None) -> bool:
+        """Did this host, since the program started, leave a longer gap between its commands than the RTDE
+        watchdog it set allows (counting the silence up to now)? Then a program that ended was ended by that
+        watchdog, the host's own doing; otherwise something else stopped it."""
+        if self.watchdog_period is None:
+            return False
+        silent = (time.monotonic() if at is None else at) - self.last_sent
+        return self.missed_kick or silent > SILENCE_SHARE * self.watchdog_period
+
+    def program_started(self) -> None:
+        """A new program runs: it has no watchdog yet (watchdogs end with the program)."""
+        self.watchdog_period, self.missed_kick, self.ended_by_host = None, False, None
+
+    def silence(self) -> str:
+        """This host's longest silence under its watchdog, in words (for a stop it says it did not cause)."""
+        if self.watchdog_period is None:
+            return "no RTDE watchdog was set"
+        return (f"this host's longest silence was {self.longest_gap * 1000:.0f} ms, its RTDE watchdog allows "
+                f"{self.watchdog_period * 1000:.0f} ms")
+
+    def program_running(self, at: float | None = None) -> bool:
+        """Is the control script running (ur_rtde's cached status bit)? The first look that finds it ended
+        decides, then and there, whose stop it was (`ended_by_host`): later the silence since would count."""
+        running = bool(self.control.isProgramRunning())
+        if not running and self.ended_by_host is None:
+            self.ended_by_host = self.host_went_silent(at)
+        return running
+
+    def call_quietly(self, name: str, fn: Callable, *args, timeout: float = CALL_TIMEOUT_S) -> Any:
+        """`call()` for cleanup: errors are swallowed (closing must not hide the error that brought us here)."""
+        with contextlib.suppress(Exception):
+            return self.call(name, fn, *args, timeout=timeout, check=False)
+        return None
 
     def fail(self, name: str, detail: str = "") -> None:
         detail = f" ({detail})" if detail else ""
@@ -499,6 +685,12 @@ class URConnection:
                                f"{exc}") from None
         if stopped:
             raise ProtectiveStop(f"{name} refused: the arm is stopped ({state}); recover() clears a protective stop")
+        if self.paused():
+            raise StoppedOnController(f"{name} refused: program paused on the controller ({state}); a person "
+                                      "decides: Play on the pendant, or `cell resume`")
+        if self.lost_since() is not None:
+            raise ArmUnreachable(f"{name} failed{detail}: the UR controller at {self.host} sends nothing "
+                               f"(for {self.lost_since():.1f} s)")
         if not self.receive.isConnected() or (self.control is not None and not self.control.isConnected()):
-            raise Disconnected(f"{name} failed{detail}: lost the connection to the UR controller at {self.host}")
+            raise ArmUnreachable(f"{name} failed{detail}: lost the connection to the UR controller at {self.host}")
         raise DriverError(f"{name} returned False{detail}: {state}")

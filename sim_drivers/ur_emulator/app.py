@@ -64,6 +64,8 @@ def admin_command(em: Emulator, req: dict):
     ctl, cmd = em.controller, req.get("cmd")
     if cmd == "drop_connections":
         return {"dropped": em.drop_connections(outage=float(req.get("outage", 1.0)))}, None
+    if cmd == "cable":  # {"pulled": true | false}: a silent pull (no packets, no socket closes) or plugged back
+        return {"pulled": em.pull_cable(bool(req.get("pulled", True)))}, None
     if cmd == "frame":
         camera = getattr(em, "camera", None)
         if camera is None:
@@ -75,6 +77,8 @@ def admin_command(em: Emulator, req: dict):
         arm = ctl.arm
         if cmd == "status":
             return {**ctl.status(), "pid": os.getpid()}, None  # pid: which emulator answers (testing.py checks)
+        if cmd == "pendant":  # {"button": "stop" | "pause" | "play"}: a person at the teach pendant
+            return {"result": ctl.pendant(str(req.get("button")))}, None
         if cmd == "protective_stop":
             ctl.protective_stop(str(req.get("reason", "injected through the admin port")))
             return {}, None
@@ -126,7 +130,7 @@ def admin_command(em: Emulator, req: dict):
             arm.update_contact()
             ctl.step(1e-4)
             return ctl.status(), None
-    raise ValueError(f"unknown admin command {cmd!r}; known: status, protective_stop, drop_connections, set, "
+    raise ValueError(f"unknown admin command {cmd!r}; known: status, pendant, protective_stop, drop_connections, cable, set, "
                      "set_controller, set_world, world, reset, frame, board, vacuum_switch, freedrive")
 
 

@@ -8,6 +8,13 @@ uploaded programs; `fieldbus_registers` holds the lower RTDE input registers as 
 Safety: a protective stop (injected, triggered by the script, or a TCP force over `force_limit`) halts
 the arm and stops the program; the dashboard's `unlock protective stop` is refused until `holdoff`
 seconds (wall clock, 5 s on a real controller) after the stop.
+
+The pendant's buttons (`pendant()`, the admin port's `pendant`; the dashboard's `stop`, `pause`, `play`):
+Stop ends the program, the arm braking to a standstill (a stop category 2, not a protective stop: the safety
+mode stays NORMAL); Pause brakes the arm the same way and holds the program: runtime state PAUSED, the
+program-running status bit still set (as a real controller reports it: UR ROS 2 driver issue #1069), the
+control script answers no command until Play. Play resumes the script; the motion the pause cut short is not
+continued (a real controller continues it: the host never presses Play, a person does).
 """
 
 from __future__ import annotations
@@ -38,7 +45,11 @@ SAFETY_NORMAL, SAFETY_PROTECTIVE_STOP, SAFETY_ROBOT_EMERGENCY_STOP = 1, 3, 7
 GRAVITY = 9.81
 SAFETY_NAMES = {1: "NORMAL", 2: "REDUCED", 3: "PROTECTIVE_STOP", 4: "RECOVERY", 5: "SAFEGUARD_STOP",
                 6: "SYSTEM_EMERGENCY_STOP", 7: "ROBOT_EMERGENCY_STOP", 8: "VIOLATION", 9: "FAULT"}
-RUNTIME_STOPPED, RUNTIME_PLAYING = 1, 2
+RUNTIME_STOPPED, RUNTIME_PLAYING, RUNTIME_PAUSED = 1, 2, 4
+# rad/s^2 of the leading joint when a program stops or pauses mid-motion (the watchdog, the pendant). UR does not
+# publish it; a halted program stops "very sudden[ly]" (Universal_Robots_Client_Library PR #490: without a stopj
+# first), so a real arm brakes at least this hard; a test's bound that holds here holds there.
+PROGRAM_STOP_DECELERATION = 10.0
 _MODE_NAMES = {v: k for k, v in ROBOT_MODE.items()}
 FORCE_NOISE_N = 0.5  # N, std of the TCP force reading per axis and sample
 TRACKING_LAG_S = 0.004  # s the actual joints run behind their target while moving (a couple of control cycles)
@@ -119,6 +130,7 @@ class Controller:
         self.pstop_at: float | None = None
         self.pstop_reason = ""
         self.program = None  # a ControlScript while one runs
+        self.paused = False  # the program is paused (the pendant's or the dashboard's Pause) until Play or a stop
         # Freedrive (the script's teach_mode()): the arm holds no position, a person moves it (the admin port's
         # `freedrive`), and it cannot follow a trajectory; it ends with end_teach_mode() or with the program.
         self.teach_mode = False
@@ -132,7 +144,9 @@ class Controller:
     # --------------------------------------------------------------------------------- program
     @property
     def runtime_state(self) -> int:
-        return RUNTIME_PLAYING if self.program is not None else RUNTIME_STOPPED
+        if self.program is None:
+            return RUNTIME_STOPPED
+        return RUNTIME_PAUSED if self.paused else RUNTIME_PLAYING
 
     def message(self, text: str) -> None:
         log.info("%s", text)
@@ -185,12 +199,47 @@ class Controller:
         """What the unmodelled load adds to the TCP force: gravity on the mass the payload leaves out."""
         return np.array([0.0, 0.0, -(self.tool_mass - self.payload_kg) * GRAVITY, 0.0, 0.0, 0.0])
 
-    def stop_program(self, why: str) -> None:
+    def stop_program(self, why: str, brake: bool = False) -> None:
+        """End the program; `brake`: the arm brakes from the velocity it had (a program stop mid-motion: the
+        watchdog, the pendant's Stop), else it halts where it is (a protective stop, a new program)."""
         if self.program is not None:
-            self.program = None
+            qd = self.arm.qd.copy()
+            self.program, self.paused = None, False
             self.set_teach_mode(False, "the program stopped")
             self.arm.halt()
+            if brake:
+                self._brake(qd)
             self.message(f"program stopped: {why}")
+
+    def _brake(self, qd) -> None:
+        from sim_drivers.ur_emulator.motion import StopJ
+
+        if np.any(qd):
+            self.arm.qd, self.arm.motion = qd, StopJ(self.arm, PROGRAM_STOP_DECELERATION)
+
+    def pendant(self, button: str) -> str:
+        """A person presses Stop, Pause or Play on the teach pendant; returns what happened, in words."""
+        if button == "stop":
+            if self.program is None:
+                return "no program is running"
+            self.stop_program("stopped on the teach pendant", brake=True)
+            return "program stopped"
+        if button == "pause":
+            if self.program is None or self.paused:
+                return "no program is playing"
+            qd = self.arm.qd.copy()
+            self.arm.halt()
+            self._brake(qd)
+            self.paused = True
+            self.message("program paused on the teach pendant")
+            return "program paused"
+        if button == "play":
+            if self.program is None or not self.paused:
+                return "no program is paused"
+            self.paused = False
+            self.message("program resumed (play)")
+            return "program resumed"
+        raise ValueError(f"pendant: button must be stop, pause or play, got {button!r}")
 
     def set_teach_mode(self, on: bool, why: str) -> None:
         if on != self.teach_mode:
@@ -319,7 +368,7 @@ class Controller:
             self.ft_drift[:3] += self._rng.normal(0.0, self.force_drift_n * np.sqrt(dt), 3)
         if self.program is not None:
             try:
-                self.program.step(dt)
+                self.program.step(dt, paused=self.paused)
             except MotionError as exc:
                 self.message(f"runtime error: {exc}")
                 self.stop_program(str(exc))
@@ -414,7 +463,9 @@ class Controller:
                 "vacuum": a.vacuum, "valve": a.valve, "blowing": a.blowing, "switch_stuck": self.switch_stuck,
                 "vacuum_rise_s": a.vacuum_rise_s, "press": a.press, "surface_z": a.surface.z,
                 "surface_item": a.surface.item, "carried": a.world.carried(), "safety_mode": self.safety_mode,
-                "robot_mode": self.robot_mode, "program": self.program is not None, "teach_mode": self.teach_mode,
+                "robot_mode": self.robot_mode, "program": self.program is not None, "paused": self.paused,
+                "watchdog_hz": None if self.program is None or self.program.watchdog is None else self.program.watchdog[1],
+                "teach_mode": self.teach_mode,
                 "motion": None if a.motion is None else a.motion.name, "tcp_offset": a.tcp_offset,
                 "payload": self.payload_kg, "payload_cog": list(self.payload_cog), "tool_mass": self.tool_mass,
                 "installation_tcp": list(self.installation.tcp), "remote_control": self.remote_control,

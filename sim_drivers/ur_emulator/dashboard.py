@@ -33,8 +33,9 @@ def reply(ctl, line: str) -> tuple[str, bool]:
         return f"Robotmode: {_MODE_NAMES.get(ctl.robot_mode, 'UNKNOWN')}", False
     if low in ("safetymode", "safetystatus"):
         return f"{cmd[:1].upper()}{cmd[1:].lower()}: {SAFETY_NAMES.get(ctl.safety_mode, 'UNKNOWN')}", False
-    if low == "programstate":
-        return ("PLAYING rtde_control" if running else "STOPPED <unnamed>"), False
+    if low == "programstate":  # e.g. "PAUSED rtde_control" after the pendant's Pause
+        state = "STOPPED" if not running else "PAUSED" if ctl.paused else "PLAYING"
+        return (f"{state} rtde_control" if running else "STOPPED <unnamed>"), False
     if low == "running":
         return f"Program running: {'true' if running else 'false'}", False
     if low == "is in remote control":
@@ -65,12 +66,18 @@ def reply(ctl, line: str) -> tuple[str, bool]:
         ctl.brake_release()
         return "Brake releasing", False
     if low == "stop":
-        ctl.stop_program("dashboard stop")
+        ctl.stop_program("dashboard stop", brake=True)
         return "Stopped", False
     if low == "pause":
-        return ("Pausing program" if running else "Failed to execute: pause"), False
+        if running and not ctl.paused:
+            ctl.pendant("pause")
+            return "Pausing program", False
+        return "Failed to execute: pause", False
     if low == "play":
-        return "Failed to execute: play", False  # no .urp programs on the emulator
+        if running and ctl.paused:
+            ctl.pendant("play")
+            return "Starting program", False
+        return "Failed to execute: play", False  # no .urp programs on the emulator to start
     if low.startswith("load "):
         return f"File not found: {cmd[5:]}", False
     if low == "restart safety":

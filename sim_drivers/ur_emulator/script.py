@@ -31,15 +31,12 @@ import time
 import numpy as np
 
 from kinematics import matrix_to_rotvec, pose_from_xyz_rotvec
+from sim_drivers.ur_emulator.controller import PROGRAM_STOP_DECELERATION  # noqa: F401  (tests read it here)
 from sim_drivers.ur_emulator.motion import JointMove, LinearMove, MotionError, SpeedJ, SpeedL, StopJ, StopL, UntilContact
 
 log = logging.getLogger("ur_emulator")
 
 READY, DONE = 1, 2
-# rad/s^2 of the leading joint when a program stops mid-motion. UR does not publish it; a halted program
-# stops "very sudden[ly]" (Universal_Robots_Client_Library PR #490: without a stopj first), so a real arm
-# brakes at least this hard; a test's bound that holds here holds there.
-PROGRAM_STOP_DECELERATION = 10.0
 REALTIME = {6, 9, 10, 11, 24, 25, 26, 27, 38, 58, 66, 67, 68, 69, 70, 71}
 # Commands that make the arm follow a trajectory or a force: "the robot will not be able to follow a trajectory
 # (eg. a movej)" in teach mode (ur_rtde's teachMode docs, after URScript's teach_mode). The emulator makes one a
@@ -133,9 +130,12 @@ class ControlScript:
         self._write_int(2, reg)
 
     # ---------------------------------------------------------------------------------- loop
-    def step(self, dt: float) -> None:
-        """One sync() of the script's main loop."""
+    def step(self, dt: float, paused: bool = False) -> None:
+        """One sync() of the script's main loop; `paused`: the program is paused and runs nothing (its
+        watchdog still counts: the controller checks it, not the script)."""
         if self.watchdog is not None and self._watchdog_expired():
+            return
+        if paused:
             return
         if self.async_move is not None and self.arm.motion is not self.async_move:
             self.async_move = None
@@ -202,13 +202,10 @@ class ControlScript:
         silent = time.monotonic() - last
         if silent <= 1.0 / freq or action == "ignore":
             return False
-        arm, qd = self.arm, self.arm.qd.copy()
         why = f"RTDE watchdog: no update of {var} for {silent:.3f} s (min frequency {freq:g} Hz)"
         if action != "stop":
             why += f"; action {action!r} is emulated as stop"
-        self.ctl.stop_program(why)  # halts the arm; it brakes from the velocity it had instead
-        if np.any(qd):
-            arm.qd, arm.motion = qd, StopJ(arm, PROGRAM_STOP_DECELERATION)
+        self.ctl.stop_program(why, brake=True)  # the arm brakes from the velocity it had
         return True
 
     def _move(self, cmd: int, motion) -> None:

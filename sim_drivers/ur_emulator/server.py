@@ -75,12 +75,16 @@ class _Handler(socketserver.BaseRequestHandler):
     def lines(self):
         buf = b""
         while not self.em.stopping.is_set():
+            if self.em.silent(self.server.kind):
+                continue  # the cable is pulled: what the client sends waits in the socket's buffers
             try:
                 data = self.request.recv(65536)
             except OSError:
                 return
             if not data:
                 return
+            while self.em.silent(self.server.kind):
+                pass  # pulled while this waited in recv: the bytes arrive once it is plugged back
             buf += data
             while b"\n" in buf:
                 line, buf = buf.split(b"\n", 1)
@@ -94,6 +98,8 @@ class DashboardHandler(_Handler):
             with self.ctl.lock:
                 answer, close = dashboard.reply(self.ctl, line)
             log.debug("dashboard %r -> %r", line, answer)
+            while self.em.silent("dashboard"):
+                pass
             self.request.sendall((answer + "\n").encode())
             if close:
                 return
@@ -133,6 +139,9 @@ class RTDEHandler(_Handler):
         self.inputs: dict[int, rtde.Recipe] = {}
         self.started, self.period, self.next_send = False, 0.002, 0.0
         while not self.em.stopping.is_set():
+            if self.em.silent("rtde"):
+                self.next_send = time.monotonic()  # nothing goes out or comes in; the sockets stay open
+                continue
             wait = max(0.0, self.next_send - time.monotonic()) if self.started else 0.05
             try:
                 readable, _, _ = select.select([sock], [], [], wait)
@@ -140,6 +149,8 @@ class RTDEHandler(_Handler):
                     data = sock.recv(65536)
                     if not data:
                         return
+                    while self.em.silent("rtde"):
+                        pass  # pulled meanwhile: these packets arrive once it is plugged back
                     buf += data
                     for msg_type, payload in rtde.split_messages(buf):
                         self.dispatch(msg_type, payload)
@@ -228,6 +239,8 @@ class PrimaryHandler(_Handler):
 
     def handle(self) -> None:
         while not self.em.stopping.is_set():
+            if self.em.silent("primary"):
+                continue
             with self.ctl.lock:
                 msg = primary.state_message(self.ctl)
             try:
@@ -254,7 +267,25 @@ class Emulator:
         self._clients: dict[str, set[socket.socket]] = {k: set() for k in HANDLERS}
         self._clients_lock = threading.Lock()
         self._listen_lock = threading.Lock()
+        self._plugged = threading.Event()  # cleared while the network cable is pulled (pull_cable)
+        self._plugged.set()
 
+    def silent(self, kind: str) -> bool:
+        """Is the cable pulled (for a connection of this kind: the admin port is the emulator's own)? Waits a
+        little first, so a handler polling it does not spin."""
+        if kind == "admin" or self._plugged.is_set():
+            return False
+        self._plugged.wait(0.05)
+        return not self._plugged.is_set()
+
+    def pull_cable(self, pulled: bool) -> bool:
+        """A network cable pulled (or plugged back): from now on no packet goes out or comes in on the robot's
+        ports, and no socket closes; the clients see silence, not a closed connection. Connections opened
+        meanwhile are accepted (by the kernel) and then hear nothing. The program carries on; only its RTDE
+        watchdog, which no longer hears the host, stops it."""
+        (self._plugged.clear if pulled else self._plugged.set)()
+        log.info("network cable %s", "pulled" if pulled else "plugged back")
+        return pulled
     def _track(self, kind: str, sock: socket.socket, add: bool) -> None:
         with self._clients_lock:
             (self._clients[kind].add if add else self._clients[kind].discard)(sock)
@@ -329,6 +360,7 @@ class Emulator:
 
     def stop(self) -> None:
         self.stopping.set()
+        self._plugged.set()
         self._unlisten(list(self._servers))
         self.drop_connections(tuple(HANDLERS))
         for t in self._threads:

@@ -1,0 +1,171 @@
+"""Stops the host did not make, and networks that drop: `cell run` through unmodified ur_rtde against the UR
+controller emulator (issue 25, points 1 and 2).
+
+- A person's Stop or Pause on the teach pendant mid-descent is theirs: the cell pauses with "program stopped
+  on the controller" and the arm stays where it stopped (no rise, no move home) until `cell resume`.
+- A silent cable pull (no packets, no socket closes) or a closed socket, mid-transit and mid-descent: the host
+  neither hangs nor crashes; it pauses with one line within 2 s of the drop, and `cell resume` carries on once
+  the network is back.
+
+ur_rtde fixes the ports: these tests must not run in parallel with other emulator tests."""
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+pytest.importorskip("rtde_control")
+pytest.importorskip("mujoco")
+
+from conftest import cell_status, sim_ur_dict, wait_until  # noqa: E402
+from sim_drivers.ur_emulator.testing import EmulatorProcess  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+CELL = [sys.executable, "-m", "cell.cli"]
+# s from the drop to the pause in the cell's log: the issue's bound. The driver's share is its staleness
+# limit (drivers.ur_connection.STALE_S, 0.5 s) or a call's deadline (CALL_TIMEOUT_S, 1 s).
+PAUSE_WITHIN_S = 2.0
+
+
+class Cell:
+    """`cell run` on the emulator, and what the tests ask of it."""
+
+    def __init__(self, tmp_path: Path, em: EmulatorProcess, cfg: Path, data: Path):
+        self.em, self.data, self.log = em, data, data / "logs" / "cell.jsonl"
+        self.out = tmp_path / "cell.out"
+        with open(self.out, "w") as out:
+            self.proc = subprocess.Popen(CELL + ["run", "--config", str(cfg), "--data", str(data)], stdout=out,
+                                         stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+        self.seen = 0  # log lines read so far
+
+    def events(self) -> list[dict]:
+        lines = self.log.read_text().splitlines() if self.log.exists() else []
+        return [json.loads(line) for line in lines if line.strip()]
+
+    def picks(self) -> int:
+        return (cell_status(self.data) or {}).get("picks", 0)
+
+    def wait_for_motion(self, descent: bool, timeout: float = 120.0) -> dict:
+        """Emulator status the moment a descent (the fast RTDE watchdog is set) or a transit (a move under
+        the idle watchdog, high above the bins) is under way."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            assert self.proc.poll() is None, self.output()
+            st = self.em.admin("status")
+            fast = (st["watchdog_hz"] or 0) >= 5.0
+            if st["motion"] in ("movel", "movej") and fast == descent and (descent or st["tcp"][2] > 0.2):
+                return st
+            time.sleep(0.02)  # not faster: the emulator's status takes its lock, which its RTDE threads need
+        raise AssertionError(f"no {'descent' if descent else 'transit'} in {timeout} s")
+
+    def pause_after(self, t_event: float, timeout: float = 30.0) -> dict:
+        """The first `state: paused` event logged after wall time t_event."""
+        def paused():
+            return next((e for e in self.events() if e["event"] == "state" and e["state"] == "paused"
+                         and e["t"] >= t_event - 0.01), None)
+        try:
+            return wait_until(paused, timeout, "the pause")
+        except AssertionError:
+            raise AssertionError(f"no pause in {timeout} s; the cell's last events: {self.events()[-5:]}; its output: "
+                                 f"{self.output()}") from None
+
+    def resume(self) -> None:
+        out = subprocess.run(CELL + ["resume", "--data", str(self.data)], capture_output=True, text=True, timeout=90,
+                             cwd=ROOT)
+        assert out.returncode == 0, out.stdout + out.stderr
+
+    def running_again(self, timeout: float = 120.0) -> None:
+        n = self.picks()
+        wait_until(lambda: (s := cell_status(self.data)) and s["state"] == "running" and s["picks"] > n, timeout,
+                   "a pick after the resume")
+
+    def output(self) -> str:
+        return self.out.read_text()[-3000:]
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            subprocess.run(CELL + ["stop", "--data", str(self.data)], capture_output=True, timeout=60, cwd=ROOT)
+            try:
+                self.proc.wait(60)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+@pytest.fixture(scope="module")
+def cell(tmp_path_factory):
+    """One cell for the module's tests (each leaves it running again): a start costs ~30 s on 2 cores."""
+    tmp_path = tmp_path_factory.mktemp("cell")
+    data = tmp_path / "data"
+    cfg = tmp_path / "sim_ur.yaml"
+    cfg.write_text(yaml.safe_dump(sim_ur_dict(data, protective_stop_holdoff_s=1.0)))
+    with EmulatorProcess(cfg, world="bins", time_scale=2.0, log=tmp_path / "emulator.log",
+                         extra=["--log-level", "info"]) as em:
+        c = Cell(tmp_path, em, cfg, data)
+        try:
+            wait_until(lambda: (cell_status(data) or {}).get("picks", 0) >= 1, 180, "the first pick")
+            yield c
+        finally:
+            c.stop()
+            em.admin("cable", pulled=False)
+    assert c.proc.returncode == 0, c.output()
+
+
+def still(em, seconds: float) -> tuple[np.ndarray, dict]:
+    """The arm's joints now and `seconds` later (they must not have moved), and the last status."""
+    q0 = np.asarray(em.admin("status")["q"])
+    time.sleep(seconds)
+    st = em.admin("status")
+    np.testing.assert_allclose(st["q"], q0, atol=1e-6, err_msg="the arm moved while the cell was paused")
+    return q0, st
+
+
+@pytest.mark.parametrize("button", ["stop", "pause"])
+def test_a_pendant_stop_or_pause_mid_descent_pauses_the_cell_and_the_arm_stays(cell, button):
+    em = cell.em
+    cell.wait_for_motion(descent=True)
+    t = time.time()
+    assert em.admin("pendant", button=button)["result"] == f"program {'stopped' if button == 'stop' else 'paused'}"
+    e = cell.pause_after(t)
+    assert e["reason"].startswith("program stopped on the controller") and "\n" not in e["reason"], e["reason"]
+    braked = em.admin("status")
+    time.sleep(0.5)  # the arm brakes to a standstill (at most ~0.1 s at the descent's speed)
+    q, st = still(em, 3.0)  # no rise, no move home, no restarted program
+    assert st["tcp"][2] < braked["tcp"][2] + 1e-4
+    # Nothing restarted the program: a Stop ended it; a paused one waits for Play, or the descent's RTDE
+    # watchdog (which the host no longer kicks) has ended it
+    assert not st["program"] or (button == "pause" and st["paused"]), st["messages"]
+    assert sum("started" in m for m in st["messages"]) == sum("started" in m for m in braked["messages"])
+    assert not any(e["event"] == "recover" for e in cell.events())
+    cell.resume()  # a person decides: the program starts again, the cell carries on
+    cell.running_again()
+    assert any(e["event"] == "recover" for e in cell.events())
+
+
+@pytest.mark.parametrize("how", ["silent pull", "closed socket"])
+@pytest.mark.parametrize("when", ["transit", "descent"])
+def test_a_network_drop_pauses_the_cell_within_2_s_with_one_line(cell, how, when):
+    em = cell.em
+    cell.wait_for_motion(descent=when == "descent")
+    t = time.time()
+    if how == "silent pull":
+        em.admin("cable", pulled=True)
+    else:
+        em.admin("drop_connections", outage=3.0)  # sockets closed, the ports refuse for 3 s
+    e = cell.pause_after(t)
+    late = e["t"] - t
+    assert e["reason"].startswith("connection lost") and "\n" not in e["reason"], e["reason"]
+    assert late <= PAUSE_WITHIN_S, f"paused {late:.2f} s after the drop: {e['reason']}"
+    assert cell.proc.poll() is None, cell.output()  # neither crashed nor hung: it answers
+    assert (cell_status(cell.data) or {}).get("state") == "paused"
+    time.sleep(1.0)
+    if how == "silent pull":
+        em.admin("cable", pulled=False)
+    time.sleep(3.0)  # the outage ends
+    cell.resume()
+    cell.running_again()
