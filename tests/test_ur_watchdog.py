@@ -197,11 +197,12 @@ def above(x, y, z):
 def test_the_watchdog_stops_the_program_only_when_it_is_not_kicked(ready, emu):
     a, _ = ready
     a.move_to(above(0.45, 0.1, 0.25), 0.5, 2.0)  # the script runs
-    ctl = a.connection.control
-    assert ctl.setWatchdog(20.0)
+    c = a.connection
+    ctl = c.control
+    assert c.call("setWatchdog", ctl.setWatchdog, 20.0)  # through the driver's calls, which note its silences
     t_end = time.monotonic() + 0.5
     while time.monotonic() < t_end:  # kicked at 100 Hz: the program keeps running
-        ctl.kickWatchdog()
+        c.call("kickWatchdog", ctl.kickWatchdog)
         time.sleep(0.01)
     assert ctl.isProgramRunning()
     t0 = time.monotonic()
@@ -210,7 +211,7 @@ def test_the_watchdog_stops_the_program_only_when_it_is_not_kicked(ready, emu):
         time.sleep(0.002)
     assert time.monotonic() - t0 < 0.05 + 0.05  # 1/20 s, plus RTDE packages
     assert any("RTDE watchdog" in m for m in emu.admin("status")["messages"])
-    a.move_to(above(0.45, 0.1, 0.2), 0.5, 2.0)  # the next motion starts the script again
+    a.move_to(above(0.45, 0.1, 0.2), 0.5, 2.0)  # its own silence stopped it: the next motion starts the script again
 
 
 def test_a_descent_relaxes_the_watchdog_when_it_ends(ready, cfg):
