@@ -489,11 +489,6 @@ class Daemon:
     def _attempt(self) -> None:
         try:
             rec = self._timed_attempt()
-        except (OSError, sqlite3.OperationalError) as exc:  # the loop's own bookkeeping on a full disk
-            if not is_disk_full(exc):
-                raise
-            self._disk_full = str(exc)
-            return
         except EndOfRecording as exc:  # a replayed cell has nothing more to do
             self.log("end_of_recording", error=str(exc))
             self._stop_requested = True
@@ -537,6 +532,12 @@ class Daemon:
         except DriverError as exc:
             self._park()
             self._set_state(DaemonState.PAUSED, f"driver error: {type(exc).__name__}: {exc}")
+            return
+        # After the drivers' errors: Disconnected is a ConnectionError, an OSError, and must not be taken for a disk's.
+        except (OSError, sqlite3.OperationalError) as exc:  # the loop's own bookkeeping on a full disk
+            if not is_disk_full(exc):
+                raise
+            self._disk_full = str(exc)
             return
         self._program_stops = 0
         if rec is not None:

@@ -468,7 +468,7 @@ class URConnection:
         if self.control is not None and not self.control.isConnected():
             dropped = True
         if dropped:
-            self.resync()
+            self.resync(retries=0)  # one look (about a second at most): the cell pauses rather than waits
 
     def lost_since(self) -> float | None:
         """Seconds since the receive stream last brought a new package, if that is longer than STALE_S or the
@@ -488,17 +488,19 @@ class URConnection:
         self._io_dirty = False
         self._worker = _Worker()
 
-    def resync(self) -> None:
+    def resync(self, retries: int | None = None) -> None:
         """Reopen the interfaces once the controller answers again (a plain TCP probe of its ports comes
         first). ur_rtde 1.6.5 cannot safely reuse a receive or control interface whose reconnect failed
         part-way (the heap ends up corrupted), so those are rebuilt; the IO interface is reconnected in
         place instead, since discarding it while its socket is dead aborts the process (its destructor
         sends a pause on that socket and throws)."""
         if self.lost is not None:
-            self._abandon_interfaces()
+            self._abandon_interfaces()  # a call may still be blocked in them: new ones, on a new worker
+            self.lost = None
         self._io_dirty = self.io is not None or self._io_dirty
         last = None
-        for attempt in range(self.retries + 1):
+        retries = self.retries if retries is None else retries
+        for attempt in range(retries + 1):
             if self._reachable():
                 try:
                     if self.io is not None:
@@ -518,10 +520,11 @@ class URConnection:
                 except Exception as exc:  # ur_rtde raises RuntimeError for refused connections
                     last = exc
             else:
-                last = "its ports refuse connections"
-            time.sleep(min(self.backoff * 2 ** attempt, 5.0))
-        raise ArmUnreachable(f"UR controller at {self.host}: lost the connection and could not reconnect "
-                           f"after {self.retries + 1} tries ({last})")
+                last = "its ports refuse connections or say nothing"
+            if attempt < retries:
+                time.sleep(min(self.backoff * 2 ** attempt, 5.0))
+        self.lost = f"UR controller at {self.host}: lost the connection and could not reconnect ({last})"
+        raise ArmUnreachable(f"{self.lost} after {retries + 1} tries")
 
     def _reachable(self) -> bool:
         """The controller answers: its ports accept, and its dashboard says its welcome (behind a silent network
