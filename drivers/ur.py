@@ -216,9 +216,13 @@ class URArm(Arm):
         """Raise if the controller has gone quiet or the program is no longer ours to run: paused, lost."""
         c = self._conn
         since = c.lost_since()
-        if since is not None:
-            c.lost = c.lost or (f"{what}: the UR controller at {c.host} sent nothing for {since:.1f} s (network down "
-                                "or cable pulled?); the arm is left to its watchdog and travel limit")
+        if since is not None or not c.control.isConnected():
+            # No command now (ur_rtde would reconnect from inside it and block): the arm is the controller's. The
+            # interfaces count as lost: ur_rtde's own threads may be reconnecting them, and disconnecting one then
+            # crashes the process (seen: SIGSEGV), so resync() leaves them be and opens new ones.
+            gap = f"sent nothing for {since:.1f} s" if since is not None else "dropped the control connection"
+            c.lost = c.lost or (f"{what}: the UR controller at {c.host} {gap} (network down or cable pulled?); the arm "
+                                "is left to its watchdog and travel limit")
             raise ArmUnreachable(c.lost)
         if c.paused():
             raise self._stopped_by_other(f"{what}: the program was paused on the controller mid-motion "
