@@ -93,8 +93,16 @@ def test_a_protective_stop_the_receive_interface_shows_late_is_not_a_program_sto
     from drivers.ur import STOP_SETTLE_S, URArm
 
     class Connection:
+        ended_by_host = True  # this host's silence tripped its watchdog (see the next test for the other case)
+
         def __init__(self, shows_after):
             self.t0, self.shows_after = time.monotonic(), shows_after
+
+        def program_running(self):
+            return False
+
+        def silence(self):
+            return "this host's longest silence was 5 ms, its RTDE watchdog allows 50 ms"
 
         def stopped(self):
             return self.shows_after is not None and time.monotonic() - self.t0 >= self.shows_after
@@ -110,3 +118,50 @@ def test_a_protective_stop_the_receive_interface_shows_late_is_not_a_program_sto
     err = arm._program_ended("moveL: the control script stopped mid-move")
     assert type(err) is ProgramStopped and "control script stopped" in str(err)
     assert time.monotonic() - t0 >= STOP_SETTLE_S
+    # The host kicked its watchdog in time: the program was ended by someone else (the pendant's Stop): not a
+    # program stop to ride out, and nothing restarts it until recover()
+    from drivers.base import StoppedOnController
+    arm._conn.ended_by_host, arm._foreign_stop = False, None
+    err = arm._program_ended("moveL: the control script stopped mid-move")
+    assert type(err) is StoppedOnController and str(err).startswith("program stopped on the controller")
+    assert arm._foreign_stop == str(err)
+
+
+def test_a_program_stopped_on_the_controller_pauses_the_cell_where_the_arm_is_until_resume(tmp_path):
+    """A person's Stop or Pause (drivers.base.StoppedOnController): no restart, no park (no motion at all: a
+    park would rise and go home), one line; `cell resume` recovers and the cell carries on."""
+    from drivers.base import StoppedOnController
+
+    cfg = load_config(write_config(tmp_path, instant_dict(tmp_path / "data")))
+    hw = build_hardware(cfg)
+    descend, left, recovers, moves = hw.arm.descend_until_contact, {"n": 0}, [], []
+
+    def stopped(*a, **k):
+        if left["n"] > 0:
+            left["n"] -= 1
+            raise StoppedOnController("program stopped on the controller: descend_until_contact: stopped on the "
+                                      "pendant (test)")
+        return descend(*a, **k)
+    hw.arm.descend_until_contact = stopped
+    recover = hw.arm.recover
+    hw.arm.recover = lambda: (recovers.append(time.time()), recover())[1]
+    for name in ("move_to", "move_joints", "move_to_while"):
+        real = getattr(hw.arm, name)
+        setattr(hw.arm, name, lambda *a, _real=real, **k: (moves.append(time.time()), _real(*a, **k))[1])
+    d = Daemon(cfg, hardware=hw, status_stream=open(os.devnull, "w"))
+    t = threading.Thread(target=d.run, daemon=True)
+    t.start()
+    try:
+        _wait(lambda: _status(d).get("picks", 0) >= 2, "first picks")
+        left["n"] = 1
+        s = _wait(lambda: (s := _status(d)).get("state") == "paused" and s, "the pause")
+        assert s["reason"].startswith("program stopped on the controller") and "\n" not in s["reason"]
+        n_moves = len(moves)
+        time.sleep(0.5)
+        assert len(moves) == n_moves and recovers == []  # the arm stays where the person stopped it
+        request(d.data_dir, "resume")
+        n = _status(d)["picks"]
+        _wait(lambda: _status(d).get("picks", 0) >= n + 2, "picks after the resume")
+        assert len(recovers) == 1
+    finally:
+        _stop(d, t)
