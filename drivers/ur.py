@@ -478,7 +478,7 @@ class URArm(Arm):
             if not c.program_running():
                 raise self._program_ended("descend_until_contact: the control script stopped as the descent ended")
         if c.program_running():  # a stop while braking ended the program, and its watchdog: the result stands
-            c.call("setWatchdog", ctl.setWatchdog, IDLE_WATCHDOG_HZ)
+            self._command("descend_until_contact", "setWatchdog", ctl.setWatchdog, IDLE_WATCHDOG_HZ)
         vacuum = gripper.vacuum_level() if gripper is not None else 0.0
         back = 0.0
         if reason == StopReason.VACUUM_SEAL and latency > 0:
