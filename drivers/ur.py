@@ -35,6 +35,13 @@ and time out by scaled time (a move at 30 % gets 1/0.3 as long); a scaling of 0 
 arm) is refused before a motion starts, and a motion stuck at 0 for STALLED_S ends with a timeout (a
 descent returns reason TIMEOUT, so the poke is stored, never dropped).
 
+Whose stop it was: a program that ended is restarted by the next motion only when this host's own silence
+tripped its watchdog (URConnection records the gaps between its commands, `host_went_silent`). Any other stop
+(the pendant's Stop, the dashboard, another client, a runtime error) or a Pause raises `StoppedOnController`,
+and every motion refuses with it until `recover()` (a person's `cell resume`): the arm stays where it stopped.
+A controller gone quiet (the receive stream stale, a command past its deadline) raises `ArmUnreachable`, and no
+further command is sent (no stopJ either): the watchdog and the travel limit hold the arm.
+
 A protective stop makes every motion fail with `ProtectiveStop` until
 `recover()` waits out the controller's hold-off, unlocks it on the dashboard and re-uploads the control
 script (a protective stop ends the script).
