@@ -3,8 +3,7 @@ controller emulator (issue 25, points 1 and 2).
 
 - A person's Stop or Pause on the teach pendant mid-descent is theirs: the cell pauses with "program stopped
   on the controller" and the arm stays where it stopped (no rise, no move home) until `cell resume`.
-- A silent cable pull (no packets, no socket closes) or a closed socket, mid-transit and mid-descent: the host
-  neither hangs nor crashes; it pauses with one line within 2 s of the drop, and nothing moves the arm.
+- Networks that drop: tests/test_ur_network_drop.py, on these helpers.
 
 ur_rtde fixes the ports: these tests must not run in parallel with other emulator tests."""
 
@@ -26,9 +25,6 @@ from sim_drivers.ur_emulator.testing import EmulatorProcess  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 CELL = [sys.executable, "-m", "cell.cli"]
-# s from the drop to the pause in the cell's log: the issue's bound. The driver's share is its staleness
-# limit (drivers.ur_connection.STALE_S, 0.5 s) or a call's deadline (CALL_TIMEOUT_S, 1 s).
-PAUSE_WITHIN_S = 2.0
 
 
 class Cell:
@@ -124,18 +120,6 @@ def cell(tmp_path_factory):
     assert c.proc.returncode == 0, c.output()
 
 
-@pytest.fixture()
-def lone_cell(tmp_path):
-    """A cell of its own for one network drop: the drop is the end of it (see the network test)."""
-    c = _start(tmp_path)
-    try:
-        yield c
-    finally:
-        c.em.admin("cable", pulled=False)
-        c.stop()
-        c.em.stop()
-
-
 def still(em, seconds: float) -> tuple[np.ndarray, dict]:
     """The arm's joints now and `seconds` later (they must not have moved), and the last status."""
     q0 = np.asarray(em.admin("status")["q"])
@@ -165,28 +149,3 @@ def test_a_pendant_stop_or_pause_mid_descent_pauses_the_cell_and_the_arm_stays(c
     cell.resume()  # a person decides: the program starts again, the cell carries on
     cell.running_again()
     assert any(e["event"] == "recover" for e in cell.events())
-
-
-@pytest.mark.parametrize("how", ["silent pull", "closed socket"])
-@pytest.mark.parametrize("when", ["transit", "descent"])
-def test_a_network_drop_pauses_the_cell_within_2_s_with_one_line(lone_cell, how, when):
-    """The drop's outcome on the host only, the network left down: once it returns, ur_rtde 1.6.5's own threads
-    reconnect the interfaces it had, which has crashed the host process (SIGSEGV) here; see the report."""
-    cell, em = lone_cell, lone_cell.em
-    cell.wait_for_motion(descent=when == "descent")
-    t = time.time()
-    if how == "silent pull":
-        em.admin("cable", pulled=True)
-    else:
-        em.admin("drop_connections", outage=30.0)  # sockets closed, the ports refusing for the rest of the test
-    e = cell.pause_after(t)
-    late = e["t"] - t
-    assert e["reason"].startswith("connection lost") and "\n" not in e["reason"], e["reason"]
-    assert late <= PAUSE_WITHIN_S, f"paused {late:.2f} s after the drop: {e['reason']}"
-    # The controller carries on the move it had (a transit moveL ends at its target; a descent's watchdog, no
-    # longer kicked, has stopped it); then nothing moves the arm: the host sends nothing
-    wait_until(lambda: em.admin("status")["motion"] is None, 30, "the arm at rest")
-    _, st = still(em, 2.0)
-    assert st["safety_mode"] == 1, st["messages"]
-    assert cell.proc.poll() is None, cell.output()  # neither crashed nor hung: it answers
-    assert (cell_status(cell.data) or {}).get("state") == "paused"
