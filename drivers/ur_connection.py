@@ -55,6 +55,7 @@ POWER_STEP_S = 30.0  # s to wait for power on -> IDLE and brake release -> RUNNI
 CALL_TIMEOUT_S = 1.0
 UPLOAD_TIMEOUT_S = 6.0
 PROBE_TIMEOUT_S = 1.0  # s a port probe waits for the dashboard's welcome line
+RESYNC_WITHIN_S = 1.5  # s a motion or a reading waits for a dropped controller to answer again before it fails
 # A silence of this fraction of the watchdog's period counts as this host's: packages also wait in the network and
 # in the controller's input queue (an emulator on a loaded machine trips on a 30-50 ms host gap at 60 ms), and a
 # gap that long is far outside a healthy host's cycle (2-4 ms). Longer gaps than this are the host's doing.
@@ -468,7 +469,7 @@ class URConnection:
         if self.control is not None and not self.control.isConnected():
             dropped = True
         if dropped:
-            self.resync(retries=0)  # one look (about a second at most): the cell pauses rather than waits
+            self.resync(within=RESYNC_WITHIN_S)  # a short outage is ridden out; a longer one pauses the cell
 
     def lost_since(self) -> float | None:
         """Seconds since the receive stream last brought a new package, if that is longer than STALE_S or the
@@ -488,7 +489,7 @@ class URConnection:
         self._io_dirty = False
         self._worker = _Worker()
 
-    def resync(self, retries: int | None = None) -> None:
+    def resync(self, within: float | None = None) -> None:
         """Reopen the interfaces once the controller answers again (a plain TCP probe of its ports comes
         first). ur_rtde 1.6.5 cannot safely reuse a receive or control interface whose reconnect failed
         part-way (the heap ends up corrupted), so those are rebuilt; the IO interface is reconnected in
@@ -499,8 +500,11 @@ class URConnection:
             self.lost = None
         self._io_dirty = self.io is not None or self._io_dirty
         last = None
-        retries = self.retries if retries is None else retries
-        for attempt in range(retries + 1):
+        deadline = None if within is None else time.monotonic() + within
+        retries = self.retries if within is None else 1 << 30  # with a deadline: as many as fit in it
+        attempt = -1
+        while attempt < retries:
+            attempt += 1
             if self._reachable():
                 try:
                     if self.io is not None:
@@ -521,10 +525,15 @@ class URConnection:
                     last = exc
             else:
                 last = "its ports refuse connections or say nothing"
+            pause = min(self.backoff * 2 ** attempt, 5.0)
+            if deadline is not None:
+                pause = min(pause / 2, deadline - time.monotonic())
+                if pause <= 0:
+                    break
             if attempt < retries:
-                time.sleep(min(self.backoff * 2 ** attempt, 5.0))
+                time.sleep(pause)
         self.lost = f"UR controller at {self.host}: lost the connection and could not reconnect ({last})"
-        raise ArmUnreachable(f"{self.lost} after {retries + 1} tries")
+        raise ArmUnreachable(f"{self.lost} after {attempt + 1} tries")
 
     def _reachable(self) -> bool:
         """The controller answers: its ports accept, and its dashboard says its welcome (behind a silent network
