@@ -223,7 +223,7 @@ class URConnection:
         self.lost: str | None = None  # why the connection counts as lost (a call was abandoned), until resync()
         self._abandoned: list = []  # interfaces a blocked call still uses: never touched or freed again
         self.watchdog_period: float | None = None  # 1/f of the RTDE watchdog this host set on the running program
-        self.last_sent, self.missed_kick = time.monotonic(), False
+        self.last_sent, self.missed_kick, self.last_gap = time.monotonic(), False, 0.0
         self.ended_by_host: bool | None = None  # whose stop ended the program: see program_running()
         self.longest_gap = 0.0  # s: this host's longest silence since it last set the watchdog
 
@@ -630,9 +630,10 @@ class URConnection:
         finished, result = self._worker.run(fn, args, timeout)
         end = time.monotonic()
         if finished and result[0] and result[1] is not False:  # a package went out as it returned
-            self.longest_gap = max(self.longest_gap, end - self.last_sent)
-            if self.watchdog_period is not None and end - self.last_sent > SILENCE_SHARE * self.watchdog_period:
-                self.missed_kick = True  # this host was silent longer than its own watchdog allows
+            self.last_gap = end - self.last_sent
+            self.longest_gap = max(self.longest_gap, self.last_gap)
+            self.missed_kick = (self.watchdog_period is not None
+                                and self.last_gap > SILENCE_SHARE * self.watchdog_period)  # the gap just before
             self.last_sent = end
         elif self.control is not None:  # nothing went out; an ended program: whose stop, decided by the silence
             with contextlib.suppress(Exception):  # up to this call's start (its wait was the controller's)
@@ -650,9 +651,10 @@ class URConnection:
         return result
 
     def host_went_silent(self, at: float | None = None) -> bool:
-        """Did this host, since the program started, leave a longer gap between its commands than the RTDE
-        watchdog it set allows (counting the silence up to now)? Then a program that ended was ended by that
-        watchdog, the host's own doing; otherwise something else stopped it."""
+        """Was this host's latest silence (the gap before its last command, or the one since, up to `at` or
+        now) longer than SILENCE_SHARE of the RTDE watchdog it set? Then a program found ended was ended by that
+        watchdog, the host's own doing; otherwise something else stopped it. Only the latest gap counts: a
+        hiccup earlier in the motion must not turn a person's Stop into the host's."""
         if self.watchdog_period is None:
             return False
         silent = (time.monotonic() if at is None else at) - self.last_sent

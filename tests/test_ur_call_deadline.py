@@ -57,8 +57,8 @@ def test_a_gap_between_commands_longer_than_the_watchdog_allows_is_the_hosts_sil
     time.sleep(0.05 * SILENCE_SHARE + 0.02)  # at least this long: a gap past the share of the period
     conn.call("kickWatchdog", lambda: True)
     assert conn.missed_kick and conn.host_went_silent()
-    conn.call("setWatchdog", lambda hz: True, 20.0)  # a new bound starts a new record
-    assert not conn.missed_kick
+    conn.call("kickWatchdog", lambda: True)  # kicked in time again: only the latest gap counts
+    assert not conn.missed_kick and not conn.host_went_silent()
 
 
 def test_whose_stop_it_was_is_decided_at_the_first_look_that_finds_the_program_ended(conn):
