@@ -145,7 +145,7 @@ def test_a_pendant_stop_or_pause_mid_descent_pauses_the_cell_and_the_arm_stays(c
     # watchdog (which the host no longer kicks) has ended it
     assert not st["program"] or (button == "pause" and st["paused"]), st["messages"]
     assert sum("started" in m for m in st["messages"]) == sum("started" in m for m in braked["messages"])
-    assert not any(e["event"] == "recover" for e in cell.events())
+    assert not any(e["event"] == "recover" and e["t"] >= t for e in cell.events())
     cell.resume()  # a person decides: the program starts again, the cell carries on
     cell.running_again()
-    assert any(e["event"] == "recover" for e in cell.events())
+    assert any(e["event"] == "recover" and e["t"] >= t for e in cell.events())
