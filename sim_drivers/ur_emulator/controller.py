@@ -29,7 +29,7 @@ import numpy as np
 
 from kinematics import matrix_to_rotvec
 from sim_drivers.ur_emulator.arm import EmulatedArm
-from sim_drivers.ur_emulator.motion import MotionError
+from sim_drivers.ur_emulator.motion import PROGRAM_STOP_DECELERATION, MotionError
 from sim_drivers.ur_emulator.protocol import INPUTS
 
 log = logging.getLogger("ur_emulator")
@@ -46,10 +46,6 @@ GRAVITY = 9.81
 SAFETY_NAMES = {1: "NORMAL", 2: "REDUCED", 3: "PROTECTIVE_STOP", 4: "RECOVERY", 5: "SAFEGUARD_STOP",
                 6: "SYSTEM_EMERGENCY_STOP", 7: "ROBOT_EMERGENCY_STOP", 8: "VIOLATION", 9: "FAULT"}
 RUNTIME_STOPPED, RUNTIME_PLAYING, RUNTIME_PAUSED = 1, 2, 4
-# rad/s^2 of the leading joint when a program stops or pauses mid-motion (the watchdog, the pendant). UR does not
-# publish it; a halted program stops "very sudden[ly]" (Universal_Robots_Client_Library PR #490: without a stopj
-# first), so a real arm brakes at least this hard; a test's bound that holds here holds there.
-PROGRAM_STOP_DECELERATION = 10.0
 _MODE_NAMES = {v: k for k, v in ROBOT_MODE.items()}
 FORCE_NOISE_N = 0.5  # N, std of the TCP force reading per axis and sample
 TRACKING_LAG_S = 0.004  # s the actual joints run behind their target while moving (a couple of control cycles)

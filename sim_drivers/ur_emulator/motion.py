@@ -17,6 +17,11 @@ import numpy as np
 
 from kinematics import IKError, matrix_to_rotvec, rotvec_to_matrix
 
+# rad/s^2 of the leading joint when a program stops or pauses mid-motion (the watchdog, the pendant). UR does not
+# publish it; a halted program stops "very sudden[ly]" (Universal_Robots_Client_Library PR #490: without a stopj
+# first), so a real arm brakes at least this hard; a test's bound that holds here holds there.
+PROGRAM_STOP_DECELERATION = 10.0
+
 ROT_RADIUS = 0.1  # m: a rotation of 1 rad counts as this much tool travel when a move only turns
 
 

@@ -31,7 +31,6 @@ import time
 import numpy as np
 
 from kinematics import matrix_to_rotvec, pose_from_xyz_rotvec
-from sim_drivers.ur_emulator.controller import PROGRAM_STOP_DECELERATION  # noqa: F401  (tests read it here)
 from sim_drivers.ur_emulator.motion import JointMove, LinearMove, MotionError, SpeedJ, SpeedL, StopJ, StopL, UntilContact
 
 log = logging.getLogger("ur_emulator")

@@ -136,16 +136,16 @@ def test_a_program_stopped_on_the_controller_pauses_the_cell_where_the_arm_is_un
     t = threading.Thread(target=d.run, daemon=True)
     t.start()
     try:
-        _wait(lambda: _status(d).get("picks", 0) >= 2, "first picks")
+        wait_for(lambda: daemon_status(d.data_dir).get("picks", 0) >= 2, what="first picks")
         left["n"] = 1
-        s = _wait(lambda: (s := _status(d)).get("state") == "paused" and s, "the pause")
+        s = wait_for(lambda: (s := daemon_status(d.data_dir)).get("state") == "paused" and s, what="the pause")
         assert s["reason"].startswith("program stopped on the controller") and "\n" not in s["reason"]
         n_moves = len(moves)
         time.sleep(0.5)
         assert len(moves) == n_moves and recovers == []  # the arm stays where the person stopped it
         request(d.data_dir, "resume")
-        n = _status(d)["picks"]
-        _wait(lambda: _status(d).get("picks", 0) >= n + 2, "picks after the resume")
+        n = daemon_status(d.data_dir)["picks"]
+        wait_for(lambda: daemon_status(d.data_dir).get("picks", 0) >= n + 2, what="picks after the resume")
         assert len(recovers) == 1
     finally:
         _stop(d, t)

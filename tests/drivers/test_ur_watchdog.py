@@ -19,7 +19,7 @@ from drivers.base import DriverError, StopReason  # noqa: E402
 from drivers.ur import build_ur, descent_watchdog_hz  # noqa: E402
 from kinematics import load_robot, pose_from_xyz_rpy  # noqa: E402
 from sim_drivers.ur_emulator.arm import K_SOFT  # noqa: E402
-from sim_drivers.ur_emulator.script import PROGRAM_STOP_DECELERATION  # noqa: E402
+from sim_drivers.ur_emulator.motion import PROGRAM_STOP_DECELERATION  # noqa: E402
 
 BOX = {"name": "box1", "center": [0.45, -0.2], "size": [0.10, 0.10, 0.05]}
 TOP = 0.05
