@@ -77,7 +77,7 @@ def test_a_circle_between_modules_is_named(tmp_path):
     assert "import circle between modules: store.a, store.b (each reaches the others)" in found, found
 
 
-def test_a_package_and_its_own_subpackage_may_use_each_other(tmp_path):
+def test_a_package_may_import_its_own_subpackage_both_ways(tmp_path):
     found = tree(tmp_path, {"cell/cli/util.py": "x = 1\n", "cell/control.py": "from cell.cli.util import x\n"})
     assert not any("circle" in v for v in found), found
     assert any("runtime module cell.control imports cell.cli.util" in v for v in found), found  # the runtime rule still holds

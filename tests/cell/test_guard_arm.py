@@ -98,7 +98,7 @@ def guarded(instant_config):
     return SafeArm(rec, SafetyLimits(instant_config), robot), rec, instant_config
 
 
-def test_joint_moves_are_checked_for_acceleration_wrist_turn_limits_and_tool_speed(guarded):
+def test_joint_moves_are_checked_against_each_arm_limit(guarded):
     arm, rec, cfg = guarded
     s = cfg.safety
     home = np.asarray(cfg.arm.home_q, float)

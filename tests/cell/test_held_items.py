@@ -63,7 +63,7 @@ def test_a_driver_error_mid_carry_puts_the_item_down_over_a_bin(loop):
     assert put and put[-1]["bin"] == loop.state.place_bin
 
 
-def test_an_arm_that_cannot_move_keeps_the_vacuum_on_and_says_so(loop):
+def test_an_arm_that_cannot_move_keeps_holding_the_item(loop):
     world = loop.hw.arm.world
     state = fail_mid_carry(loop, fail_after_half=True, fail_every_move_after=True)
     poke_until_the_fault(loop, state)

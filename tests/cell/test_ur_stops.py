@@ -129,7 +129,7 @@ def still(em, seconds: float) -> tuple[np.ndarray, dict]:
 
 
 @pytest.mark.parametrize("button", ["stop", "pause"])
-def test_a_pendant_stop_or_pause_mid_descent_pauses_the_cell_and_the_arm_stays(cell, button):
+def test_a_pendant_stop_or_pause_mid_descent_pauses_the_cell_where_the_arm_is(cell, button):
     em = cell.em
     cell.wait_for_motion(descent=True)
     t = time.time()

@@ -26,7 +26,7 @@ def conn():
     return c
 
 
-def test_a_call_that_blocks_is_abandoned_at_its_deadline_and_later_calls_are_skipped(conn):
+def test_a_call_that_blocks_past_its_deadline_loses_the_connection(conn):
     release = threading.Event()
     t0 = time.monotonic()
     with pytest.raises(ArmUnreachable, match="stopJ blocked for more than 0.2 s"):

@@ -25,7 +25,7 @@ def cfg_path(tmp_path_factory):
 cfg, emu = emulator_fixtures(time_scale=2.0)
 
 
-def test_an_inverted_valve_and_switch_read_as_configured(emu, cfg):
+def test_inverted_io_polarity_reads_as_configured(emu, cfg):
     arm, grip = build_ur(cfg.arm, cfg.gripper, cfg.robot.tool_offset)
     arm.connect()
     try:

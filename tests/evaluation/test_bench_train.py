@@ -14,7 +14,7 @@ QUICK = dict(image_size=32, epochs=3, batch_size=16, num_workers=0, min_train=8,
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
-def test_the_recipe_table_reports_each_runs_validation_figures_and_time_to_its_kept_epoch(tmp_path):
+def test_the_recipe_table_reports_each_runs_figures(tmp_path):
     store = synthetic_store(tmp_path / "pokes", 60, 32, 5)
     val_n = set()
     for name, extra in (("r2", {}), ("log", {"var_target": "log_r2", "patience": 1})):

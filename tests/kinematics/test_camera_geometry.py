@@ -113,7 +113,7 @@ def test_project_behind_camera_is_nan():
     np.testing.assert_allclose(uv[1], [322.1, 241.7])
 
 
-def test_an_sdk_model_enum_and_list_coeffs_are_normalised():
+def test_sdk_distortion_values_are_normalised():
     sdk_model = SimpleNamespace(name="inverse_brown_conrady")  # e.g. pyrealsense2's rs.distortion member
     cam = Intrinsics(1280, 720, 900.0, 901.0, 640.5, 360.5, sdk_model, [0.1, 0, 0, 0, 0])
     assert (cam.model, cam.coeffs) == ("inverse_brown_conrady", (0.1, 0.0, 0.0, 0.0, 0.0))

@@ -53,7 +53,7 @@ def test_without_masked_depths_there_are_no_masked_rows():
     assert not [k for k in rows if k.endswith("_masked") or k.startswith("prior_")]
 
 
-def test_the_prior_alone_is_the_footprint_minimum_and_the_median_where_the_disc_is_holes():
+def test_the_prior_alone_is_the_footprint_minimum_with_the_median_as_fallback():
     d = np.full((16, 16), 0.9, np.float32)
     d[8, 9] = 0.8  # one pixel right of g
     s = Split([d], np.array([[8.0, 8.0]]), np.array([0.8]), fx=np.array([160.0]))  # the disc: r = 160 * 0.017 / 0.9 = 3 px

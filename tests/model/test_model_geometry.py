@@ -53,7 +53,7 @@ def test_a_pixel_between_the_bins_has_no_bound():
     assert m["wall"] == pytest.approx(-0.03, abs=1e-6)  # the rim point is 3 cm from either bin
 
 
-def test_a_turned_bin_and_a_tilted_camera():
+def test_geometry_holds_for_a_turned_bin_under_a_tilted_camera():
     """A yawed bin's footprint and an oblique camera: the floor depth is where the ray meets z = floor."""
     a = math.radians(20)
     Rx = np.array([[1, 0, 0], [0, -math.cos(a), -math.sin(a)], [0, math.sin(a), -math.cos(a)]])  # tilted 20 degrees about x
@@ -69,7 +69,7 @@ def test_a_turned_bin_and_a_tilted_camera():
     assert m["wall"] == pytest.approx(0.1, abs=1e-6)
 
 
-def test_the_grid_of_a_resized_frame_and_of_a_crop():
+def test_the_geometry_grid_follows_resizes_and_crops():
     u, v = native_grid(64, 64, (128, 128))
     assert float(u[0, 0, 0]) == pytest.approx(0.5) and float(v[0, 63, 0]) == pytest.approx(126.5)
     u, v = native_grid(4, 4, origin=[[10, 20], [0, 5]])
@@ -88,7 +88,7 @@ def test_readings_the_geometry_rules_out_become_holes():
     assert torch.isnan(holes).all()
 
 
-def test_the_meta_round_trips_and_bad_meta_is_named():
+def test_geometry_meta_reads_back_or_names_the_fault():
     back = CellGeometry.from_meta(GEOM.to_meta())
     assert back.bins == GEOM.bins and np.allclose(back.T_base_cam, T_DOWN) and back.max_item_height is None
     with pytest.raises(GeometryError, match="bins.A"):

@@ -57,7 +57,7 @@ def test_mdbp_adds_lambda_v_times_jv():
         dbp_loss("l2", z_hat, v_hat, z, y, 1.0)
 
 
-def test_log_r2_jv_has_its_fixed_point_at_the_true_variance_and_ignores_the_tails():
+def test_log_r2_jv_converges_to_the_true_variance_despite_outliers():
     """J_V on log r^2: the value and gradient by hand, the minimiser over Gaussian residuals is sigma^2 (the
     chi-square bias corrected), and one huge residual moves it far less than it moves the r^2 target's."""
     z_hat, z = T([0.3]), T([0.0])

@@ -26,7 +26,7 @@ def geometry_net(size: int = 32, **kw) -> torch.nn.Module:
     return build_network("small", depth_ref=0.85, geometry=synthetic_geometry(size).to_meta(), camera=cam, **kw).eval()
 
 
-def test_a_mirror_reading_is_a_hole_for_the_network_and_its_prior():
+def test_a_mirror_reading_is_a_hole_for_everything_the_network_reads():
     net = geometry_net(plausibility=True, prior="cup_min_residual", prior_fx_px=1.05 * 32)
     rgb = torch.randint(0, 255, (1, 3, 32, 32), dtype=torch.uint8)
     depth = torch.full((1, 1, 32, 32), 0.85)
@@ -56,7 +56,7 @@ def test_near_readings_above_the_tallest_item_are_holes_too():
     assert torch.isfinite(out).tolist() == [[[[True, True, False, False]]]]
 
 
-def test_geometry_channels_enter_the_encoder_and_flip_with_the_image():
+def test_geometry_channels_follow_the_image_into_the_encoder():
     net = geometry_net(geometry_channels=True)
     assert net.depth_encoder.body.conv1.weight.shape[1] == 2 + GEOMETRY_CHANNELS
     m = net.maps(32, 32, "cpu")
@@ -109,7 +109,7 @@ def test_training_on_a_store_with_geometry_keeps_it_in_the_model(stores, tmp_pat
     assert any("plausibility mask and geometry channels from the cell's geometry" in m for m in said)
 
 
-def test_training_on_a_store_without_geometry_says_so_once_and_trains(stores, tmp_path):
+def test_a_store_without_geometry_trains_with_one_notice(stores, tmp_path):
     said = []
     res = train(stores[0], TrainConfig(**QUICK, geometry_channels=True), tmp_path / "run", registry=False,
                 progress=False, log=said.append)
@@ -119,7 +119,7 @@ def test_training_on_a_store_without_geometry_says_so_once_and_trains(stores, tm
     assert sum("no cell geometry" in m for m in said) == 1
 
 
-def test_stores_of_two_geometries_train_without_it_and_say_why(stores, tmp_path):
+def test_stores_of_two_geometries_train_without_geometry_with_a_reason(stores, tmp_path):
     from store import Store
 
     other = synthetic_store(tmp_path / "other", 20, 32, 4)

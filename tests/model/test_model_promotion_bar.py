@@ -39,7 +39,7 @@ def test_a_model_the_sensor_beats_is_registered_but_not_promoted(tmp_path):
     assert reg.register(f, {}, _metrics(29.0, 28.0), [], promote="always")["promoted"]  # an operator's choice stands
 
 
-def test_the_bar_is_the_best_baseline_on_validation_and_the_model_on_the_same_pokes():
+def test_the_bar_compares_model_and_best_baseline_on_the_same_validation_pokes():
     rng = np.random.default_rng(0)
 
     def split(n):
@@ -57,7 +57,7 @@ def test_the_bar_is_the_best_baseline_on_validation_and_the_model_on_the_same_po
     assert validation_baseline(train, Split([], np.zeros((0, 2)), np.zeros(0), fx=np.zeros(0)), np.zeros(0)) == {}
 
 
-def test_training_records_the_bar_and_keeps_a_model_worse_than_the_sensor(tmp_path):
+def test_a_model_worse_than_the_sensor_is_registered_not_promoted(tmp_path):
     from model.config import TrainConfig
     from model.train import train
 
@@ -71,7 +71,7 @@ def test_training_records_the_bar_and_keeps_a_model_worse_than_the_sensor(tmp_pa
     assert "does not beat the best sensor baseline" in res["reason"]
 
 
-def test_the_daemons_log_and_status_say_why_a_model_was_not_promoted(tmp_path, monkeypatch):
+def test_the_daemon_reports_why_a_model_was_not_promoted(tmp_path, monkeypatch):
     from cell.config import load_config
     from cell.retrain import RetrainScheduler
     from conftest import META, frame

@@ -179,7 +179,7 @@ def test_the_model_kept_is_the_best_validation_epochs(store, tmp_path, monkeypat
     assert "restored_epoch" not in res["metrics"]  # (the scores ran out: the real evaluation's RMSE)
 
 
-def test_patience_stops_on_a_plateau_and_keeps_the_best_epoch(store, tmp_path, monkeypatch):
+def test_patience_ends_a_plateaued_run_at_its_best_epoch(store, tmp_path, monkeypatch):
     """patience 2: validation RMSE 30, 20, 25, 21, ... stops after epoch 4 (two evaluations without a new
     best) of 8, a finished run (model.pt, status trained) with epoch 2's weights; patience 0 runs all epochs."""
     import model.train as mt
