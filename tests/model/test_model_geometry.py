@@ -69,7 +69,7 @@ def test_geometry_holds_for_a_turned_bin_under_a_tilted_camera():
     assert m["wall"] == pytest.approx(0.1, abs=1e-6)
 
 
-def test_the_geometry_grid_follows_resizes_and_crops():
+def test_the_geometry_grid_follows_every_resize_or_crop():
     u, v = native_grid(64, 64, (128, 128))
     assert float(u[0, 0, 0]) == pytest.approx(0.5) and float(v[0, 63, 0]) == pytest.approx(126.5)
     u, v = native_grid(4, 4, origin=[[10, 20], [0, 5]])

@@ -39,7 +39,7 @@ def test_a_model_the_sensor_beats_is_registered_but_not_promoted(tmp_path):
     assert reg.register(f, {}, _metrics(29.0, 28.0), [], promote="always")["promoted"]  # an operator's choice stands
 
 
-def test_the_bar_compares_model_and_best_baseline_on_the_same_validation_pokes():
+def test_the_bar_is_judged_on_the_models_own_validation_pokes():
     rng = np.random.default_rng(0)
 
     def split(n):
