@@ -116,3 +116,10 @@ def test_every_bench_script_is_a_thin_entry_point_into_evaluation():
         assert module.startswith("cell.evaluation."), (path.name, module)
         body = ast.parse((ROOT / (module.replace(".", "/") + ".py")).read_text()).body
         assert any(isinstance(n, ast.FunctionDef) and n.name == "main" for n in body), module
+
+
+def test_the_drawing_in_docs_is_the_one_the_code_gives():
+    """docs/imports.md is generated: a stale drawing (a module moved, a violation fixed) fails here, naming the fix."""
+    g = ig.scan(ROOT)
+    want = ig.markdown(g, ig.violations(g))
+    assert (ROOT / ig.OUT).read_text(encoding="utf-8") == want, "docs/imports.md is stale: run python scripts/import_graph.py"
