@@ -141,7 +141,7 @@ def test_freedrive_teach_writes_the_corners_the_arm_was_pushed_to(emu, ur_cfg, m
 
 
 def test_teach_mode_alone_lets_a_push_move_the_arm(emu, ur_cfg):
-    from drivers.base import DriverError
+    from drivers.base import DriverError, StoppedOnController
     from drivers.ur import URArm
 
     cfg = load_config(ur_cfg)
@@ -164,7 +164,10 @@ def test_teach_mode_alone_lets_a_push_move_the_arm(emu, ur_cfg):
         assert any("cannot follow a trajectory in teach mode" in m for m in st["messages"])
         assert st["teach_mode"] is False  # the runtime error ended the program, and teach mode with it
         arm.end_teach_mode()  # nothing to end: no program
-        arm.move_to(up, 0.1, 0.5)  # the next motion starts the program again and moves
+        with pytest.raises(StoppedOnController):  # a program the host's watchdog did not stop is a person's to restart
+            arm.move_to(up, 0.1, 0.5)
+        arm.recover()  # `cell resume`: the program starts again, and the next motion moves
+        arm.move_to(up, 0.1, 0.5)
         assert arm.tcp_pose()[2, 3] == pytest.approx(up[2, 3], abs=1e-3)
     finally:
         arm.close()
