@@ -73,7 +73,7 @@ empty_bin:  # when the pick bin is empty
 retrain:
   every: 500
 
-# The benchmark's recipe (cell/benchmark.py PRESETS["standard"], docs/model-recipe.md), so that the model the
+# The benchmark's recipe (cell/evaluation/benchmark.py PRESETS["standard"], docs/model-recipe.md), so that the model the
 # daemon promotes is the one the benchmark measures: 10 epochs decaying to 5 % of lr, the last kept, J_V on
 # log r^2, Z_hat a residual over the cup-footprint minimum (cup_diameter: the gripper's). One thread on a 2-core
 # cell: about 1 minute per 1,000 pokes per epoch, so ~12 minutes at 2,000 pokes, against ~80 minutes of poking

@@ -157,7 +157,7 @@ def test_retrain_every_takes_a_number_only(tmp_path, capsys, value, got):
 
 
 @pytest.mark.parametrize("old, new, field", [
-    ("epochs: 20", "epochs: true", "training.epochs"),  # the training section inside a cell config
+    ("epochs: 10", "epochs: true", "training.epochs"),  # the training section inside a cell config
     ("max_speed: 1.0", "max_speed: false", "safety.max_speed"),
     ("size: [0.30, 0.34, 0.12]", "size: [0.30, true, 0.12]", "bins.pick.size.1"),
     ("fx: 135.0", "fx: '135'", "camera.intrinsics.fx"),
