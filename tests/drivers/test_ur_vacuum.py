@@ -181,5 +181,5 @@ def test_a_ur_poke_waits_for_the_seal_then_checks_its_blown_off_release(loop, ur
     gripper.vacuum_on()
     emu.admin("vacuum_switch", stuck="high")
     with pytest.raises(VacuumFault, match="still reads"):
-        loop._release()
+        loop._release("B")
     emu.admin("vacuum_switch", stuck=None)
