@@ -280,3 +280,32 @@ def make_poke(episode=0, seed=0, **kw):
                   force=3.5, vacuum=0.9, reason="vacuum_seal", gt_z_cam=0.79, gt_depth=depth + 0.01,
                   gt_seg=np.full(depth.shape, 2, np.int16), extra={"item": "cup"}, time=1234.5)
     return Poke(**{**fields, **kw})
+
+
+class Recorder:
+    """Wraps an arm and records which commands reached it."""
+
+    def __init__(self, arm):
+        self.arm, self.calls = arm, []
+
+    def __getattr__(self, name):
+        attr = getattr(self.arm, name)
+        if name in ("move_to", "move_joints", "descend_until_contact"):
+            def record(*a, **k):
+                self.calls.append(name)
+                return attr(*a, **k)
+            return record
+        return attr
+
+
+@pytest.fixture
+def guarded(instant_config):
+    """SafeArm over an instant cell's arm, the Recorder of what reached it, and the config."""
+    from cell.safety import SafeArm, SafetyLimits
+    from kinematics import build_robot
+    from sim_drivers.build import build_instant_cell
+
+    robot = build_robot(instant_config.robot)
+    _, arm, _, _ = build_instant_cell(instant_config, robot)
+    rec = Recorder(arm)
+    return SafeArm(rec, SafetyLimits(instant_config), robot), rec, instant_config

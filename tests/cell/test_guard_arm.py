@@ -7,11 +7,10 @@ import numpy as np
 import pytest
 
 from cell.config import load_config
-from cell.safety import SafeArm, SafetyLimits, check_config, joint_move_tool_speed, tool_down_angle
+from cell.safety import check_config, joint_move_tool_speed, tool_down_angle
 from conftest import ROOT, sim_dict, write_config
 from drivers.base import SafetyViolation
 from kinematics import build_robot
-from sim_drivers.build import build_instant_cell
 
 OLD_HOME_Q = [2.8409, -1.6955, 1.9129, -1.7882, -1.5708, 1.2701]  # the templates' home before: tool turned a half turn
 
@@ -74,28 +73,6 @@ def test_a_wrist_3_turn_beyond_the_limit_is_refused(tmp_path):
 def test_a_held_item_needs_room_under_the_travel_height(tmp_path):
     problems = problems_of(tmp_path, lambda d: d["gripper"].__setitem__("max_item_height", 0.1))  # clearance 0.08
     assert any(p.startswith("safety.clearance: ") and "gripper.max_item_height" in p for p in problems), problems
-
-
-class Recorder:
-    def __init__(self, arm):
-        self.arm, self.calls = arm, []
-
-    def __getattr__(self, name):
-        attr = getattr(self.arm, name)
-        if name == "move_joints":
-            def record(*a, **k):
-                self.calls.append(a)
-                return attr(*a, **k)
-            return record
-        return attr
-
-
-@pytest.fixture
-def guarded(instant_config):
-    robot = build_robot(instant_config.robot)
-    _, arm, _, _ = build_instant_cell(instant_config, robot)
-    rec = Recorder(arm)
-    return SafeArm(rec, SafetyLimits(instant_config), robot), rec, instant_config
 
 
 def test_joint_moves_are_checked_against_each_arm_limit(guarded):

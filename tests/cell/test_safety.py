@@ -5,35 +5,10 @@ import pytest
 
 from cell.config import load_config
 from cell.loop import TOOL_DOWN
-from cell.safety import SafeArm, SafetyLimits, check_config
+from cell.safety import check_config
 from conftest import sim_dict, write_config
 from drivers.base import SafetyViolation
 from kinematics import build_robot
-from sim_drivers.build import build_instant_cell
-
-
-class Recorder:
-    """Wraps an arm and records which commands reached it."""
-
-    def __init__(self, arm):
-        self.arm, self.calls = arm, []
-
-    def __getattr__(self, name):
-        attr = getattr(self.arm, name)
-        if name in ("move_to", "move_joints", "descend_until_contact"):
-            def record(*a, **k):
-                self.calls.append(name)
-                return attr(*a, **k)
-            return record
-        return attr
-
-
-@pytest.fixture
-def guarded(instant_config):
-    robot = build_robot(instant_config.robot)
-    cam, arm, grip, _ = build_instant_cell(instant_config, robot)
-    rec = Recorder(arm)
-    return SafeArm(rec, SafetyLimits(instant_config), robot), rec, instant_config
 
 
 def pose(x, y, z):
