@@ -13,7 +13,8 @@ Where the splits carry their plausibility-masked depths (`split_from_records(...
 has a `_masked` twin fitted the same way on them, and `prior_cup_min` (and `_bc`) is the prior alone, untrained:
 what a `cup_min_residual` network predicts before training (model/prior.py's footprint minimum of the masked
 depth at g, the image's masked median where the disc is all holes, bounded as the network bounds it);
-`prior_cup_world` (and `_bc`) the same for `cup_world_residual` (the cup's footprint in the base frame).
+`prior_cup_world` (and `_bc`) the same for `cup_world_residual` (the cup's footprint in the base frame), and
+`prior_cup_cross` (and `_bc`) for `cup_cross_residual` (the mean of the stops consistent with a contact seen at g).
 `best_baseline` chooses among every row, the constant included.
 """
 
@@ -43,6 +44,7 @@ class Split:
     episodes: np.ndarray | None = None  # (N,) episode labels, for the cluster bootstrap (model.stats)
     masked: list[np.ndarray] | None = None  # `depths` with the readings the cell's geometry rules out as NaN
     world: np.ndarray | None = None  # (N,) the base-frame footprint prior at g on the masked depths (`world_prior_at_points`)
+    cross: np.ndarray | None = None  # (N,) the crossings' mean there (`world_prior_at_points(..., reading="cross")`)
 
 
 def split_from_records(records: list[dict], geometry=None, margin: float = DEFAULT_MARGIN,
@@ -58,10 +60,13 @@ def split_from_records(records: list[dict], geometry=None, margin: float = DEFAU
     episodes = [episode_ids.setdefault((r["root"], int(r["episode"])), len(episode_ids)) for r in records]
     depths = [load_frame(r)[1] for r in records]
     masked = None if geometry is None else masked_depths(geometry, records, depths, margin)
+    world = cross = None
+    if geometry is not None:
+        world, cross = world_prior_at_points(geometry, records, masked, cup_radius, readings=("visible", "cross"))
     return Split(depths, np.array([(r["g_u"], r["g_v"]) for r in records], np.float64).reshape(-1, 2),
                  np.array([r["z_cam"] for r in records], np.float64),
                  fx=np.array([fx_by_store[r["root"]][int(r["id"])] for r in records], np.float64), episodes=np.array(episodes),
-                 masked=masked, world=None if geometry is None else world_prior_at_points(geometry, records, masked, cup_radius))
+                 masked=masked, world=world, cross=cross)
 
 
 def _valid(depth: np.ndarray) -> np.ndarray:
@@ -172,7 +177,7 @@ def sensor_baselines(train: Split, test: Split, sigmas=GF_SIGMAS_PX, cup_diamete
     Rows: sls_raw; sls_bc, sls_bc_median; sls_gf, sls_gf_bc, sls_gf_bc_median (each its own width, with
     `sigma_px`, `sigma_grid_px` and `at_grid_edge`); const_mean; sls_image_median(_bc); and, when both
     splits carry fx, sls_cup_min, sls_cup_p10, sls_cup_median, each also with _bc (mean bias). Where both splits
-    carry masked depths, each sls_ row again on them as sls_..._masked, and prior_cup_min(_bc) and prior_cup_world(_bc)
+    carry masked depths, each sls_ row again on them as sls_..._masked, and prior_cup_min(_bc), prior_cup_world(_bc) and prior_cup_cross(_bc)
     (the module's doc)."""
     rows = _sensor_rows(train, test, sigmas, cup_diameter, with_pred)
     if train.masked is not None and test.masked is not None:
@@ -202,18 +207,20 @@ def prior_at_points(split: Split, cup_diameter: float = CUP_DIAMETER_M, clip: fl
 
 
 def world_prior_at_points(geometry, records: list[dict], depths: list[np.ndarray], cup_radius: float = CUP_DIAMETER_M / 2,
-                          clip: float = 0.5) -> np.ndarray:
+                          clip: float = 0.5, readings=("visible",)):
     """What an untrained `cup_world_residual` network predicts at each record's grasp pixel (its native frame,
     `depths` as given: the masked ones for the fair row): model/prior.py's base-frame footprint at g, the image's
-    valid median where it has no reading, bounded to that median +- `clip` m as the network bounds it."""
+    valid median where it has no reading, bounded to that median +- `clip` m as the network bounds it. `readings`
+    ("visible" that, "cross" an untrained `cup_cross_residual`'s: world_crossings' mean, the visible point's reading
+    where it has none): one array for one reading, a tuple for several."""
     import torch
 
     from model.geometry import frame_maps, record_poses
-    from model.prior import WORLD_MARGIN, bins_extent, world_footprint
+    from model.prior import WORLD_MARGIN, bins_extent, world_crossings, world_footprint
 
     poses = record_poses(sorted({r["root"] for r in records}))
     extent = bins_extent(geometry.bins.values(), WORLD_MARGIN)
-    out = np.full(len(records), np.nan)
+    out = {k: np.full(len(records), np.nan) for k in readings}
     maps: dict = {}
     for i, (r, depth) in enumerate(zip(records, depths, strict=True)):
         ok = _valid(depth)
@@ -226,17 +233,24 @@ def world_prior_at_points(geometry, records: list[dict], depths: list[np.ndarray
         m = maps[key]
         ref = float(np.median(depth[ok]))
         d = torch.from_numpy(np.asarray(depth, np.float32))[None, None]
-        p = world_footprint(d, m["ray_x"][None, None], m["ray_y"][None, None], T, cup_radius, extent, torch.tensor([ref]))
+        args = (d, m["ray_x"][None, None], m["ray_y"][None, None], T, cup_radius, extent, torch.tensor([ref]))
+        p = world_footprint(*args)
+        if "cross" in readings:
+            mean = world_crossings(*args)[1]
+            cross = torch.where(torch.isfinite(mean), mean, p)
         c, row = _pixel(r["g_u"], r["g_v"], depth.shape[1], depth.shape[0])
-        val = float(p[0, 0, row, c])
-        out[i] = min(max(val, ref - clip), ref + clip) if np.isfinite(val) else ref
-    return out
+        for k in readings:
+            val = float((p if k == "visible" else cross)[0, 0, row, c])
+            out[k][i] = min(max(val, ref - clip), ref + clip) if np.isfinite(val) else ref
+    return out[readings[0]] if len(readings) == 1 else tuple(out[k] for k in readings)
 
 
 def _prior_rows(train: Split, test: Split, cup_diameter: float, with_pred: bool) -> dict[str, dict]:
     priors = [("prior_cup_min", prior_at_points(train, cup_diameter), prior_at_points(test, cup_diameter))]
     if train.world is not None and test.world is not None:
         priors.append(("prior_cup_world", train.world, test.world))
+    if train.cross is not None and test.cross is not None:
+        priors.append(("prior_cup_cross", train.cross, test.cross))
     rows = {}
     for name, tr, te in priors:
         rows.update(_prior_pair(name, tr, te, train, test, cup_diameter, with_pred))

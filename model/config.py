@@ -89,10 +89,12 @@ class TrainConfig:
     # The sensor depth's minimum over the cup's footprint (model/prior.py) as two more input channels, or as
     # the base the network predicts a residual over; cup_world_residual: the residual over the cup's footprint in
     # the base frame (the highest sensed point within the cup's radius of the visible point; needs the stores'
-    # cell_geometry). Needs use_depth.
-    prior: Literal["none", "cup_min_channel", "cup_min_residual", "cup_world_residual"] = "none"
+    # cell_geometry); cup_cross_residual: the residual over the mean of the stops consistent with a contact seen at
+    # the pixel (model/prior.py world_crossings: where the rim caught a taller neighbour, the pixel does not see where
+    # the cup was), the nearest of them and cup_world_residual's reading as two more inputs. Needs use_depth.
+    prior: Literal["none", "cup_min_channel", "cup_min_residual", "cup_world_residual", "cup_cross_residual"] = "none"
     cup_diameter: _bounded(float, gt=0, le=0.2) = 0.034  # m: the prior's cup (the cell's gripper.cup_diameter)
-    # m: with cup_world_residual, the prior at the cup's radius +- prior_band as two more inputs (0: none): whether
+    # m: with a base-frame prior, the prior at the cup's radius +- prior_band as two more inputs (0: none): whether
     # the rim catches an edge near it is uncertain by about a pixel's footprint (docs/model-recipe.md)
     prior_band: _bounded(float, ge=0, le=0.05) = 0.0
     # What calibration knows (model/geometry.py, from the stores' meta `cell_geometry`; a store without it trains
@@ -119,8 +121,9 @@ class TrainConfig:
             ("device", self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"),
              "auto, cpu, cuda or cuda:N"),
             ("prior", self.prior == "none" or self.use_depth, "none with use_depth: false (the prior is made of sensor depth)"),
-            ("prior_band", not self.prior_band or (self.prior == "cup_world_residual" and self.prior_band < self.cup_diameter / 2),
-             "0 unless prior is cup_world_residual, and under the cup's radius"),
+            ("prior_band", not self.prior_band or (self.prior in ("cup_world_residual", "cup_cross_residual")
+                                                   and self.prior_band < self.cup_diameter / 2),
+             "0 unless prior is cup_world_residual or cup_cross_residual, and under the cup's radius"),
         ]
         return [f"training.{name}: must be {want} (got {getattr(self, name)!r})"
                 for name, ok, want in checks if not ok]

@@ -42,7 +42,7 @@ from torchvision.models.detection.backbone_utils import BackboneWithFPN
 from torchvision.models.resnet import BasicBlock, conv1x1
 
 from model.geometry import CellGeometry, geometry_maps, native_grid, plausible
-from model.prior import PRIORS, WORLD_MARGIN, WORLD_PRIORS, bins_extent, footprint_min, world_footprint
+from model.prior import PRIORS, WORLD_MARGIN, WORLD_PRIORS, bins_extent, footprint_min, world_crossings, world_footprint
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -70,7 +70,7 @@ class NetConfig:
     depth_ref: float = 1.0  # m: reference when no sensor depth is used or available
     var_eps: float = 1e-6  # in units of depth_scale^2
     input_skip: bool = True  # the normalised inputs (RGB, depth, validity) also enter the full-resolution convs
-    prior: str = "none"  # none | cup_min_channel | cup_min_residual | cup_world_residual (model/prior.py)
+    prior: str = "none"  # none | cup_min_channel | cup_min_residual | cup_world_residual | cup_cross_residual (model/prior.py)
     prior_fx_px: float = 0.0  # focal length (px) at the input resolution; needed by a prior
     cup_radius: float = 0.017  # m: half the suction cup's diameter
     # m: with a world prior, the prior at the cup's radius +- prior_band as two more depth channels (their offsets
@@ -180,6 +180,7 @@ class DbPNet(nn.Module):
         depth_channels = 4 if cfg.prior == "cup_min_channel" else 2  # (depth, valid) [+ (prior, valid)]
         depth_channels += GEOMETRY_CHANNELS if cfg.geometry_channels else 0
         depth_channels += 2 if cfg.prior_band else 0
+        depth_channels += 2 if cfg.prior == "cup_cross_residual" else 0
         self.geom = CellGeometry.from_meta(cfg.geometry) if cfg.geometry else None
         self._maps_cache: dict = {}
         self.rgb_encoder = make_encoder(cfg.backbone, 3)
@@ -190,7 +191,7 @@ class DbPNet(nn.Module):
         self.head_z = nn.Conv2d(c, 1, 1)
         self.head_v = nn.Conv2d(c, 1, 1)
         # a residual over the prior starts at zero: the untrained network predicts the prior itself
-        if cfg.prior in ("cup_min_residual", "cup_world_residual"):
+        if cfg.prior in ("cup_min_residual", *WORLD_PRIORS):
             nn.init.zeros_(self.head_z.weight)
         else:
             nn.init.normal_(self.head_z.weight, std=1e-3)
@@ -250,10 +251,24 @@ class DbPNet(nn.Module):
         depth's minimum over the cup's image disc, or (`cup_world_residual`) the highest sensed point within the
         cup's radius in the base frame."""
         if self.cfg.prior in WORLD_PRIORS:
-            m = self.maps(depth.shape[-2], depth.shape[-1], depth.device, origin, flip)
-            extent = bins_extent(self.geom.bins.values(), WORLD_MARGIN)
-            return world_footprint(depth, m["ray_x"], m["ray_y"], self.geom.T_base_cam, radius or self.cfg.cup_radius, extent, ref)
+            return world_footprint(*self._world_args(depth, ref, origin, flip, radius))
         return footprint_min(depth, self.cfg.prior_fx_px, self.cfg.cup_radius, fallback_z=ref)
+
+    def _world_args(self, depth, ref, origin, flip, radius=None) -> tuple:
+        m = self.maps(depth.shape[-2], depth.shape[-1], depth.device, origin, flip)
+        extent = bins_extent(self.geom.bins.values(), WORLD_MARGIN)
+        return depth, m["ray_x"], m["ray_y"], self.geom.T_base_cam, radius or self.cfg.cup_radius, extent, ref
+
+    def cross_maps(self, depth: torch.Tensor, ref: torch.Tensor, origin: torch.Tensor | None = None,
+                   flip: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(base, [nearest - base, visible-point reading - base]) for `cup_cross_residual`: the mean of the stops
+        consistent with a contact seen at each pixel (model/prior.py world_crossings), the visible point's reading
+        where none is, and the two other readings' offsets from it (NaN where a reading has none)."""
+        args = self._world_args(depth, ref, origin, flip)
+        vis = world_footprint(*args)
+        near, mean = world_crossings(*args)
+        base = torch.where(torch.isfinite(mean), mean, vis)
+        return base, [near - base, vis - base]
 
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor | None = None, ref: torch.Tensor | None = None,
                 origin: torch.Tensor | None = None, flip: torch.Tensor | None = None):
@@ -285,7 +300,13 @@ class DbPNet(nn.Module):
             dn = dn.clamp(-DEPTH_CLIP, DEPTH_CLIP)  # spurious far readings (reflections) stay bounded
             chans = [dn, valid.to(dn.dtype)]
             if self.cfg.prior != "none":
-                p = self.prior_map(d, ref, origin, flip)
+                if self.cfg.prior == "cup_cross_residual":
+                    p, offsets = self.cross_maps(d, ref, origin, flip)
+                    vis = p + offsets[1]
+                    for q in offsets:
+                        chans.append(torch.where(torch.isfinite(q), q / self.cfg.depth_scale, 0.0).clamp(-DEPTH_CLIP, DEPTH_CLIP))
+                else:
+                    p = vis = self.prior_map(d, ref, origin, flip)
                 p_ok = torch.isfinite(p)
                 if self.cfg.prior == "cup_min_channel":
                     pn = torch.where(p_ok, (p - ref.view(b, 1, 1, 1)) / self.cfg.depth_scale, 0.0)
@@ -295,8 +316,8 @@ class DbPNet(nn.Module):
                     base = torch.where(p_ok, torch.minimum(torch.maximum(p, base - lim), base + lim), base)
                 if self.cfg.prior_band:
                     for r in (self.cfg.cup_radius + self.cfg.prior_band, self.cfg.cup_radius - self.cfg.prior_band):
-                        q = self.prior_map(d, ref, origin, flip, radius=r)
-                        qn = torch.where(torch.isfinite(q) & p_ok, (q - p) / self.cfg.depth_scale, 0.0)
+                        q = self.prior_map(d, ref, origin, flip, radius=r)  # the band around the visible point's reading
+                        qn = torch.where(torch.isfinite(q) & torch.isfinite(vis), (q - vis) / self.cfg.depth_scale, 0.0)
                         chans.append(qn.clamp(-DEPTH_CLIP, DEPTH_CLIP))
             if self.cfg.geometry_channels:
                 m = self.maps(h, w, d.device, origin, flip)

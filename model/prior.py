@@ -33,8 +33,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-PRIORS = ("none", "cup_min_channel", "cup_min_residual", "cup_world_residual")
-WORLD_PRIORS = ("cup_world_residual",)  # need the cell's geometry: the camera's pose and the bins' extent
+PRIORS = ("none", "cup_min_channel", "cup_min_residual", "cup_world_residual", "cup_cross_residual")
+# need the cell's geometry: the camera's pose and the bins' extent. cup_cross_residual: the residual over
+# `world_crossings`' mean, with its nearest and `world_footprint`'s reading as two more inputs
+WORLD_PRIORS = ("cup_world_residual", "cup_cross_residual")  # need the cell's geometry: the camera's pose and the bins' extent
 WORLD_MARGIN = 0.05  # m around the bins' footprints that the base-frame footprint covers: the walls' tops
 MIN_DEPTH_FRACTION = 0.5  # depths below this fraction of the reference count as this fraction (radius bound)
 
@@ -132,6 +134,24 @@ def world_footprint(depth: torch.Tensor, ray_x: torch.Tensor, ray_y: torch.Tenso
         raise ValueError(f"depth must be (B, 1, H, W), got {tuple(depth.shape)}")
     if not cup_radius > 0:
         raise ValueError(f"cup_radius must be > 0 (got {cup_radius})")
+    X, Y, Z, valid, tall, flat, inside, T, (x0, y0, cell, gx, gy) = _height_grid(depth, ray_x, ray_y, T_base_cam, cup_radius,
+                                                                           extent, fallback_z, cell)
+    R, o = T[:3, :3], T[:3, 3]
+    if blur > 0:
+        top = _expected_top(tall, X, Y, Z, valid, x0, y0, cell, gx, gy, blur)
+        inside = torch.isfinite(top)
+    else:
+        top = torch.where(inside, tall.flatten()[flat], -math.inf)
+        top = torch.maximum(top, torch.where(valid, Z, -math.inf))  # its own point, whatever the binning
+    z_cam = R[0, 2] * (X - o[0]) + R[1, 2] * (Y - o[1]) + R[2, 2] * (top - o[2])
+    return torch.where(torch.isfinite(top) & inside, z_cam, torch.nan)
+
+
+
+def _height_grid(depth, ray_x, ray_y, T_base_cam, cup_radius, extent, fallback_z, cell):
+    """Each pixel's visible point (X, Y, Z in the base frame; a hole's at `fallback_z`), and the base-frame x/y grid of
+    the highest valid point per cell dilated by the cup's disc (`tall`, (B,1,gy,gx), -inf where nothing lies within
+    the radius), with each pixel's flat cell index and whether its point lies on the grid."""
     d = depth.float()
     b, _, h, w = d.shape
     dev = d.device
@@ -162,14 +182,7 @@ def world_footprint(depth: torch.Tensor, ray_x: torch.Tensor, ray_y: torch.Tenso
         for dx in range(-k, k + 1):
             if (dx * dx + dy * dy) * cell * cell <= cup_radius * cup_radius and (dx or dy):
                 torch.maximum(tall, padded[:, :, k + dy:k + dy + gy, k + dx:k + dx + gx], out=tall)
-    if blur > 0:
-        top = _expected_top(tall, X, Y, Z, valid, x0, y0, cell, gx, gy, blur)
-        inside = torch.isfinite(top)
-    else:
-        top = torch.where(inside, tall.flatten()[flat], -math.inf)
-        top = torch.maximum(top, torch.where(valid, Z, -math.inf))  # its own point, whatever the binning
-    z_cam = R[0, 2] * (X - o[0]) + R[1, 2] * (Y - o[1]) + R[2, 2] * (top - o[2])
-    return torch.where(torch.isfinite(top) & inside, z_cam, torch.nan)
+    return X, Y, Z, valid, tall, flat, inside, T, (x0, y0, cell, gx, gy)
 
 
 def _expected_top(tall, X, Y, Z, valid, x0, y0, cell, gx, gy, blur):
@@ -194,3 +207,49 @@ def _expected_top(tall, X, Y, Z, valid, x0, y0, cell, gx, gy, blur):
             acc = acc + wgt * h
             wsum += wgt
     return acc / wsum
+
+
+@torch.no_grad()
+def world_crossings(depth: torch.Tensor, ray_x: torch.Tensor, ray_y: torch.Tensor, T_base_cam, cup_radius: float,
+                    extent: tuple[float, float, float, float], fallback_z: torch.Tensor,
+                    cell: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B,1,H,W) sensor depth -> (nearest, mean), each (B,1,H,W) m along the optical axis, NaN where none: the stops
+    consistent with a contact seen at each pixel. The label's pixel is where the tooltip stopped, projected: a cup
+    whose rim caught a taller neighbour stopped above a lower surface, so the pixel's own visible point (what
+    `world_footprint` reads) is not where the cup was. Every base-frame x/y whose stop (the dilated height grid's top)
+    projects onto the pixel is such a contact; the dilated tops are rendered into the image, keeping the nearest
+    (a z-buffer) and the mean over all of them (each x/y cell of the grid one vote: a cell's size in the image barely
+    changes over a bin's depth, so this is about the mean over the consistent stops, the MSE-optimal reading when
+    each is as likely). Holes get their values from the points around them. Arguments as `world_footprint`'s; the
+    input's pixel grid is read off `ray_x`/`ray_y` (linear in the column and row, whichever crop, flip or scale)."""
+    X, Y, Z, valid, tall, _, _, T, (x0, y0, cell, gx, gy) = _height_grid(depth, ray_x, ray_y, T_base_cam, cup_radius,
+                                                                       extent, fallback_z, cell)
+    b, _, h, w = depth.shape
+    dev = tall.device
+    R, o = T[:3, :3], T[:3, 3]
+    rx, ry = ray_x.float().to(dev).expand(b, 1, h, w), ray_y.float().to(dev).expand(b, 1, h, w)
+    # the input's pixel grid: column c has ray_x = ax + c * sx, row r has ray_y = ay + r * sy
+    ax, ay = rx[:, 0, 0, 0], ry[:, 0, 0, 0]
+    sx = (rx[:, 0, 0, -1] - ax) / max(w - 1, 1)
+    sy = (ry[:, 0, -1, 0] - ay) / max(h - 1, 1)
+    xs = x0 + (torch.arange(gx, device=dev, dtype=torch.float32) + 0.5) * cell
+    ys = y0 + (torch.arange(gy, device=dev, dtype=torch.float32) + 0.5) * cell
+    cy, cx = torch.meshgrid(ys, xs, indexing="ij")
+    top = tall[:, 0]  # (B, gy, gx)
+    ok = torch.isfinite(top)
+    px, py, pz = cx - o[0], cy - o[1], top - o[2]  # the camera frame: R^T (p - o)
+    zc = R[0, 2] * px + R[1, 2] * py + R[2, 2] * pz
+    xc = (R[0, 0] * px + R[1, 0] * py + R[2, 0] * pz) / zc
+    yc = (R[0, 1] * px + R[1, 1] * py + R[2, 1] * pz) / zc
+    col = torch.round((xc - ax.view(b, 1, 1)) / sx.view(b, 1, 1))
+    row = torch.round((yc - ay.view(b, 1, 1)) / sy.view(b, 1, 1))
+    ok = ok & (zc > 0) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    idx = (torch.arange(b, device=dev).view(b, 1, 1) * h + row.nan_to_num(0).long().clamp(0, h - 1)) * w + \
+        col.nan_to_num(0).long().clamp(0, w - 1)
+    near = torch.full((b * h * w,), math.inf, device=dev)
+    near.scatter_reduce_(0, idx[ok], zc[ok], reduce="amin")
+    tot = torch.zeros(b * h * w, device=dev).index_add_(0, idx[ok], zc[ok])
+    cnt = torch.zeros(b * h * w, device=dev).index_add_(0, idx[ok], torch.ones_like(zc[ok]))
+    near = torch.where(torch.isfinite(near), near, torch.nan).view(b, 1, h, w)
+    mean = torch.where(cnt > 0, tot / cnt.clamp(min=1), torch.nan).view(b, 1, h, w)
+    return near, mean

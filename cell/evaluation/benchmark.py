@@ -126,6 +126,9 @@ def objective(method: Method, train: dict) -> str:
                    if method.prior == "cup_min_residual" else
                    f"; Z_hat a residual over the cup's footprint in the base frame: the highest sensed point within the "
                    f"cup's radius of the visible point (training.prior = {method.prior}{band})" if method.prior == "cup_world_residual" else
+                   f"; Z_hat a residual over the mean of the stops consistent with a contact seen at g (the cup's footprint "
+                   f"in the base frame rendered into the image), their nearest and the visible point's reading as two more "
+                   f"inputs (training.prior = {method.prior}{band})" if method.prior == "cup_cross_residual" else
                    f"; the cup-footprint minimum as input channels (training.prior = {method.prior})" if method.prior != "none" else "")
 
 

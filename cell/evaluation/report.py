@@ -55,7 +55,9 @@ _FAIR = {**{f"{k}_masked": (f"{g}, plausibility-masked", f"{name} (masked)") for
          "prior_cup_min": ("The prior alone (untrained, masked)", "footprint min"),
          "prior_cup_min_bc": ("The prior alone (untrained, masked)", "footprint min/BC"),
          "prior_cup_world": ("The prior alone (untrained, masked)", "base-frame footprint"),
-         "prior_cup_world_bc": ("The prior alone (untrained, masked)", "base-frame footprint/BC")}
+         "prior_cup_world_bc": ("The prior alone (untrained, masked)", "base-frame footprint/BC"),
+         "prior_cup_cross": ("The prior alone (untrained, masked)", "stops consistent with g (mean)"),
+         "prior_cup_cross_bc": ("The prior alone (untrained, masked)", "stops consistent with g (mean)/BC")}
 _CUT = list(METHODS).index("autoencoder")
 METHODS = dict(list(METHODS.items())[:_CUT] + list(_FAIR.items()) + list(METHODS.items())[_CUT:])
 DATASETS = ("consumer", "adversarial")
