@@ -62,8 +62,9 @@ _CUT = list(METHODS).index("autoencoder")
 METHODS = dict(list(METHODS.items())[:_CUT] + list(_FAIR.items()) + list(METHODS.items())[_CUT:])
 DATASETS = ("consumer", "adversarial")
 PAPER = {"consumer": (13.09, 17.80), "adversarial": (20.05, 145.41)}  # Table I: best DbP RGB-D, best sensor (mm)
-TARGETS = {"adversarial": (0.45, 0.6), "consumer": (0.90, 1.0)}  # ratio at most, interval wholly below
-DISCARD_TARGET = (0.2, 0.15)  # discarding this fraction lowers the RMSE by at least this much, interval above 0
+# issue 24's targets: the ratio at most, its interval wholly below
+TARGETS = {"adversarial": (0.45, 0.55), "consumer": (0.80, 0.90)}
+DISCARD_TARGET = (0.2, 0.2)  # discarding this fraction lowers the RMSE by at least this much, interval above 0
 TOP_LEVEL = ("datasets", "meta", "paired", "discard", "learning_curve", "objectives", "data")
 
 
