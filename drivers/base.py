@@ -11,12 +11,13 @@ from __future__ import annotations
 import abc
 import enum
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from drivers.path import Waypoint
 from kinematics.camera import Intrinsics  # the one camera model: kinematics owns it, frames carry it
 
 
@@ -206,6 +207,22 @@ class Arm(_Device):
         soon and raise nothing. A driver that cannot watch its moves calls it once, after the move."""
         self.move_to(pose, speed, acceleration)
         during()
+
+    def move_path(self, path: Sequence[Waypoint], force_threshold: float | None = None) -> ContactResult | None:
+        """One linear motion through `path` (drivers.path: each waypoint's speed, acceleration and blend radius), the
+        arm not stopping at a blended waypoint; blocks until the last is reached. With `force_threshold`, a last
+        segment straight down is watched as a guarded descent is: a surface met on the way stops it there and its
+        ContactResult is returned (reason FORCE); None when the path ran to its end. A driver that cannot blend
+        (this default) stops at every waypoint: a move_to each, the last straight-down one a descend_until_contact."""
+        for i, w in enumerate(path):
+            start = self.tcp_pose()[:3, 3]
+            drop = start[2] - float(np.asarray(w.pose)[2, 3])
+            down = np.linalg.norm(np.asarray(w.pose)[:2, 3] - start[:2]) < 1e-4 and drop > 1e-4
+            if i == len(path) - 1 and force_threshold is not None and down:
+                result = self.descend_until_contact(w.speed, drop, force_threshold, None)
+                return None if result.reason == StopReason.TRAVEL_LIMIT else result
+            self.move_to(w.pose, w.speed, w.acceleration)
+        return None
 
     @abc.abstractmethod
     def descend_until_contact(self, speed: float, max_travel: float, force_threshold: float,

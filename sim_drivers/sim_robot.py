@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drivers.base import Arm, ContactResult, DriverError, Gripper, ProtectiveStop, SafetyViolation, StopReason
+from drivers.path import BlendedPath, PathError
 from kinematics import IKError, RobotModel
 from kinematics.transforms import matrix_to_rotvec, rotvec_to_matrix
 from sim_drivers.config import SimArmSection, SimGripperSection, SimSection
@@ -345,6 +346,54 @@ class SimArm(Arm):
                 raise SafetyViolation(f"pose {np.round(T[:3, 3], 4).tolist()} is unreachable: {exc}") from None
             self._go(q, max(t0 + done * duration - self.world.time, 0.0))
             during()
+
+    def move_path(self, path, force_threshold: float | None = None) -> ContactResult | None:
+        """The controller's blended path (drivers.path.BlendedPath: a bad blend is refused before anything moves,
+        every waypoint's speed and acceleration within the controller's limits, IK along the whole path), in its
+        simulated time. A last segment straight down with `force_threshold` is a guarded descent: if a surface under
+        the cup stops it before its end, the arm goes to where the straight stretch begins in the path's time to
+        there and descends from there (descend_until_contact: the contact's physics, its label)."""
+        try:
+            bp = BlendedPath(self.robot.fk(self.q), path)
+        except PathError as exc:
+            raise SafetyViolation(str(exc)) from None
+        for i, w in enumerate(path):
+            last_down = i == len(path) - 1 and force_threshold is not None
+            limit = max(self.safety.max_speed, getattr(self.safety, "max_approach_speed", 0.0)) if last_down \
+                else self.safety.max_speed
+            try:
+                self._check_limits(w.speed, w.acceleration, limit)
+            except SafetyViolation as exc:
+                raise SafetyViolation(f"move_path: waypoint {i}: {exc}") from None
+            self._check_workspace(np.asarray(w.pose)[:3, 3])
+        self._motion_allowed()
+        q, qs = self.q, []
+        for s in np.linspace(0.0, bp.length, max(2, int(np.ceil(bp.length / 0.02)) + 1)):
+            T = bp.pose_at_s(s)
+            try:
+                q = self.robot.ik(T, q)
+            except IKError as exc:
+                raise SafetyViolation(f"move_path: the path at {np.round(T[:3, 3], 4).tolist()} is unreachable: {exc}") from None
+            qs.append((s, q))
+        end = np.asarray(path[-1].pose, float)
+        T_d = bp.pose_at_s(bp.s_descent)
+        vertical = np.linalg.norm(T_d[:2, 3] - end[:2, 3]) < 1e-6 and T_d[2, 3] - end[2, 3] > 1e-4
+        if force_threshold is not None and vertical and self._meets_above(T_d, end, force_threshold):
+            s_q = [sq for sq in qs if sq[0] <= bp.s_descent]
+            self._go(self.robot.ik(T_d, s_q[-1][1]), bp.time_at(bp.s_descent))
+            return self.descend_until_contact(path[-1].speed, float(T_d[2, 3] - end[2, 3]), force_threshold, None)
+        self._go(self.robot.ik(end, qs[-1][1]), bp.duration)
+        return None
+
+    def _meets_above(self, T_from: np.ndarray, T_end: np.ndarray, force_threshold: float) -> bool:
+        """Would a descent from T_from (the configured TCP) stop on a surface before T_end's height?"""
+        tip = (T_from @ self.T_tcp_cup)[:3, 3]
+        held = -1 if self.world.held is None else self.world.items[self.world.held[0]].body_id
+        z_hit, _, _ = self.world.cast_down(tip[:2] + self.disc, tip[2], SCENE, held)
+        if not np.isfinite(z_hit).any():
+            return False
+        z_end = tip[2] - (T_from[2, 3] - T_end[2, 3])
+        return float(np.nanmax(z_hit)) - pressed(force_threshold, self.gripper.compression) >= z_end
 
     def move_joints(self, q: np.ndarray, speed: float, acceleration: float) -> None:
         q = np.asarray(q, dtype=float)
