@@ -17,6 +17,7 @@ import numpy as np
 
 from cell.config import Config
 from drivers.base import Arm, ContactResult, Gripper, SafetyViolation
+from drivers.path import BlendedPath, PathError
 
 TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # tool z along -base z: the suction cup points at the floor
 PATH_STEP = 0.01  # m between checked points along a linear move
@@ -250,6 +251,38 @@ class SafeArm(Arm):
         self.limits.check_speed(speed, acceleration, "move_to")
         self.limits.check_segment(self.arm.tcp_pose()[:3, 3], pose[:3, 3], "move_to")
         self.arm.move_to_while(pose, speed, acceleration, during)
+
+    def move_path(self, path, force_threshold: float | None = None) -> ContactResult | None:
+        """A blended path (Arm.move_path), checked whole before the driver sees it: the blends as the controller
+        takes them (drivers.path), every waypoint's speed and acceleration, and the tool's actual path (the blends'
+        curves too) against the workspace, the walls and a held item's clearance, each error naming its waypoint.
+        Only the last waypoint may lie below the bins' rim, straight under the one before it: a guarded descent
+        (`force_threshold` within safety.max_force) at up to safety.max_approach_speed, as approach_until_contact's."""
+        s, path = self.limits.s, list(path)
+        start = self.arm.tcp_pose()
+        try:
+            bp = BlendedPath(start, path)
+        except PathError as exc:
+            raise SafetyViolation(str(exc)) from None
+        rim = self.limits.rim_z
+        for i, w in enumerate(path):
+            end = np.asarray(w.pose, float)[:3, 3]
+            what = f"move_path: waypoint {i} of {len(path)}"
+            if end[2] >= rim:
+                self.limits.check_speed(w.speed, w.acceleration, what)
+                continue
+            before = np.asarray(path[i - 1].pose, float)[:3, 3] if i else start[:3, 3]
+            if i != len(path) - 1 or np.linalg.norm(end[:2] - before[:2]) > 1e-6:
+                raise SafetyViolation(f"{what} at {np.round(end, 3).tolist()} m is below the bins' rim ({rim:.3f} m): only "
+                                      "a path's last waypoint may be, straight under the one before it")
+            if force_threshold is None or not (0 < force_threshold <= s.max_force):
+                raise SafetyViolation(f"{what} goes down into a bin: it must be a guarded descent, force threshold "
+                                      f"{force_threshold} N within (0, {s.max_force}] (safety.max_force)")
+            self.limits.check_speed(w.speed, w.acceleration, what, s.max_approach_speed)
+        segs = bp.segment_of_points()
+        for i in range(len(path)):
+            self.limits.check_points(bp.points[segs == i], f"move_path: on the way to waypoint {i}")
+        return self.arm.move_path(path, force_threshold)
 
     def _is_retreat(self, start: np.ndarray, end: np.ndarray, overshoot: float = 0.02) -> bool:
         ws = self.limits.workspace

@@ -160,6 +160,10 @@ class BlendedPath:
         last = np.nonzero(self._segs == n - 1)[0]
         self.s_descent = float(self.s[last[0]]) if len(last) else 0.0
 
+    def segment_of_points(self) -> np.ndarray:
+        """For each of `points`, the index of the waypoint it is on the way to (a blend's first half: the corner's)."""
+        return self._segs.copy()
+
     def s_at(self, t: float) -> float:
         """Arc length covered `t` s after the start."""
         if t >= self.duration:

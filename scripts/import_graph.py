@@ -35,7 +35,8 @@ RUNTIME = "cell"
 RUNTIME_ENTRY = "cell.daemon"  # what runs a cell: every runtime module is imported by it, directly or not
 ABOVE_RUNTIME = ("cell.cli", "cell.bringup", "cell.evaluation", "cell.tools")  # and their subpackages
 IMPLEMENTATIONS = ("drivers", "sim_drivers")  # driver implementations live here, real and simulated
-RUNTIME_MAY_USE = ("drivers", "drivers.base", "drivers.config", "drivers.registry")  # contracts, sections, kinds
+# contracts (drivers.path: what a blended path of Arm.move_path means), sections, kinds
+RUNTIME_MAY_USE = ("drivers", "drivers.base", "drivers.path", "drivers.config", "drivers.registry")
 MAX_SHARE = 0.25
 OUT = Path("docs") / "imports.md"
 
