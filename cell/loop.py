@@ -23,7 +23,8 @@ from cell.hardware import Hardware
 from cell.labels import LabelModel
 from cell.policy import EmptyBinDetector, Grasp, make_policy
 from cell.safety import TOOL_DOWN, SafeArm, SafetyLimits
-from drivers.base import CameraTimeout, DriverError, Frame, ItemHeld, StopReason, VacuumFault
+from drivers.base import CameraTimeout, ContactResult, DriverError, Frame, ItemHeld, StopReason, VacuumFault
+from drivers.path import Waypoint
 from kinematics import IKError, build_robot, contact_to_pixel
 from kinematics.arm_view import arm_hides_bin
 from store import AsyncWriter, Poke, PokeExtra, Store
@@ -36,6 +37,9 @@ STILL_TIMEOUT = 2.0  # s: an arm still creeping after a blocking move returned i
 AT_CLEAR_RAD = 1e-3  # joint distance under which the arm is already at the camera-clear pose
 REACHED_M = 1e-3  # a move's end is reached within this (a controller stops a fraction of a mm short)
 CARRY_SAMPLES = 11  # poses along a carry checked by the view test before it starts (4 cm apart on 0.4 m)
+# m: the guided approach's path blends at travel height over the target within this (or 45 % of a segment, or 90 % of
+# safety.clearance: the blend's curve stays above the bins' rims), so the arm does not stop there
+PATH_BLEND = 0.05
 
 
 def wait_until_still(arm, sleep: Callable[[float], None] = time.sleep) -> bool:
@@ -490,14 +494,44 @@ class PickLoop:
         return plan_approach(frame, grasp, self.prediction(frame), self.cfg.descent, self.limits.bins[self.state.pick_bin],
                              self.T_base_cam, self.limits.travel_z, self.cfg.gripper.cup_diameter)
 
-    def _fast_approach(self, plan: Approach, name: str):
-        """The guided approach's fast part: a guarded descent at descent.approach.speed from travel height to the
-        stand-off (SafeArm.approach_until_contact; the seal is not watched, the force is). Ending at the stand-off
-        the cup is in free air: a seal read there pauses the cell. A contact on the way is an overshoot (the
-        surface was above the stand-off): its label stands, and it is counted, logged and recorded."""
+    def _path_approach(self, plan: Approach, name: str) -> ContactResult:
+        """The guided approach in one motion (SafeArm.move_path): from where the arm is (over the place bin after a
+        carry, the camera-clear pose) through travel height over the target (up first where the arm is below it,
+        stopping there), blended there so the arm does not stop, and down at descent.approach.speed to the stand-off,
+        the descent guarded on the force as approach_until_contact's. The vacuum goes on before the path, off: a seal
+        read then is a switch stuck high (nothing is held, nothing falls); on the way it builds, so an item stuck on
+        the cup shows at the stand-off, over the pick bin. Then as `_fast_outcome`."""
         a, p, g = self.cfg.descent.approach, self.cfg.descent, self.hw.gripper
-        travel = self.arm.tcp_pose()[2, 3] - plan.standoff_z
-        fast = self.arm.approach_until_contact(a.speed, travel, p.force_threshold)
+        if g.has_seal():
+            raise VacuumFault("the vacuum switch reads a seal with the vacuum off, before the approach (the switch stuck "
+                              "high?): check the cup and the switch, then `cell resume`")
+        g.vacuum_on()
+        T0, z = self.arm.tcp_pose(), self.limits.travel_z
+        over = self.travel_pose(*plan.xy)
+        down = over.copy()
+        down[2, 3] = plan.standoff_z
+        corners = [T0]
+        if T0[2, 3] < z - 1e-4:
+            up = T0.copy()
+            up[2, 3] = z
+            corners.append(up)  # straight up, stopping at the top: no corner cut out of a bin
+        corners += [over, down]
+        seg = [float(np.linalg.norm(corners[i + 1][:3, 3] - corners[i][:3, 3])) for i in range(len(corners) - 1)]
+        r = min(PATH_BLEND, 0.45 * seg[-2], 0.45 * seg[-1], 0.9 * self.limits.s.clearance)
+        r = r if r >= 1e-3 else 0.0
+        path = [Waypoint(T, self.speed, self.accel) for T in corners[1:-2]]
+        path += [Waypoint(over, self.speed, self.accel, r), Waypoint(down, float(a.speed), self.accel)]
+        fast = self.arm.move_path(path, p.force_threshold)
+        if fast is None:  # at the stand-off
+            q = self.arm.joint_positions()
+            fast = ContactResult(q, self.arm.tcp_pose(), 0.0, StopReason.TRAVEL_LIMIT, 0.0)
+        fast.travel = max(float(z - fast.tcp_pose[2, 3]), 0.0)  # the fast part's: from travel height
+        return self._fast_outcome(plan, fast, name)
+
+    def _fast_outcome(self, plan: Approach, fast: ContactResult, name: str) -> ContactResult:
+        """Ending at the stand-off the cup is in free air: a seal read there pauses the cell. A contact on the way is
+        an overshoot (the surface was above the stand-off): its label stands, and it is counted, logged and recorded."""
+        a, g = self.cfg.descent.approach, self.hw.gripper
         plan.fast_travel = float(fast.travel)
         if fast.reason == StopReason.TRAVEL_LIMIT:
             if g.has_seal():
@@ -528,20 +562,21 @@ class PickLoop:
         else:
             plan = Approach(False, "no_frame", None, None, None, None, None, contact_speed=float(p.speed))
         self._approach = plan
-        self._rise_and_go(*(plan.xy if plan.guided else grasp.target[:2]))
-        g.vacuum_on()
-        if g.has_seal():
-            g.vacuum_off()  # over the pick bin: a stuck item falls back where it came from
-            raise VacuumFault(f"the vacuum reads a seal before the descent, with the cup in free air over bin {name} "
-                              "(an item stuck on the cup, or the vacuum switch stuck high): check the cup and the "
-                              "switch, then `cell resume`")
+        first = None
+        if plan.guided:
+            first = self._path_approach(plan, name)
+        else:
+            self._rise_and_go(*grasp.target[:2])
+            g.vacuum_on()
+            if g.has_seal():
+                g.vacuum_off()  # over the pick bin: a stuck item falls back where it came from
+                raise VacuumFault(f"the vacuum reads a seal before the descent, with the cup in free air over bin {name} "
+                                  "(an item stuck on the cup, or the vacuum switch stuck high): check the cup and the "
+                                  "switch, then `cell resume`")
         # Down to the rim the seal is not watched: nothing in the bin can be touched above its rim but an item
         # standing up out of it, which the force still stops on (and which may then seal, below).
         above = self.limits.travel_z - b.hi[2]
-        first = None
-        if plan.guided:
-            first = self._fast_approach(plan, name)
-        elif above > 1e-4:
+        if not plan.guided and above > 1e-4:
             first = self.arm.descend_until_contact(p.speed, above, p.force_threshold, None)
             if first.reason == StopReason.TRAVEL_LIMIT and g.has_seal():
                 g.vacuum_off()

@@ -101,7 +101,7 @@ class BlendedPath:
         # Each segment i (Ts[i] -> Ts[i+1]) runs straight from the end of the blend at its start to the start of the
         # blend at its end; a blend joins them. Samples: (position, segment, progress 0..1 on that segment).
         r = [0.0] + [w.blend for w in path]  # r[i]: the blend at Ts[i]
-        pts, segs, us = [], [], []
+        pts, segs, us, straight = [], [], [], []
         for i in range(n):
             d = pos[i + 1] - pos[i]
             L = float(np.linalg.norm(d))
@@ -110,14 +110,14 @@ class BlendedPath:
             u1 = 1.0 - (r[i + 1] / L if L > 0 else 0.0)
             k = max(2, int(np.ceil(max(L * (u1 - u0), rot) / SAMPLE_STEP)) + 1)
             for u in np.linspace(u0, u1, k)[(1 if pts else 0):]:
-                pts.append(pos[i] + u * d), segs.append(i), us.append(u)
+                pts.append(pos[i] + u * d), segs.append(i), us.append(u), straight.append(True)
             if i + 1 < n and r[i + 1] > 0:  # the blend round Ts[i+1]
                 d2 = pos[i + 2] - pos[i + 1]
                 L2 = float(np.linalg.norm(d2))
                 a_, c_, b_ = pos[i + 1] - r[i + 1] * d / L, pos[i + 1], pos[i + 1] + r[i + 1] * d2 / L2
                 k = max(3, int(np.ceil(2 * r[i + 1] / SAMPLE_STEP)) + 1)
                 for t in np.linspace(0.0, 1.0, k)[1:-1]:
-                    pts.append((1 - t) ** 2 * a_ + 2 * (1 - t) * t * c_ + t * t * b_)
+                    pts.append((1 - t) ** 2 * a_ + 2 * (1 - t) * t * c_ + t * t * b_), straight.append(False)
                     # orientation: the first half finishes segment i, the second starts segment i+1
                     if t < 0.5:
                         segs.append(i), us.append(u1 + (1.0 - u1) * 2 * t)
@@ -157,7 +157,7 @@ class BlendedPath:
             t += T_i
         self.duration = t
         # Where the final straight stretch begins: the last segment's first sample.
-        last = np.nonzero(self._segs == n - 1)[0]
+        last = np.nonzero((self._segs == n - 1) & np.array(straight))[0]
         self.s_descent = float(self.s[last[0]]) if len(last) else 0.0
 
     def segment_of_points(self) -> np.ndarray:

@@ -19,7 +19,7 @@ from cell.loop import PickLoop
 from cell.policy import Grasp, deproject_pixels
 from cell.safety import SafeArm, SafetyLimits, check_config
 from conftest import emulator_fixtures, sim_dict, sim_ur_dict, write_config
-from drivers.base import ContactResult, ProtectiveStop, SafetyViolation, StopReason
+from drivers.base import Arm, ContactResult, ProtectiveStop, SafetyViolation, StopReason
 from kinematics import build_robot
 from sim_drivers.build import build_sim_cell
 from store import Store
@@ -139,13 +139,20 @@ def records(lp: PickLoop):
 
 
 def spy_descents(lp: PickLoop) -> list[tuple[str, float]]:
-    """(which, speed) of every descent the loop commands from now on: "fast" through SafeArm's approach."""
+    """(which, speed) of every descent the loop commands from now on: "fast" through SafeArm's approach, or as a
+    guarded path's last segment (SafeArm.move_path, issue 26)."""
     seen = []
-    approach, descend = lp.arm.approach_until_contact, lp.arm.descend_until_contact
+    approach, descend, path_move = lp.arm.approach_until_contact, lp.arm.descend_until_contact, lp.arm.move_path
 
     def fast(speed, travel, force):
         seen.append(("fast", speed))
         return approach(speed, travel, force)
+
+    def path(waypoints, force=None):
+        if force is not None:
+            seen.append(("fast", waypoints[-1].speed))
+        return path_move(waypoints, force)
+    lp.arm.move_path = path
 
     def slow(speed, travel, force, gripper=None):
         seen.append(("slow", speed))
@@ -186,6 +193,42 @@ def test_a_guided_poke_lands_the_slow_descents_label_in_less_time(tmp_path, wher
               f"(fast part {plan.fast_travel * 1000:.0f} mm at {guided.cfg.descent.approach.speed} m/s)")
     finally:
         close(guided, slow)
+
+
+@pytest.mark.parametrize("start", ["place_bin", "camera_clear"])
+def test_a_guided_poke_in_one_blended_path_takes_less_cell_time_than_stop_and_descend(tmp_path, start):
+    """Issue 26: two identical guided cells poke the same pixel from the same start (over the place bin after a carry,
+    or the camera-clear pose); one's arm runs the loop's path blended (the sim's move_path), the other's stops at travel
+    height and descends (the contract's default, what a driver that cannot blend does: the motion before). The blended
+    one takes less simulated time to the same label."""
+    runs = {}
+    for name in ("blended", "stops"):
+        lp = sim_loop(tmp_path, name)
+        if name == "stops":
+            arm = lp.cell.arm
+            arm.move_path = lambda path, force=None, arm=arm: Arm.move_path(arm, path, force)
+        runs[name] = lp
+    try:
+        frames = {n: lp.capture() for n, lp in runs.items()}
+        uv = candidates(runs["blended"], frames["blended"], min_height=0.03)
+        assert len(uv), "no flat item pixel clear of the walls"
+        u, v = uv[len(uv) // 2]
+        out = {}
+        for name, lp in runs.items():
+            lp.use_model(Oracle(lp.cfg, lp.tap, sigma=0.003), "oracle")
+            if start == "place_bin":
+                lp._rise_and_go(*lp.bin_centre(lp.state.place_bin)[:2])
+            grasp = PixelPolicy(lp, lambda f: (u, v)).choose(frames[name], lp.limits.bins["A"], lp.T_base_cam)
+            t0 = lp.cell.world.time
+            result, success, _ = lp._poke(grasp, frames[name])
+            out[name] = (lp.cell.world.time - t0, lp.robot.tooltip_position(result.q)[2], result.reason, success, lp._approach)
+        (tb, zb, rb, sb, pb), (ts, zs, rs, ss, ps) = out["blended"], out["stops"]
+        assert pb.guided and ps.guided and not pb.overshoot and pb.fast_travel == pytest.approx(ps.fast_travel, abs=1e-3)
+        assert (rb, sb) == (rs, ss) and abs(zb - zs) < 0.002
+        assert tb < ts - 0.05, (tb, ts)
+        print(f"\n{start}: simulated s per guided poke: stop-and-descend {ts:.2f}, one blended path {tb:.2f}")
+    finally:
+        close(*runs.values())
 
 
 def test_every_overshoot_is_accounted_for(tmp_path):
