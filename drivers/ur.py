@@ -81,6 +81,7 @@ from drivers.base import (
     StoppedOnController,
     StopReason,
 )
+from drivers.path import BlendedPath, PathError
 from drivers.ur_connection import POWER_STEP_S, SAFETY_MODES, ArmNotReady, URConnection, matrix_to_pose, pose_to_matrix
 from drivers.ur_gripper import URGripper
 
@@ -438,6 +439,95 @@ class URArm(Arm):
         self._command("move_to", "moveL", c.control.moveL, target, float(speed), float(acceleration), True)
         self._follow("moveL", nominal_duration(length, float(speed), float(acceleration)), before, during)
         self._check_reached("moveL", np.asarray(target[:3]), lambda: np.asarray(c.receive.getActualTCPPose()[:3]))
+
+    def move_path(self, path, force_threshold: float | None = None) -> ContactResult | None:
+        """ur_rtde's moveL(path) (asynchronous): one movel per waypoint with its blend radius, run by the controller as
+        one blended motion. ur_rtde uploads the program again with the path in exec_move_path (a new program: the
+        file, URConnection.prepare_path, sets our TCP and payload ahead of the movels, and its watch is force-only).
+        With `force_threshold`, once the tool is on the path's final straight stretch the controller's descent watch
+        is started (as a descent's, startContactDetection): a surface met there stops the arm on the controller, and
+        the contact is returned (reason FORCE). A force the host reads first and the controller does not report within
+        VERDICT_S is stopped from the host. The move times out by scaled time, as every move."""
+        what = "move_path"
+        path = list(path)
+        rows = [[*matrix_to_pose(w.pose), float(w.speed), float(w.acceleration), float(w.blend)] for w in path]
+        if force_threshold is not None and not (np.isfinite(force_threshold) and force_threshold > 0):
+            raise SafetyViolation(f"{what}: force_threshold must be a positive number, got {force_threshold}")
+        c = self._ready(what)
+        r, ctl = c.receive, c.control
+        self._require_scaling(what)
+        try:
+            bp = BlendedPath(pose_to_matrix(r.getActualTCPPose()), path, what)
+        except PathError as exc:
+            raise SafetyViolation(str(exc)) from None
+        threshold = float(force_threshold) if force_threshold is not None else (c.watch[0] if c.watch else 1e6)
+        want = c.prepare_path(threshold, STOP_DECELERATION)
+        if force_threshold is not None:
+            self._command(what, "zeroFtSensor", ctl.zeroFtSensor)
+        try:
+            self._command(what, "moveL", ctl.moveL, rows, True)
+        except BaseException:
+            c.watch = None  # the program may or may not be the path's: the next descent uploads its own
+            raise
+        c.program_started()  # a new program (no watchdog, no watch started yet)
+        c.watch = want
+        before = 0  # the new program's async operations count from 0: the path is its first
+        z_straight = float(bp.pose_at_s(bp.s_descent)[2, 3])
+        reg = ur_script.WATCH_STATE_REG + (24 if c.upper_range else 0)
+        budget = bp.duration * MOVE_TIME_FACTOR + MOVE_TIME_MARGIN
+        watching, by_controller, seen_at, ended_at, reason = False, False, None, None, None
+        scaled, zero_since, last = 0.0, None, time.monotonic()
+        while True:
+            self._kick(what)
+            pose, force = r.getActualTCPPose(), float(np.linalg.norm(r.getActualTCPForce()[:3]))
+            state = int(r.getOutputIntRegister(reg)) if watching else 0
+            now = time.monotonic()
+            if state in (ur_script.BY_FORCE, ur_script.BY_SEAL):
+                reason, by_controller = StopReason.FORCE, True
+                break
+            if watching and force >= threshold:
+                seen_at = seen_at or now
+                if now - seen_at > VERDICT_S:
+                    log.warning("move_path: the host read %.1f N that the controller's watch did not report in %.0f ms: "
+                                "stopping from the host", force, VERDICT_S * 1000)
+                    reason = StopReason.FORCE
+                    break
+            elif self._async_done(ctl, before):
+                if not watching or state == ur_script.MOVE_ENDED:
+                    break
+                ended_at = ended_at or now  # the watch's verdict on the same cycle may lag on this stream
+                if self._past(ended_at + ENDED_VERDICT_S):
+                    break
+            elif force_threshold is not None and not watching and pose[2] <= z_straight + 1e-4:
+                self._start_watch(what)
+                watching = True
+            self._gone(what)
+            if c.stopped():
+                raise ProtectiveStop(f"{what}: the arm stopped mid-path ({c.describe_state()}); call recover()")
+            if not c.program_running():
+                raise self._program_ended(f"{what}: the control script stopped mid-path")
+            s = self._scaling(r)
+            scaled += (now - last) * s
+            last = now
+            zero_since = None if s >= MIN_SCALING else (zero_since or now)
+            if scaled > budget or (zero_since is not None and now - zero_since > STALLED_S):
+                self._end_watch()
+                self._stop(MOVE_STOP_DECELERATION)
+                raise DriverTimeout(f"{what} did not finish in {budget:.1f} s of scaled time; stopped it")
+            time.sleep(POLL_S)
+        if reason is None:
+            if watching:
+                self._end_watch()
+            self._check_reached(what, np.asarray(rows[-1][:3]), lambda: np.asarray(r.getActualTCPPose()[:3]))
+            return None
+        if not by_controller:
+            self._end_watch()
+            self._stop(STOP_DECELERATION)
+        self._await_rest(what, "the controller's watch" if by_controller else "the host's stopJ")
+        q, pose = r.getActualQ(), r.getActualTCPPose()
+        self._last_contact = f"stopped on force at {force:.0f} N, on a path at {path[-1].speed:g} m/s"
+        self.stopped_by = "controller" if by_controller else "host"
+        return ContactResult(np.asarray(q, float), pose_to_matrix(pose), force, reason, float(z_straight - pose[2]))
 
     def move_joints(self, q: np.ndarray, speed: float, acceleration: float) -> None:
         q = np.asarray(q, float)

@@ -41,7 +41,7 @@ import numpy as np
 
 from drivers.base import ArmUnreachable, Disconnected, DriverError, DriverTimeout, ProtectiveStop, SafetyViolation, StoppedOnController
 from drivers.ur_control_process import ControlProcess
-from drivers.ur_script import control_script, ur_rtde_script
+from drivers.ur_script import control_script, path_tool, ur_rtde_script
 
 SAFETY_MODES = {1: "NORMAL", 2: "REDUCED", 3: "PROTECTIVE_STOP", 4: "RECOVERY", 5: "SAFEGUARD_STOP",
                 6: "SYSTEM_EMERGENCY_STOP", 7: "ROBOT_EMERGENCY_STOP", 8: "VIOLATION", 9: "FAULT",
@@ -440,15 +440,7 @@ class URConnection:
         want = (float(force_threshold), seal, float(deceleration))
         if self.watch == want and self.program_running():
             return
-        if self._rtde_script is None:
-            version = self.polyscope() or (5, 11)
-            self._rtde_script = ur_rtde_script(*version)
-        text = control_script(self._rtde_script, *want)
-        if self._script_file is None:
-            fd, self._script_file = tempfile.mkstemp(prefix="dbp-ur-control-", suffix=".script")
-            os.close(fd)
-        with open(self._script_file, "w") as f:
-            f.write(text)
+        self._write_script(want)
         self.check_remote()
         self.watch = None
         self.call("setCustomScriptFile", self.control.setCustomScriptFile, self._script_file, timeout=UPLOAD_TIMEOUT_S,
@@ -466,6 +458,34 @@ class URConnection:
             time.sleep(0.005)
         self.apply_tool()
         self.watch = want
+
+    def _write_script(self, want: tuple) -> None:
+        """This connection's script file: ur_rtde's script with the descent watch `want` and the path's tool lines."""
+        if self._rtde_script is None:
+            version = self.polyscope() or (5, 11)
+            self._rtde_script = ur_rtde_script(*version)
+        mass, cog = self.payload if self.payload is not None else (0.0, (0.0, 0.0, 0.0))
+        tool = path_tool(self.tcp_offset if self.tcp_offset is not None else (0.0,) * 6, float(mass) + self.held_kg, cog) \
+            if self.tcp_offset is not None or self.payload is not None or self.held_kg else ""
+        text = control_script(self._rtde_script, *want, tool=tool)
+        if self._script_file is None:
+            fd, self._script_file = tempfile.mkstemp(prefix="dbp-ur-control-", suffix=".script")
+            os.close(fd)
+        with open(self._script_file, "w") as f:
+            f.write(text)
+
+    def prepare_path(self, force_threshold: float, deceleration: float) -> tuple:
+        """Before ur_rtde's moveL(path), which uploads this connection's script file again with the path in it: the
+        file with a force-only watch (a seal in free air must not stop a path) and today's TCP and payload (the new
+        program starts with the installation's). Written, not uploaded, where ur_rtde already uses the file (the
+        path's own upload takes it); else set (setCustomScriptFile uploads it once). Returns the watch the program
+        will have: the caller sets `watch` to it once the path's upload is done."""
+        want = (float(force_threshold), None, float(deceleration))
+        if self.watch is None:
+            self.use_watch(*want)
+        else:
+            self._write_script(want)
+        return want
 
     def close(self) -> None:
         self.users = max(self.users - 1, 0)

@@ -29,6 +29,16 @@ WATCH_STATE_REG, WATCH_STARTS_REG = 18, 19  # output int registers (ur_rtde 1.6.
 WATCHING, BY_FORCE, BY_SEAL, MOVE_ENDED = 1, 2, 3, 4
 THREAD_START, THREAD_END = "    thread contact_thread():\n", "\n    end\n"
 GLOBALS_AT, LOOP_AT = "    global contact_thrd = 0\n", "# NODE_CONTROL_LOOP_BEGINS\n"
+PATH_AT = "        # inject move path\n"  # ur_rtde's movePath injects the path's movels after this line of exec_move_path
+
+
+def path_tool(tcp, mass: float, cog) -> str:
+    """Lines for exec_move_path ahead of the injected movels: ur_rtde's movePath uploads the program again, and a new
+    program has the installation's TCP and payload, so the path sets ours first (literals: the file is written anew
+    when they change, URConnection.prepare_path)."""
+    tcp = ",".join(repr(float(v)) for v in tcp)
+    cog = ",".join(repr(float(v)) for v in cog)
+    return f"        set_tcp(p[{tcp}])\n        set_payload({float(mass)!r}, [{cog}])\n"
 
 
 def seal_condition(tool_input: bool, number: int, active_low: bool) -> str:
@@ -77,16 +87,17 @@ def watch_thread(force_threshold: float, seal: str | None, deceleration: float) 
     )
 
 
-def control_script(base: str, force_threshold: float, seal: str | None, deceleration: float) -> str:
-    """ur_rtde's control script body `base` (ScriptClient.getScript()) as a program with the descent watch."""
-    for marker in (THREAD_START, GLOBALS_AT, LOOP_AT):
+def control_script(base: str, force_threshold: float, seal: str | None, deceleration: float, tool: str = "") -> str:
+    """ur_rtde's control script body `base` (ScriptClient.getScript()) as a program with the descent watch, and
+    `tool` (path_tool()) ahead of where a path's movels go."""
+    for marker in (THREAD_START, GLOBALS_AT, LOOP_AT, PATH_AT):
         if base.count(marker) != 1:
             raise DriverError(f"ur_rtde's control script has {base.count(marker)} of {marker.strip()!r} (expected 1): "
                               "this ur_rtde is not the version the descent watch was written for (pin ur-rtde 1.6.5)")
     start = base.index(THREAD_START)
     end = base.index(THREAD_END, start)
     text = base[:start] + watch_thread(force_threshold, seal, deceleration) + base[end + len("\n    end"):]
-    text = text.replace(GLOBALS_AT, GLOBALS_AT + "    global descent_watch_starts = 0\n")
+    text = text.replace(GLOBALS_AT, GLOBALS_AT + "    global descent_watch_starts = 0\n").replace(PATH_AT, tool + PATH_AT)
     text = text.replace(LOOP_AT, LOOP_AT + f"        write_output_integer_reg({WATCH_STATE_REG}, 0)\n"
                                            f"        write_output_integer_reg({WATCH_STARTS_REG}, 0)\n")
     return "def rtde_control():\n" + text + ("" if text.endswith("\n") else "\n") + "end\n"

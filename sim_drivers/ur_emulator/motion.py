@@ -100,6 +100,28 @@ class LinearMove(Motion):
         return self.t >= self.prof.T
 
 
+class PathMove(Motion):
+    """move_path (ur_rtde's cmd 45: the movels injected into exec_move_path) along drivers.path.BlendedPath: through
+    each blended waypoint without stopping, within its radius of it, to a stop at the last. A path the controller
+    refuses (blends that overlap or take more than half a segment) is a runtime error before the arm moves."""
+
+    name = "move_path"
+
+    def __init__(self, T0: np.ndarray, waypoints):
+        from drivers.path import BlendedPath, PathError
+
+        try:
+            self.path = BlendedPath(T0, waypoints, "movel")
+        except PathError as exc:
+            raise MotionError(str(exc)) from None
+        self.t = 0.0
+
+    def step(self, arm, dt: float) -> bool:
+        self.t += dt * _scale(arm)
+        arm.set_q(arm.ik(self.path.pose_at(self.t)), dt)
+        return self.t >= self.path.duration
+
+
 class SpeedL(Motion):
     """speedl: the tool's velocity [vx, vy, vz, wx, wy, wz] (base frame) ramps to `xd` at `a` and holds."""
 

@@ -44,8 +44,9 @@ import time
 
 import numpy as np
 
+from drivers.path import Waypoint
 from kinematics import matrix_to_rotvec, pose_from_xyz_rotvec
-from sim_drivers.ur_emulator.motion import JointMove, LinearMove, MotionError, SpeedJ, SpeedL, StopJ, StopL, UntilContact
+from sim_drivers.ur_emulator.motion import JointMove, LinearMove, MotionError, PathMove, SpeedJ, SpeedL, StopJ, StopL, UntilContact
 from sim_drivers.ur_emulator.watch import RunningWatch, Watch
 from sim_drivers.ur_emulator.watch import parse as parse_watch
 
@@ -56,7 +57,7 @@ REALTIME = {6, 9, 10, 11, 24, 25, 26, 27, 38, 58, 66, 67, 68, 69, 70, 71}
 # Commands that make the arm follow a trajectory or a force: "the robot will not be able to follow a trajectory
 # (eg. a movej)" in teach mode (ur_rtde's teachMode docs, after URScript's teach_mode). The emulator makes one a
 # runtime error, which ends the program and teach mode with it: the client's call fails, the arm stays put.
-TRAJECTORIES = {1, 2, 3, 4, 5, 6, 9, 10, 11, 12, 13, 51}
+TRAJECTORIES = {1, 2, 3, 4, 5, 6, 9, 10, 11, 12, 13, 45, 51}
 STOP_SCRIPT, CONTACT_DETECTED = 255, 254
 NAMES = {1: "movej", 2: "movej_ik", 3: "movel", 4: "movel_fk", 7: "force_mode_stop", 8: "zero_ftsensor",
          9: "speedj", 10: "speedl", 15: "speed_stop", 16: "servo_stop", 17: "set_payload", 18: "teach_mode",
@@ -66,7 +67,14 @@ NAMES = {1: "movej", 2: "movej_ik", 3: "movel", 4: "movel_fk", 7: "force_mode_st
          40: "get_tcp_offset", 43: "get_forward_kin", 44: "get_forward_kin_args", 46: "get_inverse_kin",
          47: "is_steady", 51: "move_until_contact", 25: "tool_contact", 26: "get_steptime",
          62: "start_contact_detection", 63: "stop_contact_detection", 64: "read_contact_detection",
-         27: "get_actual_joint_positions_history", 58: "get_actual_tool_flange_pose", 255: "stop_script"}
+         27: "get_actual_joint_positions_history", 45: "move_path", 58: "get_actual_tool_flange_pose",
+         255: "stop_script"}
+# ur_rtde's movePath injects its path into exec_move_path (the program is uploaded again with it): a movel per
+# waypoint (Path::toScriptCode, "\tmovel(p[x,y,z,rx,ry,rz],a=A,v=V,r=R)"), each after a signal_async_progress(i)
+_NUM = r"-?[\d.]+(?:e[-+]?\d+)?"
+_MOVEL = re.compile(rf"movel\(p\[({_NUM}(?:,\s*{_NUM}){{5}})\],\s*a=({_NUM}),\s*v=({_NUM}),\s*r=({_NUM})\)$")
+_SET_TCP = re.compile(rf"set_tcp\(p\[({_NUM}(?:,\s*{_NUM}){{5}})\]\)$")
+_SET_PAYLOAD = re.compile(rf"set_payload\(({_NUM}),\s*\[({_NUM}(?:,\s*{_NUM}){{2}})\]\)$")
 
 
 def program_name(text: str) -> str | None:
@@ -89,6 +97,29 @@ def _watchdog_call(text: str, off_i: int) -> tuple[str, str]:
     return calls.get(off_i, calls.get(0, (f"input_int_register_{off_i}", "stop")))
 
 
+def move_path_body(text: str) -> list[tuple[str, list[float]]] | str:
+    """The statements of the program's exec_move_path, as ("movel", [x..rz, a, v, r]), ("set_tcp", pose) and
+    ("set_payload", [m, cx, cy, cz]); a string says which line the emulator does not run."""
+    m = re.search(r"^( *)def exec_move_path\(\):\n(.*?)^\1end$", text, re.M | re.S)
+    if m is None:
+        return "the program has no exec_move_path"
+    out = []
+    for line in m.group(2).splitlines():
+        line = line.strip()
+        if not line or line.startswith("#") or line.startswith("textmsg(") or line.startswith("signal_async_progress("):
+            continue
+        if (g := _MOVEL.match(line)) is not None:
+            pose = [float(v) for v in g.group(1).split(",")]
+            out.append(("movel", [*pose, float(g.group(2)), float(g.group(3)), float(g.group(4))]))
+        elif (g := _SET_TCP.match(line)) is not None:
+            out.append(("set_tcp", [float(v) for v in g.group(1).split(",")]))
+        elif (g := _SET_PAYLOAD.match(line)) is not None:
+            out.append(("set_payload", [float(g.group(1)), *[float(v) for v in g.group(2).split(",")]]))
+        else:
+            return f"exec_move_path's line {line!r} is not emulated"
+    return out
+
+
 def _T(pose) -> np.ndarray:
     return pose_from_xyz_rotvec(pose[:3], pose[3:6])
 
@@ -101,6 +132,7 @@ class ControlScript:
     def __init__(self, ctl, text: str):
         self.ctl, self.arm = ctl, ctl.arm
         self.off_i, self.off_d = _offset(text, "int"), _offset(text, "float")
+        self.move_path = move_path_body(text)  # what cmd 45 runs (ur_rtde injects it into the uploaded program)
         self.executing = False
         self.blocking = None  # the motion process_cmd waits on
         self.blocking_cmd = 0
@@ -276,6 +308,24 @@ class ControlScript:
         else:
             self._block(cmd, motion)
 
+    def _path_move(self) -> PathMove:
+        """exec_move_path: its set_tcp and set_payload run first (the program's own lines, before the movels), then the
+        movels as one blended path from where the tool is."""
+        body = self.move_path
+        if isinstance(body, str):
+            raise MotionError(f"move_path: {body}")
+        waypoints = []
+        for kind, v in body:
+            if kind == "set_tcp":
+                self.arm.set_tcp(v)
+            elif kind == "set_payload":
+                self.ctl.set_payload(v[0], v[1:4])
+            else:
+                waypoints.append(Waypoint(_T(v[:6]), v[7], v[6], v[8]))
+        if not waypoints:
+            raise MotionError("move_path: exec_move_path has no movel (ur_rtde injects the path when it uploads the program)")
+        return PathMove(self.arm.tcp(), waypoints)
+
     def _speed(self, kind, target, a: float) -> None:
         if isinstance(self.speed, kind) and self.arm.motion is self.speed:
             self.speed.retarget(target, a)
@@ -333,6 +383,8 @@ class ControlScript:
         elif cmd in (30, 46):
             seed = self._ds(6) if cmd == 30 else None
             self._write_doubles(arm.ik(_T(self._ds(0)), seed))
+        elif cmd == 45:
+            self._move(cmd, self._path_move())
         elif cmd == 51:
             self._stop_async()
             self.speed = None

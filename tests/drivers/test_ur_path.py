@@ -1,0 +1,121 @@
+"""A blended path through the real ur_rtde client (moveL(path): the program uploaded again with the path's movels in
+exec_move_path) against the emulator (issue 26): the arm ends at the last waypoint with our TCP although the new
+program started with the installation's, cuts the blended corner within its radius without stopping there, stops on
+a surface met on its guarded last stretch (the controller's watch), and a blend the controller refuses is a one-line
+error (the driver's own check, and the emulator's runtime error when one is sent anyway)."""
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+pytest.importorskip("rtde_control")
+
+from cell.safety import TOOL_DOWN  # noqa: E402
+from conftest import emulator_fixtures, sim_ur_dict  # noqa: E402
+from drivers.base import SafetyViolation, StopReason  # noqa: E402
+from drivers.path import Waypoint  # noqa: E402
+from drivers.ur import build_ur  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def cfg_path(tmp_path_factory):
+    path: Path = tmp_path_factory.mktemp("cfg") / "ur.yaml"
+    path.write_text(yaml.safe_dump(sim_ur_dict(path.parent / "data")))
+    return path
+
+
+cfg, emu = emulator_fixtures(time_scale=2.0)
+
+
+@pytest.fixture(scope="module")
+def arm(emu, cfg):
+    arm, _ = build_ur(cfg.arm, cfg.gripper, cfg.robot.tool_offset)
+    arm.connect()
+    yield arm
+    arm.close()
+
+
+def pose(x, y, z) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = TOOL_DOWN, (x, y, z)
+    return T
+
+
+def spots(cfg):
+    a, b = cfg.bins.pick.pose.matrix()[:3, 3], cfg.bins.place.pose.matrix()[:3, 3]
+    z = cfg.bins.pick.pose.matrix()[2, 3] + cfg.bins.pick.size[2] + cfg.safety.clearance
+    return a, b, z
+
+
+class Sampler:
+    """The TCP positions the receive stream shows while a motion runs (from a thread beside the driver's)."""
+
+    def __init__(self, arm):
+        self.r, self.points, self._stop = arm.connection.receive, [], threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        while not self._stop.is_set():
+            self.points.append(list(self.r.getActualTCPPose()[:3]))
+            time.sleep(0.002)
+
+    def __enter__(self):
+        self._t.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._t.join()
+
+
+def test_the_path_cuts_its_blended_corner_and_ends_at_its_last_waypoint_with_our_tcp(emu, cfg, arm):
+    a, b, z = spots(cfg)
+    assert emu.admin("status")["installation_tcp"] != list(cfg.robot.tool_offset)  # the upload's TCP would be wrong
+    arm.move_to(pose(b[0], b[1], z), 0.5, 1.5)
+    r = 0.04
+    path = [Waypoint(pose(a[0], a[1], z), 0.5, 1.5, r), Waypoint(pose(a[0], a[1], z - 0.1), 0.25, 1.5)]
+    with Sampler(arm) as seen:
+        assert arm.move_path(path) is None
+    pts = np.array(seen.points)
+    corner = np.array([a[0], a[1], z])
+    gap = float(np.min(np.linalg.norm(pts - corner, axis=1)))
+    assert 0.002 < gap < r, gap  # within the radius, not through the corner (no stop there)
+    assert np.allclose(arm.tcp_pose()[:3, 3], path[-1].pose[:3, 3], atol=1e-3)
+    status = emu.admin("status")
+    assert np.allclose(status["tcp_offset"], cfg.robot.tool_offset, atol=1e-6)
+    assert status["payload"] == pytest.approx(cfg.arm.payload_kg)
+    assert any("program 'rtde_control' started" in m for m in status["messages"])
+
+
+def test_a_surface_on_the_guarded_last_stretch_stops_the_path_on_the_controller(emu, cfg, arm):
+    a, b, z = spots(cfg)
+    arm.move_to(pose(b[0], b[1], z), 0.5, 1.5)
+    arm.move_to(pose(a[0], a[1], z), 0.5, 1.5)
+    floor = emu.admin("status")["surface_z"]
+    arm.move_to(pose(b[0], b[1], z), 0.5, 1.5)
+    path = [Waypoint(pose(a[0], a[1], z), 0.5, 1.5, 0.03), Waypoint(pose(a[0], a[1], floor - 0.01), 0.05, 1.0)]
+    hit = arm.move_path(path, cfg.descent.force_threshold)
+    assert hit is not None and hit.reason == StopReason.FORCE and arm.stopped_by == "controller"
+    assert hit.tcp_pose[2, 3] > floor - 0.01 and hit.force >= cfg.descent.force_threshold
+    arm.move_to(pose(a[0], a[1], z), 0.5, 1.5)
+
+
+def test_a_blend_the_controller_refuses_is_refused_by_the_driver_and_by_the_emulator(emu, cfg, arm):
+    a, b, z = spots(cfg)
+    arm.move_to(pose(b[0], b[1], z), 0.5, 1.5)
+    bad = [Waypoint(pose(a[0], a[1], z), 0.5, 1.5, 0.05), Waypoint(pose(a[0], a[1], z - 0.06), 0.25, 1.5)]
+    with pytest.raises(SafetyViolation, match="waypoint 0's blend radius 0.05 m is more than half a segment") as e:
+        arm.move_path(bad)
+    assert "\n" not in str(e.value)
+    assert np.allclose(arm.tcp_pose()[:3, 3], [b[0], b[1], z], atol=1e-3)
+    # sent anyway, past the driver: the controller's runtime error ends the program, the arm stays where it was
+    ctl = arm.connection.control
+    ctl.moveL([[*bad[0].row()], [*bad[1].row()]], False)
+    status = emu.admin("status")
+    assert not status["program"] and any("runtime error" in m and "more than half a segment" in m for m in status["messages"])
+    assert np.allclose(arm.tcp_pose()[:3, 3], [b[0], b[1], z], atol=1e-3)
+    arm.recover()  # the program again, for whatever runs next
