@@ -82,7 +82,15 @@ from drivers.base import (
     StopReason,
 )
 from drivers.path import BlendedPath, PathError
-from drivers.ur_connection import POWER_STEP_S, SAFETY_MODES, ArmNotReady, URConnection, matrix_to_pose, pose_to_matrix
+from drivers.ur_connection import (
+    POWER_STEP_S,
+    SAFETY_MODES,
+    UPLOAD_TIMEOUT_S,
+    ArmNotReady,
+    URConnection,
+    matrix_to_pose,
+    pose_to_matrix,
+)
 from drivers.ur_gripper import URGripper
 
 if TYPE_CHECKING:
@@ -116,6 +124,7 @@ MIN_SCALING = 1e-3  # below this the controller's speed scaling counts as 0: the
 STALLED_S = 5.0  # s a motion waits with its speed scaling at 0 before it ends with a timeout
 POLL_S = 0.004  # s between looks at an asynchronous move
 STOP_SETTLE_S = 0.1  # s the receive interface may lag the control interface in showing a protective stop
+PATH_TRIES = 3  # moveL(path) sends again when ur_rtde returned False with the path unsent (see URArm._send_path)
 
 
 def backdate(seen, latency: float):
@@ -465,11 +474,10 @@ class URArm(Arm):
         if force_threshold is not None:
             self._command(what, "zeroFtSensor", ctl.zeroFtSensor)
         try:
-            self._command(what, "moveL", ctl.moveL, rows, True)
+            self._send_path(what, rows)
         except BaseException:
             c.watch = None  # the program may or may not be the path's: the next descent uploads its own
             raise
-        c.program_started()  # a new program (no watchdog, no watch started yet)
         c.watch = want
         before = 0  # the new program's async operations count from 0: the path is its first
         z_straight = float(bp.pose_at_s(bp.s_descent)[2, 3])
@@ -528,6 +536,35 @@ class URArm(Arm):
         self._last_contact = f"stopped on force at {force:.0f} N, on a path at {path[-1].speed:g} m/s"
         self.stopped_by = "controller" if by_controller else "host"
         return ContactResult(np.asarray(q, float), pose_to_matrix(pose), force, reason, float(z_straight - pose[2]))
+
+    def _send_path(self, what: str, rows: list) -> None:
+        """ur_rtde's moveL(path), asynchronous: it stops the program, uploads it again with the path in exec_move_path,
+        waits for the program-running bit and sends the path. On a loaded host its look can be stale (the old program's
+        bit, the stop's runtime state): sendCommand then clears the command and returns False, the path unsent (seen on
+        the emulator under load). Once the new program runs and the arm stands where it was, it is sent again (up to
+        PATH_TRIES); an arm that moves after all runs the path."""
+        c = self._conn
+        r = c.receive
+        start = np.asarray(r.getActualTCPPose()[:3], float)
+        for _ in range(PATH_TRIES):
+            ok = c.call("moveL", c.control.moveL, rows, True, check=False, timeout=UPLOAD_TIMEOUT_S)  # an upload inside
+            c.program_started()  # a new program: no watchdog, no watch started yet
+            if ok is not False:
+                return
+            deadline = time.monotonic() + 2.0
+            while not c.program_running() and time.monotonic() < deadline:
+                time.sleep(POLL_S)
+            c.program_started()
+            if c.stopped():
+                raise ProtectiveStop(f"{what}: the arm is stopped ({c.describe_state()}); call recover()")
+            time.sleep(0.05)
+            moving = float(np.max(np.abs(r.getActualQd()))) >= REST_SPEED
+            if moving or np.linalg.norm(np.asarray(r.getActualTCPPose()[:3]) - start) > REACHED_TOL:
+                return  # the path was taken after all
+            log.warning("%s: ur_rtde's moveL(path) returned False with the arm at rest (the program %s): sending it again",
+                        what, "running" if c.program_running() else "not running")
+        raise DriverError(f"{what}: ur_rtde's moveL(path) failed {PATH_TRIES} times, the arm at rest where it was "
+                          f"({c.describe_state()})")
 
     def move_joints(self, q: np.ndarray, speed: float, acceleration: float) -> None:
         q = np.asarray(q, float)

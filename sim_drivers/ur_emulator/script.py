@@ -59,6 +59,12 @@ REALTIME = {6, 9, 10, 11, 24, 25, 26, 27, 38, 58, 66, 67, 68, 69, 70, 71}
 # runtime error, which ends the program and teach mode with it: the client's call fails, the arm stays put.
 TRAJECTORIES = {1, 2, 3, 4, 5, 6, 9, 10, 11, 12, 13, 45, 51}
 STOP_SCRIPT, CONTACT_DETECTED = 255, 254
+# s (wall clock) from a program's upload to its first read of the command register: a controller compiles a program
+# before it runs (UR does not publish how long; ~0.1 s or more is typical). Packages the host sent before the upload
+# land meanwhile: ur_rtde's movePath stops the old program (command 255) and clears the register before it uploads
+# the new one, and on separate sockets the clear may arrive a little after the program (a loaded host). Without this
+# the new program would read the stale 255 and end at once.
+PROGRAM_START_S = 0.05
 NAMES = {1: "movej", 2: "movej_ik", 3: "movel", 4: "movel_fk", 7: "force_mode_stop", 8: "zero_ftsensor",
          9: "speedj", 10: "speedl", 15: "speed_stop", 16: "servo_stop", 17: "set_payload", 18: "teach_mode",
          19: "end_teach_mode", 29: "set_tcp",
@@ -152,6 +158,7 @@ class ControlScript:
             self.write_out(self.watch.starts_reg, 0)
         self._async_progress(-1)
         self._write_int(0, READY)
+        self._starts_at = time.monotonic() + PROGRAM_START_S
 
     @staticmethod
     def understands(text: str) -> str | None:
@@ -198,7 +205,7 @@ class ControlScript:
         watchdog still counts: the controller checks it, not the script)."""
         if self.watchdog is not None and self._watchdog_expired():
             return
-        if paused:
+        if paused or time.monotonic() < self._starts_at:
             return
         if self.contact is not None:  # the contact thread runs beside the main loop, on the last tick's state
             self.contact.step(self.ctl, self.arm, self.ctl.snapshot)
