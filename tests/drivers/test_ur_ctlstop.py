@@ -252,6 +252,7 @@ def test_a_watchdog_with_the_pause_action_pauses_the_program_and_stop_stops_it()
     "stop" ends it; neither is a protective stop."""
     from sim_drivers.ur_emulator.arm import EmulatedArm
     from sim_drivers.ur_emulator.controller import Controller
+    from sim_drivers.ur_emulator.script import PROGRAM_START_S
 
     base = "def rtde_control():\n" + ur_script.ur_rtde_script(5, 11) + "end\n"
     for action in ("pause", "stop"):
@@ -259,6 +260,7 @@ def test_a_watchdog_with_the_pause_action_pauses_the_program_and_stop_stops_it()
         ctl.load_program(base.replace('"input_int_register_0", watchdog_min_frequency, "stop"',
                                       f'"input_int_register_0", watchdog_min_frequency, "{action}"'))
         ctl.inputs["input_int_register_0"], ctl.inputs["input_double_register_0"] = 35, 50.0  # setWatchdog(50)
+        time.sleep(PROGRAM_START_S)  # the program reads its first command once it has compiled
         ctl.step(0.002)
         assert ctl.program.watchdog[1:3] == (50.0, action)
         time.sleep(0.03)  # past 1/50 s without an input package
