@@ -443,6 +443,42 @@ def test_guided_pokes_through_ur_rtde_reach_the_stand_off_without_overshoot(emu,
         assert abs(r.z_cam - a["z_hat_cam"]) < 0.005  # the label where the oracle said
 
 
+@pytest.mark.slow
+def test_through_ur_rtde_a_guided_poke_in_one_path_takes_less_controller_time_than_stop_and_descend(emu, cfg, tmp_path):
+    """Issue 26 through the real client: the same pixels poked with the driver's blended path (ur_rtde's moveL(path)
+    and its upload) and with the contract's stop-and-descend (the motion before: a moveL to travel height over the
+    target, then the guarded descent); the emulator's own clock per poke, capture to store, falls."""
+    pytest.importorskip("rtde_control")
+    from cell.hardware import build_hardware
+
+    per = {}
+    for mode in ("stops", "blended"):
+        hw = build_hardware(cfg)
+        hw.connect()
+        if mode == "stops":
+            arm = hw.arm
+            arm.move_path = lambda path, force=None, arm=arm: Arm.move_path(arm, path, force)
+        store = Store.open(tmp_path / f"store-{mode}", cell_id="t")
+        try:
+            lp = PickLoop(cfg, hw, store)
+            lp.use_model(Oracle(cfg, Tap(hw.camera), sigma=0.004), "oracle")
+            rng = np.random.default_rng(0)
+            lp.policy = PixelPolicy(lp, lambda f, lp=lp, rng=rng: (uv := candidates(lp, f, min_height=0.02))[rng.integers(len(uv))])
+            lp.park()
+            times = []
+            for _ in range(5):
+                t0 = emu.admin("status")["time"]
+                if lp.attempt() is not None and lp._approach is not None and lp._approach.guided:
+                    times.append(emu.admin("status")["time"] - t0)
+            lp.close()
+        finally:
+            store.close()
+            hw.close()
+        per[mode] = float(np.median(times))
+    print(f"\nemulated s per guided poke through ur_rtde: stop-and-descend {per['stops']:.2f}, one path {per['blended']:.2f}")
+    assert per["blended"] < per["stops"], per
+
+
 def test_a_guided_poke_goes_down_where_the_ray_meets_the_predicted_surface(tmp_path):
     """A transparent item: the sensor sees a hole, so the grasp's target is where the pixel's ray meets the floor,
     centimetres from the item along the oblique ray. Guided by a model that knows the surface, the arm goes down
