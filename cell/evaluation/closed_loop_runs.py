@@ -86,6 +86,23 @@ def drive(loop, hw, want: int, say: Callable[[str], None], label: str, stop: Cal
         finally:
             down[0] += hw.clock() - t
     hw.arm.descend_until_contact = timed_descent
+    # A guided approach in one blended path (Arm.move_path, issue 26): its final straight stretch down is the descent,
+    # what the path takes to there travel (planned by drivers.path, as the controller runs it).
+    along = hw.arm.move_path
+
+    def timed_path(path, force_threshold=None):
+        from drivers.path import BlendedPath
+        t = hw.clock()
+        planned = None
+        if force_threshold is not None:
+            bp = BlendedPath(hw.arm.tcp_pose(), path)
+            planned = bp.duration - bp.time_at(bp.s_descent)
+        try:
+            return along(path, force_threshold)
+        finally:
+            if planned is not None:
+                down[0] += min(hw.clock() - t, planned)
+    hw.arm.move_path = timed_path
     swap_s, errors, swaps = 0.0, [], 0
     t_start, w_start, last_say = hw.clock(), time.monotonic(), time.monotonic()
     while len(pokes) < want and not (stop and stop(pokes)):

@@ -63,7 +63,12 @@ def test_the_guided_approach_takes_less_simulated_cell_time_per_poke(tmp_path):
     # (The oracle knows the surface at the pixel, not where the cup's rim first meets it: at an item's edge it can
     # overshoot, which the records and the labels must then agree on.)
     assert s["guided"] == 0 and g["guided"] >= 2 and g["overshoots"] == g["overshoots_by_label"] == g["loop_overshoots"], g
-    assert g["median_s"] < s["median_s"], (s, g)
+    # Like with like: a success adds its carry and release (seconds), and after the first pokes the two worlds differ (the
+    # guided arm spends other times, the pile settles otherwise), so which pokes succeed differs by chance: the median
+    # of the failed pokes compares the approaches (of all 4, it would compare the success rates).
+    def failed_median(r):
+        return statistics.median([p["cell_s"] for p in r.pokes if not p["y"]])
+    assert failed_median(guided) < failed_median(slow), (slow.pokes, guided.pokes)
     # The descent's share (the rest is travel, capture and seal wait, whatever the approach): part of every poke,
     # and shorter guided.
     assert all(0 < p["descent_s"] < p["cell_s"] for r in (slow, guided) for p in r.pokes), (slow.pokes, guided.pokes)
