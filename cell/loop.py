@@ -498,14 +498,21 @@ class PickLoop:
         """The guided approach in one motion (SafeArm.move_path): from where the arm is (over the place bin after a
         carry, the camera-clear pose) through travel height over the target (up first where the arm is below it,
         stopping there), blended there so the arm does not stop, and down at descent.approach.speed to the stand-off,
-        the descent guarded on the force as approach_until_contact's. The vacuum goes on before the path, off: a seal
-        read then is a switch stuck high (nothing is held, nothing falls); on the way it builds, so an item stuck on
-        the cup shows at the stand-off, over the pick bin. Then as `_fast_outcome`."""
+        the descent guarded on the force as approach_until_contact's. Before the path, the vacuum off, a seal read is a
+        switch stuck high (nothing is held, nothing falls). The vacuum goes on once the tool is over the pick bin (not
+        at the place bin: an item just let go may still hang on the cup's last vacuum there), so it builds on the way
+        down and an item stuck on the cup shows at the stand-off, over the pick bin. Then as `_fast_outcome`."""
         a, p, g = self.cfg.descent.approach, self.cfg.descent, self.hw.gripper
         if g.has_seal():
             raise VacuumFault("the vacuum switch reads a seal with the vacuum off, before the approach (the switch stuck "
                               "high?): check the cup and the switch, then `cell resume`")
-        g.vacuum_on()
+        pick, on = self.limits.bins[name], [False]
+
+        def vacuum_over_the_pick_bin() -> None:
+            if not on[0] and pick.inside_xy(self.arm.tcp_pose()[None, :3, 3])[0]:
+                g.vacuum_on()
+                on[0] = True
+        vacuum_over_the_pick_bin()
         T0, z = self.arm.tcp_pose(), self.limits.travel_z
         over = self.travel_pose(*plan.xy)
         down = over.copy()
@@ -521,7 +528,9 @@ class PickLoop:
         r = r if r >= 1e-3 else 0.0
         path = [Waypoint(T, self.speed, self.accel) for T in corners[1:-2]]
         path += [Waypoint(over, self.speed, self.accel, r), Waypoint(down, float(a.speed), self.accel)]
-        fast = self.arm.move_path(path, p.force_threshold)
+        fast = self.arm.move_path(path, p.force_threshold, vacuum_over_the_pick_bin)
+        if not on[0]:
+            g.vacuum_on()  # (a driver that calls during() only after the path)
         if fast is None:  # at the stand-off
             q = self.arm.joint_positions()
             fast = ContactResult(q, self.arm.tcp_pose(), 0.0, StopReason.TRAVEL_LIMIT, 0.0)

@@ -252,7 +252,7 @@ class SafeArm(Arm):
         self.limits.check_segment(self.arm.tcp_pose()[:3, 3], pose[:3, 3], "move_to")
         self.arm.move_to_while(pose, speed, acceleration, during)
 
-    def move_path(self, path, force_threshold: float | None = None) -> ContactResult | None:
+    def move_path(self, path, force_threshold: float | None = None, during=None) -> ContactResult | None:
         """A blended path (Arm.move_path), checked whole before the driver sees it: the blends as the controller
         takes them (drivers.path), every waypoint's speed and acceleration, and the tool's actual path (the blends'
         curves too) against the workspace, the walls and a held item's clearance, each error naming its waypoint.
@@ -282,7 +282,7 @@ class SafeArm(Arm):
         segs = bp.segment_of_points()
         for i in range(len(path)):
             self.limits.check_points(bp.points[segs == i], f"move_path: on the way to waypoint {i}")
-        return self.arm.move_path(path, force_threshold)
+        return self.arm.move_path(path, force_threshold, during)
 
     def _is_retreat(self, start: np.ndarray, end: np.ndarray, overshoot: float = 0.02) -> bool:
         ws = self.limits.workspace

@@ -208,12 +208,15 @@ class Arm(_Device):
         self.move_to(pose, speed, acceleration)
         during()
 
-    def move_path(self, path: Sequence[Waypoint], force_threshold: float | None = None) -> ContactResult | None:
+    def move_path(self, path: Sequence[Waypoint], force_threshold: float | None = None,
+                  during: Callable[[], None] | None = None) -> ContactResult | None:
         """One linear motion through `path` (drivers.path: each waypoint's speed, acceleration and blend radius), the
         arm not stopping at a blended waypoint; blocks until the last is reached. With `force_threshold`, a last
         segment straight down is watched as a guarded descent is: a surface met on the way stops it there and its
-        ContactResult is returned (reason FORCE); None when the path ran to its end. A driver that cannot blend
-        (this default) stops at every waypoint: a move_to each, the last straight-down one a descend_until_contact."""
+        ContactResult is returned (reason FORCE); None when the path ran to its end. `during()`, if given, is called
+        again and again while the arm moves (as move_to_while's: it must return soon and raise nothing). A driver that
+        cannot blend (this default) stops at every waypoint: a move_to each (then `during()`), the last straight-down
+        one a descend_until_contact."""
         for i, w in enumerate(path):
             start = self.tcp_pose()[:3, 3]
             drop = start[2] - float(np.asarray(w.pose)[2, 3])
@@ -222,6 +225,8 @@ class Arm(_Device):
                 result = self.descend_until_contact(w.speed, drop, force_threshold, None)
                 return None if result.reason == StopReason.TRAVEL_LIMIT else result
             self.move_to(w.pose, w.speed, w.acceleration)
+            if during is not None:
+                during()
         return None
 
     @abc.abstractmethod

@@ -449,14 +449,17 @@ class URArm(Arm):
         self._follow("moveL", nominal_duration(length, float(speed), float(acceleration)), before, during)
         self._check_reached("moveL", np.asarray(target[:3]), lambda: np.asarray(c.receive.getActualTCPPose()[:3]))
 
-    def move_path(self, path, force_threshold: float | None = None) -> ContactResult | None:
+    def move_path(self, path, force_threshold: float | None = None, during=None) -> ContactResult | None:
         """ur_rtde's moveL(path) (asynchronous): one movel per waypoint with its blend radius, run by the controller as
         one blended motion. ur_rtde uploads the program again with the path in exec_move_path (a new program: the
         file, URConnection.prepare_path, sets our TCP and payload ahead of the movels, and its watch is force-only).
-        With `force_threshold`, once the tool is on the path's final straight stretch the controller's descent watch
-        is started (as a descent's, startContactDetection): a surface met there stops the arm on the controller, and
-        the contact is returned (reason FORCE). A force the host reads first and the controller does not report within
-        VERDICT_S is stopped from the host. The move times out by scaled time, as every move."""
+        With `force_threshold`, once the tool goes down from the last corner (into its blend, on to the final straight
+        stretch) the controller's descent watch is started (as a descent's, startContactDetection): a surface met there
+        stops the arm on the controller, and the contact is returned (reason FORCE). A force the host reads first and
+        the controller does not report within VERDICT_S is stopped from the host. The move times out by scaled time, as
+        every move; `during()` is called each cycle (as move_to_while's). The F/T sensor is zeroed before the upload,
+        the arm at rest (the emulator keeps the zero across programs; that a real controller does too is not verified
+        here)."""
         what = "move_path"
         path = list(path)
         rows = [[*matrix_to_pose(w.pose), float(w.speed), float(w.acceleration), float(w.blend)] for w in path]
@@ -481,6 +484,8 @@ class URArm(Arm):
         c.watch = want
         before = 0  # the new program's async operations count from 0: the path is its first
         z_straight = float(bp.pose_at_s(bp.s_descent)[2, 3])
+        corner = np.asarray(path[-2].pose if len(path) > 1 else bp.start, float)
+        z_watch = float(corner[2, 3]) - 1e-3  # a mm under the last corner: the descent has begun
         reg = ur_script.WATCH_STATE_REG + (24 if c.upper_range else 0)
         budget = bp.duration * MOVE_TIME_FACTOR + MOVE_TIME_MARGIN
         watching, by_controller, seen_at, ended_at, reason = False, False, None, None, None
@@ -506,9 +511,16 @@ class URArm(Arm):
                 ended_at = ended_at or now  # the watch's verdict on the same cycle may lag on this stream
                 if self._past(ended_at + ENDED_VERDICT_S):
                     break
-            elif force_threshold is not None and not watching and pose[2] <= z_straight + 1e-4:
+            elif force_threshold is not None and not watching and pose[2] <= z_watch:
                 self._start_watch(what)
                 watching = True
+            if during is not None:
+                try:
+                    during()
+                except BaseException:
+                    self._end_watch()
+                    self._stop(MOVE_STOP_DECELERATION)
+                    raise
             self._gone(what)
             if c.stopped():
                 raise ProtectiveStop(f"{what}: the arm stopped mid-path ({c.describe_state()}); call recover()")

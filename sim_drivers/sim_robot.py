@@ -347,12 +347,13 @@ class SimArm(Arm):
             self._go(q, max(t0 + done * duration - self.world.time, 0.0))
             during()
 
-    def move_path(self, path, force_threshold: float | None = None) -> ContactResult | None:
+    def move_path(self, path, force_threshold: float | None = None, during=None) -> ContactResult | None:
         """The controller's blended path (drivers.path.BlendedPath: a bad blend is refused before anything moves,
         every waypoint's speed and acceleration within the controller's limits, IK along the whole path), in its
         simulated time. A last segment straight down with `force_threshold` is a guarded descent: if a surface under
         the cup stops it before its end, the arm goes to where the straight stretch begins in the path's time to
-        there and descends from there (descend_until_contact: the contact's physics, its label)."""
+        there and descends from there (descend_until_contact: the contact's physics, its label). With `during`, the arm
+        goes in WATCH_STEPS steps along the path, `during()` after each (as move_to_while)."""
         try:
             bp = BlendedPath(self.robot.fk(self.q), path)
         except PathError as exc:
@@ -378,11 +379,20 @@ class SimArm(Arm):
         end = np.asarray(path[-1].pose, float)
         T_d = bp.pose_at_s(bp.s_descent)
         vertical = np.linalg.norm(T_d[:2, 3] - end[:2, 3]) < 1e-6 and T_d[2, 3] - end[2, 3] > 1e-4
-        if force_threshold is not None and vertical and self._meets_above(T_d, end, force_threshold):
-            s_q = [sq for sq in qs if sq[0] <= bp.s_descent]
-            self._go(self.robot.ik(T_d, s_q[-1][1]), bp.time_at(bp.s_descent))
+        meets = force_threshold is not None and vertical and self._meets_above(T_d, end, force_threshold)
+        s_end = bp.s_descent if meets else bp.length
+        steps = np.linspace(0.0, s_end, WATCH_STEPS + 1)[1:] if during is not None else [s_end]
+        t_was = 0.0
+        for s in steps:
+            near = [sq for sq in qs if sq[0] <= s + 1e-9][-1][1]
+            T = end if s >= bp.length else bp.pose_at_s(s)
+            t = bp.duration if s >= bp.length else bp.time_at(s)
+            self._go(self.robot.ik(T, near), t - t_was)
+            t_was = t
+            if during is not None:
+                during()
+        if meets:
             return self.descend_until_contact(path[-1].speed, float(T_d[2, 3] - end[2, 3]), force_threshold, None)
-        self._go(self.robot.ik(end, qs[-1][1]), bp.duration)
         return None
 
     def _meets_above(self, T_from: np.ndarray, T_end: np.ndarray, force_threshold: float) -> bool:

@@ -90,7 +90,7 @@ def drive(loop, hw, want: int, say: Callable[[str], None], label: str, stop: Cal
     # what the path takes to there travel (planned by drivers.path, as the controller runs it).
     along = hw.arm.move_path
 
-    def timed_path(path, force_threshold=None):
+    def timed_path(path, force_threshold=None, during=None):
         from drivers.path import BlendedPath
         t = hw.clock()
         planned = None
@@ -98,7 +98,7 @@ def drive(loop, hw, want: int, say: Callable[[str], None], label: str, stop: Cal
             bp = BlendedPath(hw.arm.tcp_pose(), path)
             planned = bp.duration - bp.time_at(bp.s_descent)
         try:
-            return along(path, force_threshold)
+            return along(path, force_threshold, during)
         finally:
             if planned is not None:
                 down[0] += min(hw.clock() - t, planned)

@@ -30,9 +30,9 @@ class Counting:
     def __getattr__(self, name):
         return getattr(self.arm, name)
 
-    def move_path(self, path, force_threshold=None):
+    def move_path(self, path, force_threshold=None, during=None):
         self.paths += 1
-        return self.arm.move_path(path, force_threshold)
+        return self.arm.move_path(path, force_threshold, during)
 
 
 @pytest.fixture(scope="module")
@@ -65,8 +65,11 @@ def test_a_guarded_path_into_the_pick_bin_passes_and_reaches_its_end(guarded):
     ca, cb, z = spots(limits)
     safe.move_to(pose([cb[0], cb[1], z]), 0.5, 2.0)
     path = [Waypoint(pose([ca[0], ca[1], z]), 0.5, 2.0, 0.04), Waypoint(pose([ca[0], ca[1], limits.rim_z - 0.02]), 0.25, 2.0)]
-    safe.move_path(path, cfg.descent.force_threshold)
-    assert inner.paths == 1 and np.allclose(safe.tcp_pose()[:3, 3], path[-1].pose[:3, 3], atol=1e-4)
+    hit = safe.move_path(path, cfg.descent.force_threshold)
+    at, end = safe.tcp_pose()[:3, 3], path[-1].pose[:3, 3]
+    assert inner.paths == 1 and np.allclose(at[:2], end[:2], atol=1e-4)
+    # at its end, or stopped on an item of the (random) pile on its guarded last stretch
+    assert (hit is None and abs(at[2] - end[2]) < 1e-4) or (hit.reason.value == "force" and at[2] > end[2])
 
 
 def test_a_path_whose_segment_leaves_the_workspace_or_crosses_a_wall_is_refused(guarded):

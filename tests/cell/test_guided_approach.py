@@ -148,10 +148,10 @@ def spy_descents(lp: PickLoop) -> list[tuple[str, float]]:
         seen.append(("fast", speed))
         return approach(speed, travel, force)
 
-    def path(waypoints, force=None):
+    def path(waypoints, force=None, during=None):
         if force is not None:
             seen.append(("fast", waypoints[-1].speed))
-        return path_move(waypoints, force)
+        return path_move(waypoints, force, during)
     lp.arm.move_path = path
 
     def slow(speed, travel, force, gripper=None):
@@ -206,7 +206,7 @@ def test_a_guided_poke_in_one_blended_path_takes_less_cell_time_than_stop_and_de
         lp = sim_loop(tmp_path, name)
         if name == "stops":
             arm = lp.cell.arm
-            arm.move_path = lambda path, force=None, arm=arm: Arm.move_path(arm, path, force)
+            arm.move_path = lambda path, force=None, during=None, arm=arm: Arm.move_path(arm, path, force, during)
         runs[name] = lp
     try:
         frames = {n: lp.capture() for n, lp in runs.items()}
@@ -457,7 +457,7 @@ def test_through_ur_rtde_a_guided_poke_in_one_path_takes_less_controller_time_th
         hw.connect()
         if mode == "stops":
             arm = hw.arm
-            arm.move_path = lambda path, force=None, arm=arm: Arm.move_path(arm, path, force)
+            arm.move_path = lambda path, force=None, during=None, arm=arm: Arm.move_path(arm, path, force, during)
         store = Store.open(tmp_path / f"store-{mode}", cell_id="t")
         try:
             lp = PickLoop(cfg, hw, store)
