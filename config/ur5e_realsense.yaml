@@ -99,7 +99,8 @@ safety:                       # enforced in one place (cell/safety.py) before an
   max_speed: 0.5              # tool speed limit (m/s)
   max_acceleration: 1.5       # tool acceleration limit (m/s^2)
   max_joint_speed: 1.0        # joint speed limit (rad/s)
-  max_descent_speed: 0.05     # speed limit while probing for contact (m/s)
+  max_descent_speed: 0.08     # speed limit while probing for contact (m/s): the fastest whose peak contact force stayed
+                              # within 60 % of max_force on every surface (docs/measurements.md, bench/probe_speed.py)
   clearance: 0.08             # travel height above the highest bin rim (m)
   max_force: 60.0             # the highest contact force threshold allowed (N)
   max_approach_speed: 0.25    # speed limit of the depth-guided approach's fast part, a guarded descent (m/s)
@@ -117,7 +118,8 @@ policy:                       # where to poke (the pixel of the pick bin)
   seed: 0                     # random seed of the policy
 
 descent:                      # how to descend at the chosen pixel
-  speed: 0.03                 # probing speed (must be <= safety.max_descent_speed)
+  speed: 0.08                 # probing speed (must be <= safety.max_descent_speed); after a change run `cell calibrate tcp`
+                              # and `cell gripper check` again: a force stop presses the cup further the faster it comes
   force_threshold: 15.0       # stop the descent at this TCP force (N)
   approach:                   # depth-guided: fast to a stand-off over the predicted surface, then the probe
     guided: true              # false: always the slow descent from travel height
@@ -126,7 +128,7 @@ descent:                      # how to descend at the chosen pixel
     speed: 0.25               # the fast part (m/s, must be <= safety.max_approach_speed)
     max_sigma: 0.02           # a larger sigma (m) at the pixel takes the slow descent (0.03 overshot on glass)
     max_disagreement: 0.05    # the model this far (m) from the sensor's depth takes the slow descent (a hole: the model decides)
-    wall_distance: 0.05       # a target this close (m) to a pick-bin wall takes the slow descent
+    wall_clearance: 0.01      # m the cup's rim keeps from a pick-bin wall's inner face, or the slow descent
     sensor_guided: false      # no model yet: true guides by the sensor's depth (it overshot on items it misreads)
     sensor_sigma: 0.02        # sensor_guided: the sensor's depth with this sigma (m); a hole or a mirror: the slow descent
     footprint_margin: 0.02    # m around the cup where the sensor's nearest reading also bounds the stand-off (model or sensor)

@@ -468,7 +468,10 @@ class URConnection:
         tool = path_tool(self.tcp_offset if self.tcp_offset is not None else (0.0,) * 6, float(mass) + self.held_kg, cog) \
             if self.tcp_offset is not None or self.payload is not None or self.held_kg else ""
         text = control_script(self._rtde_script, *want, tool=tool)
-        if self._script_file is None:
+        folder = getattr(self.control, "folder", None)  # the control child's own: it goes with the child, however
+        if folder is not None:                          # this host ends
+            self._script_file = os.path.join(folder, "dbp-ur-control.script")
+        elif self._script_file is None:
             fd, self._script_file = tempfile.mkstemp(prefix="dbp-ur-control-", suffix=".script")
             os.close(fd)
         with open(self._script_file, "w") as f:
