@@ -4,8 +4,8 @@ contact during the fast part is an overshoot, counted, logged and stored; where 
 trusted the slow descent from travel height runs as before, and every record says which it was and why.
 
 The predictor is an oracle built from the simulated frame's ground truth: per pixel the depth where the cup
-stops (the nearest surface under its footprint plus the cup's compression, what the labels are), with a bias
-and a sigma of the test's choosing, so that the control logic is driven deterministically."""
+stops (the highest true surface within the cup's radius in the base frame plus the cup's compression, what the
+labels are), with a bias and a sigma of the test's choosing, so that the control logic is driven deterministically."""
 
 from __future__ import annotations
 
@@ -39,14 +39,15 @@ class Tap:
 
 
 class Oracle:
-    """A model that knows the truth: z-hat = where the cup stops (the nearest surface under its footprint, plus
-    its compression) + `bias`, sigma `sigma` everywhere, for the frame `tap` saw last."""
+    """A model that knows the truth: z-hat = where the cup stops (the highest true surface within the cup's radius in
+    the base frame, where the cup really moves, plus its compression: what the labels are) + `bias`, sigma `sigma`
+    everywhere, for the frame `tap` saw last."""
 
     def __init__(self, cfg, tap: Tap | None = None, bias: float = 0.0, sigma: float = 0.003):
         self.cfg, self.tap, self.bias, self.sigma = cfg, tap, bias, sigma
 
     def footprint(self, frame, op=cv2.erode) -> np.ndarray:
-        """`op` (erode: the minimum, dilate: the maximum) of the true depth over the cup's footprint at each pixel:
+        """`op` (erode: the minimum, dilate: the maximum) of the true depth over the cup's image disc at each pixel:
         a disc of the cup's radius at that pixel's depth, rounded up to whole pixels."""
         gt = frame.ground_truth["depth"].astype(np.float32)
         r_px = np.ceil(self.cfg.gripper.cup_diameter / 2 * frame.intrinsics.fx / gt).astype(int)
@@ -56,8 +57,28 @@ class Oracle:
             out[r_px == r] = op(gt, disc, borderType=cv2.BORDER_REPLICATE)[r_px == r]
         return out
 
+    def first_touch(self, frame) -> np.ndarray:
+        """Per pixel, the depth along the optical axis of the highest true surface whose base-frame x/y lies within the
+        cup's radius of the pixel's visible point (model/prior.py world_footprint on the true depth): the cup descends
+        vertically, so beside a tall item, off the optical axis, an image disc reads the item's side instead."""
+        import torch
+
+        from cell.safety import cell_geometry
+        from model.geometry import geometry_maps, native_grid
+        from model.prior import WORLD_MARGIN, bins_extent, world_footprint
+
+        gt = np.asarray(frame.ground_truth["depth"], np.float32)
+        geom = cell_geometry(self.cfg)
+        c = frame.intrinsics
+        h, w = gt.shape
+        m = geometry_maps(geom, {"fx": c.fx, "fy": c.fy, "ppx": c.ppx, "ppy": c.ppy}, *native_grid(h, w))
+        top = world_footprint(torch.from_numpy(gt)[None, None], m["ray_x"][None], m["ray_y"][None], geom.T_base_cam,
+                              self.cfg.gripper.cup_diameter / 2, bins_extent(geom.bins.values(), WORLD_MARGIN),
+                              torch.tensor([float(np.nanmedian(gt))]))[0, 0].numpy()
+        return np.where(np.isfinite(top), top, gt)
+
     def contact_depth(self, frame) -> np.ndarray:
-        return self.footprint(frame) + self.cfg.gripper.compression
+        return self.first_touch(frame) + self.cfg.gripper.compression
 
     def predict(self, rgb, depth):
         assert depth is self.tap.frame.depth, "the oracle predicts for the frame the camera gave last"
@@ -72,7 +93,8 @@ def candidates(lp: PickLoop, frame, wall=(0.06, 1.0), min_height: float = -1.0, 
     oracle = Oracle(lp.cfg)
     z = oracle.contact_depth(frame)
     gt = frame.ground_truth["depth"]
-    flat = oracle.footprint(frame, cv2.dilate) - oracle.footprint(frame) < 0.01
+    # one surface in the image's disc, and nothing the rim would catch more than 1 cm above the point in the base frame
+    flat = (oracle.footprint(frame, cv2.dilate) - oracle.footprint(frame) < 0.01) & (gt - oracle.first_touch(frame) < 0.01)
     b = lp.limits.bins[lp.state.pick_bin]
     h, w = gt.shape
     vv, uu = np.mgrid[0:h, 0:w]
