@@ -339,16 +339,20 @@ class Emulator:
             now = time.monotonic()
             behind = min(now - last, MAX_CATCH_UP_S) * self.time_scale
             last = now
-            with self.controller.lock:
-                while behind > 1e-9:
-                    dt = min(behind, TICK)
-                    behind -= dt
+            while behind > 1e-9:
+                dt = min(behind, TICK)
+                behind -= dt
+                with self.controller.lock:
                     try:
                         self.controller.step(dt)
                     except Exception as exc:  # a bug must not freeze the controller: stop, as a real one faults
                         log.exception("controller tick failed")
                         self.controller.fault(f"emulator error: {type(exc).__name__}: {exc}")
                         break
+                # Between cycles the lock (and the GIL) go to the sockets: the RTDE streams send a package of this
+                # cycle and inputs land, as between a controller's cycles. Held over the whole catch-up, an emulator
+                # slower than its time scale (a loaded host) sent one package per 100 ms of controller time.
+                time.sleep(0)
             time.sleep(max(0.0, last + TICK - time.monotonic()))
 
     def drop_connections(self, kinds=("rtde", "dashboard", "script"), outage: float = 0.0) -> int:

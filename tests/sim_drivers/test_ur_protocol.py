@@ -2,6 +2,8 @@
 protocol, the dashboard's hold-off, IO masks, the suction contact model; and the driver's pose helpers."""
 
 import struct
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -15,7 +17,7 @@ from sim_drivers.ur_emulator.arm import EmulatedArm
 from sim_drivers.ur_emulator.contact import FlatWorld
 from sim_drivers.ur_emulator.controller import Controller, VacuumWiring
 from sim_drivers.ur_emulator.script import DONE, READY
-from sim_drivers.ur_emulator.server import EmulatorError, check_loopback
+from sim_drivers.ur_emulator.server import MAX_CATCH_UP_S, Emulator, EmulatorError, check_loopback
 from sim_drivers.ur_emulator.testing import other_addresses
 
 TOOL = [0.0, 0.0, 0.15, 0.0, 0.0, 0.0]
@@ -205,3 +207,34 @@ def test_robot_model_matches_kinematics():
     np.testing.assert_allclose(ctl.arm.tcp(), robot.fk(ctl.arm.q), atol=1e-12)
     pose = ctl.value("actual_TCP_pose")
     np.testing.assert_allclose(pose_from_xyz_rotvec(pose[:3], pose[3:]), robot.fk(ctl.arm.q), atol=1e-9)
+
+
+def test_a_slow_emulator_catching_up_lets_its_rtde_streams_in_between_cycles():
+    """An emulator slower than its time scale (a loaded host: here each 2 ms cycle takes 1 ms or more of wall clock at
+    time scale 4) catches up cycle by cycle, and the RTDE senders take the controller between cycles, as between a
+    real controller's: the stream's packages stay a few cycles apart. Held over the whole catch-up, the lock let a
+    package out once per MAX_CATCH_UP_S x 4 = 200 ms of controller time (the blended corner of a path fell between
+    two packages)."""
+    ctl = controller()
+    step = ctl.step
+
+    def slow_step(dt):
+        time.sleep(0.001)
+        step(dt)
+
+    ctl.step = slow_step
+    em = Emulator(ctl, time_scale=4.0)
+    tick = threading.Thread(target=em._tick, daemon=True)
+    tick.start()
+    seen, until = [], time.monotonic() + 0.6
+    try:
+        while len(seen) < 60 and time.monotonic() < until:  # a sender's looks, as RTDEHandler.send_outputs takes them
+            with ctl.lock:
+                seen.append(ctl.time)
+            time.sleep(0.002)
+    finally:
+        em.stopping.set()
+        tick.join(timeout=2.0)
+    gaps = np.diff(seen[1:])
+    assert len(gaps) >= 5 and gaps.max() > 0, seen  # the controller ran meanwhile
+    assert gaps.max() < MAX_CATCH_UP_S * 4 / 2, gaps  # controller time between two packages
