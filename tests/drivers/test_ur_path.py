@@ -113,9 +113,19 @@ def test_a_blend_the_controller_refuses_is_refused_by_the_driver_and_by_the_emul
     assert "\n" not in str(e.value)
     assert np.allclose(arm.tcp_pose()[:3, 3], [b[0], b[1], z], atol=1e-3)
     # sent anyway, past the driver: the controller's runtime error ends the program, the arm stays where it was
-    ctl = arm.connection.control
-    ctl.moveL([[*bad[0].row()], [*bad[1].row()]], False)
-    status = emu.admin("status")
-    assert not status["program"] and any("runtime error" in m and "more than half a segment" in m for m in status["messages"])
-    assert np.allclose(arm.tcp_pose()[:3, 3], [b[0], b[1], z], atol=1e-3)
+    ctl, r = arm.connection.control, arm.connection.receive
+    emu.admin("set", receive_lag_s=0.03)  # this host's receive stream behind the control child's (a loaded host)
+    try:
+        ctl.moveL([[*bad[0].row()], [*bad[1].row()]], False)
+        status = emu.admin("status")
+        assert not status["program"] and any("runtime error" in m and "more than half a segment" in m
+                                             for m in status["messages"])
+        # The receive stream is read from the error on: a package from before shows the new program before its
+        # exec_move_path set our TCP (a program starts with the installation's: the flange, 15 cm above the cup)
+        deadline = time.monotonic() + 5.0
+        while r.getTimestamp() < status["time"] and time.monotonic() < deadline:
+            time.sleep(0.002)
+        assert np.allclose(arm.tcp_pose()[:3, 3], [b[0], b[1], z], atol=1e-3)
+    finally:
+        emu.admin("set", receive_lag_s=0.0)
     arm.recover()  # the program again, for whatever runs next
