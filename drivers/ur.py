@@ -554,10 +554,11 @@ class URArm(Arm):
         waits for the program-running bit and sends the path. On a loaded host its look can be stale (the old program's
         bit, the stop's runtime state): sendCommand then clears the command and returns False, the path unsent (seen on
         the emulator under load). Once the new program runs and the arm stands where it was, it is sent again (up to
-        PATH_TRIES); an arm that moves after all runs the path."""
+        PATH_TRIES); an arm that moves after all runs the path. By its joints: the TCP pose of a new program whose
+        path never ran is the installation's TCP's, off ours though the arm stands."""
         c = self._conn
         r = c.receive
-        start = np.asarray(r.getActualTCPPose()[:3], float)
+        start = np.asarray(r.getActualQ(), float)
         for _ in range(PATH_TRIES):
             ok = c.call("moveL", c.control.moveL, rows, True, check=False, timeout=UPLOAD_TIMEOUT_S)  # an upload inside
             c.program_started()  # a new program: no watchdog, no watch started yet
@@ -571,7 +572,7 @@ class URArm(Arm):
                 raise ProtectiveStop(f"{what}: the arm is stopped ({c.describe_state()}); call recover()")
             time.sleep(0.05)
             moving = float(np.max(np.abs(r.getActualQd()))) >= REST_SPEED
-            if moving or np.linalg.norm(np.asarray(r.getActualTCPPose()[:3]) - start) > REACHED_TOL:
+            if moving or float(np.max(np.abs(np.asarray(r.getActualQ()) - start))) > REACHED_TOL:
                 return  # the path was taken after all
             log.warning("%s: ur_rtde's moveL(path) returned False with the arm at rest (the program %s): sending it again",
                         what, "running" if c.program_running() else "not running")

@@ -91,6 +91,29 @@ def test_the_path_cuts_its_blended_corner_and_ends_at_its_last_waypoint_with_our
     assert any("program 'rtde_control' started" in m for m in status["messages"])
 
 
+def test_a_path_ur_rtde_returned_unsent_is_sent_again(emu, cfg, arm, monkeypatch):
+    """ur_rtde's moveL(path) uploads the program again and, after a stale look on a loaded host, may return False
+    with the path unsent. The new program then runs with the installation's TCP (our set_tcp is in exec_move_path,
+    which never ran): the TCP pose jumps 15 cm while the arm stands. The driver tells by the joints, and sends the
+    path again (taken for a path run, the jump left the driver waiting out its timeout for a motion never sent)."""
+    a, b, z = spots(cfg)
+    arm.move_to(pose(b[0], b[1], z), 0.5, 1.5)
+    c = arm.connection
+    call, unsent = c.call, []
+
+    def stale_look(name, fn, *args, **kw):  # ur_rtde's moveL(path): the program uploaded again, the path not sent
+        if name == "moveL" and not unsent and np.ndim(args[0]) == 2:
+            unsent.append(call("reuploadScript", c.control.reuploadScript, timeout=6.0))
+            return False
+        return call(name, fn, *args, **kw)
+
+    monkeypatch.setattr(c, "call", stale_look)
+    path = [Waypoint(pose(a[0], a[1], z), 0.5, 1.5, 0.02), Waypoint(pose(a[0], a[1], z - 0.05), 0.25, 1.5)]
+    assert arm.move_path(path) is None
+    assert unsent and np.allclose(arm.tcp_pose()[:3, 3], path[-1].pose[:3, 3], atol=1e-3)
+    assert np.allclose(emu.admin("status")["tcp_offset"], cfg.robot.tool_offset, atol=1e-6)
+
+
 def test_a_surface_on_the_guarded_last_stretch_stops_the_path_on_the_controller(emu, cfg, arm):
     a, b, z = spots(cfg)
     arm.move_to(pose(b[0], b[1], z), 0.5, 1.5)
