@@ -492,8 +492,10 @@ class URArm(Arm):
         scaled, zero_since, last = 0.0, None, time.monotonic()
         while True:
             self._kick(what)
-            pose, force = r.getActualTCPPose(), float(np.linalg.norm(r.getActualTCPForce()[:3]))
+            # The watch's verdict first: the pose and force read after it are of its package or newer (read before
+            # it, a package landing between the reads gave a contact the force of a moment before the stop).
             state = int(r.getOutputIntRegister(reg)) if watching else 0
+            pose, force = r.getActualTCPPose(), float(np.linalg.norm(r.getActualTCPForce()[:3]))
             now = time.monotonic()
             if state in (ur_script.BY_FORCE, ur_script.BY_SEAL):
                 reason, by_controller = StopReason.FORCE, True

@@ -127,6 +127,39 @@ def test_a_surface_on_the_guarded_last_stretch_stops_the_path_on_the_controller(
     arm.move_to(pose(a[0], a[1], z), 0.5, 1.5)
 
 
+class LateRegisters:
+    """The receive interface with packages landing between two reads: each output register is read once 50 ms of
+    the controller's time newer than what came before (a loaded host's reader, or the stream catching up)."""
+
+    def __init__(self, r):
+        self._r = r
+
+    def __getattr__(self, name):
+        return getattr(self._r, name)
+
+    def getOutputIntRegister(self, reg):
+        t0, deadline = self._r.getTimestamp(), time.monotonic() + 1.0
+        while self._r.getTimestamp() < t0 + 0.05 and time.monotonic() < deadline:
+            time.sleep(0.001)
+        return self._r.getOutputIntRegister(reg)
+
+
+def test_the_contact_force_of_a_path_stopped_on_the_controller_is_of_the_stop_not_before_it(emu, cfg, arm, monkeypatch):
+    """The watch's verdict is read before the force it returns: the force is of the verdict's package or newer, never
+    of a package before the stop (read the other way round, a package landing between the two reads gave a contact
+    a force under the threshold the controller stopped at)."""
+    a, b, z = spots(cfg)
+    arm.move_to(pose(a[0], a[1], z), 0.5, 1.5)
+    floor = emu.admin("status")["surface_z"]
+    monkeypatch.setattr(arm.connection, "receive", LateRegisters(arm.connection.receive))
+    path = [Waypoint(pose(a[0], a[1], z - 0.05), 0.5, 1.5, 0.01), Waypoint(pose(a[0], a[1], floor - 0.01), 0.05, 1.0)]
+    hit = arm.move_path(path, cfg.descent.force_threshold)
+    assert hit is not None and hit.reason == StopReason.FORCE and arm.stopped_by == "controller"
+    assert hit.force >= cfg.descent.force_threshold
+    monkeypatch.undo()
+    arm.move_to(pose(a[0], a[1], z), 0.5, 1.5)
+
+
 def test_a_blend_the_controller_refuses_is_refused_by_the_driver_and_by_the_emulator(emu, cfg, arm):
     a, b, z = spots(cfg)
     arm.move_to(pose(b[0], b[1], z), 0.5, 1.5)
