@@ -4,8 +4,8 @@ contact during the fast part is an overshoot, counted, logged and stored; where 
 trusted the slow descent from travel height runs as before, and every record says which it was and why.
 
 The predictor is an oracle built from the simulated frame's ground truth: per pixel the depth where the cup
-stops (the nearest surface under its footprint plus the cup's compression, what the labels are), with a bias
-and a sigma of the test's choosing, so that the control logic is driven deterministically."""
+stops (the highest true surface within the cup's radius in the base frame plus the cup's compression, what the
+labels are), with a bias and a sigma of the test's choosing, so that the control logic is driven deterministically."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from cell.loop import PickLoop
 from cell.policy import Grasp, deproject_pixels
 from cell.safety import SafeArm, SafetyLimits, check_config
 from conftest import emulator_fixtures, sim_dict, sim_ur_dict, write_config
-from drivers.base import ContactResult, ProtectiveStop, SafetyViolation, StopReason
+from drivers.base import Arm, ContactResult, ProtectiveStop, SafetyViolation, StopReason
 from kinematics import build_robot
 from sim_drivers.build import build_sim_cell
 from store import Store
@@ -39,14 +39,15 @@ class Tap:
 
 
 class Oracle:
-    """A model that knows the truth: z-hat = where the cup stops (the nearest surface under its footprint, plus
-    its compression) + `bias`, sigma `sigma` everywhere, for the frame `tap` saw last."""
+    """A model that knows the truth: z-hat = where the cup stops (the highest true surface within the cup's radius in
+    the base frame, where the cup really moves, plus its compression: what the labels are) + `bias`, sigma `sigma`
+    everywhere, for the frame `tap` saw last."""
 
     def __init__(self, cfg, tap: Tap | None = None, bias: float = 0.0, sigma: float = 0.003):
         self.cfg, self.tap, self.bias, self.sigma = cfg, tap, bias, sigma
 
     def footprint(self, frame, op=cv2.erode) -> np.ndarray:
-        """`op` (erode: the minimum, dilate: the maximum) of the true depth over the cup's footprint at each pixel:
+        """`op` (erode: the minimum, dilate: the maximum) of the true depth over the cup's image disc at each pixel:
         a disc of the cup's radius at that pixel's depth, rounded up to whole pixels."""
         gt = frame.ground_truth["depth"].astype(np.float32)
         r_px = np.ceil(self.cfg.gripper.cup_diameter / 2 * frame.intrinsics.fx / gt).astype(int)
@@ -56,8 +57,28 @@ class Oracle:
             out[r_px == r] = op(gt, disc, borderType=cv2.BORDER_REPLICATE)[r_px == r]
         return out
 
+    def first_touch(self, frame) -> np.ndarray:
+        """Per pixel, the depth along the optical axis of the highest true surface whose base-frame x/y lies within the
+        cup's radius of the pixel's visible point (model/prior.py world_footprint on the true depth): the cup descends
+        vertically, so beside a tall item, off the optical axis, an image disc reads the item's side instead."""
+        import torch
+
+        from cell.safety import cell_geometry
+        from model.geometry import geometry_maps, native_grid
+        from model.prior import WORLD_MARGIN, bins_extent, world_footprint
+
+        gt = np.asarray(frame.ground_truth["depth"], np.float32)
+        geom = cell_geometry(self.cfg)
+        c = frame.intrinsics
+        h, w = gt.shape
+        m = geometry_maps(geom, {"fx": c.fx, "fy": c.fy, "ppx": c.ppx, "ppy": c.ppy}, *native_grid(h, w))
+        top = world_footprint(torch.from_numpy(gt)[None, None], m["ray_x"][None], m["ray_y"][None], geom.T_base_cam,
+                              self.cfg.gripper.cup_diameter / 2, bins_extent(geom.bins.values(), WORLD_MARGIN),
+                              torch.tensor([float(np.nanmedian(gt))]))[0, 0].numpy()
+        return np.where(np.isfinite(top), top, gt)
+
     def contact_depth(self, frame) -> np.ndarray:
-        return self.footprint(frame) + self.cfg.gripper.compression
+        return self.first_touch(frame) + self.cfg.gripper.compression
 
     def predict(self, rgb, depth):
         assert depth is self.tap.frame.depth, "the oracle predicts for the frame the camera gave last"
@@ -72,7 +93,8 @@ def candidates(lp: PickLoop, frame, wall=(0.06, 1.0), min_height: float = -1.0, 
     oracle = Oracle(lp.cfg)
     z = oracle.contact_depth(frame)
     gt = frame.ground_truth["depth"]
-    flat = oracle.footprint(frame, cv2.dilate) - oracle.footprint(frame) < 0.01
+    # one surface in the image's disc, and nothing the rim would catch more than 1 cm above the point in the base frame
+    flat = (oracle.footprint(frame, cv2.dilate) - oracle.footprint(frame) < 0.01) & (gt - oracle.first_touch(frame) < 0.01)
     b = lp.limits.bins[lp.state.pick_bin]
     h, w = gt.shape
     vv, uu = np.mgrid[0:h, 0:w]
@@ -139,13 +161,20 @@ def records(lp: PickLoop):
 
 
 def spy_descents(lp: PickLoop) -> list[tuple[str, float]]:
-    """(which, speed) of every descent the loop commands from now on: "fast" through SafeArm's approach."""
+    """(which, speed) of every descent the loop commands from now on: "fast" through SafeArm's approach, or as a
+    guarded path's last segment (SafeArm.move_path, issue 26)."""
     seen = []
-    approach, descend = lp.arm.approach_until_contact, lp.arm.descend_until_contact
+    approach, descend, path_move = lp.arm.approach_until_contact, lp.arm.descend_until_contact, lp.arm.move_path
 
     def fast(speed, travel, force):
         seen.append(("fast", speed))
         return approach(speed, travel, force)
+
+    def path(waypoints, force=None, during=None):
+        if force is not None:
+            seen.append(("fast", waypoints[-1].speed))
+        return path_move(waypoints, force, during)
+    lp.arm.move_path = path
 
     def slow(speed, travel, force, gripper=None):
         seen.append(("slow", speed))
@@ -186,6 +215,42 @@ def test_a_guided_poke_lands_the_slow_descents_label_in_less_time(tmp_path, wher
               f"(fast part {plan.fast_travel * 1000:.0f} mm at {guided.cfg.descent.approach.speed} m/s)")
     finally:
         close(guided, slow)
+
+
+@pytest.mark.parametrize("start", ["place_bin", "camera_clear"])
+def test_a_guided_poke_in_one_blended_path_takes_less_cell_time_than_stop_and_descend(tmp_path, start):
+    """Issue 26: two identical guided cells poke the same pixel from the same start (over the place bin after a carry,
+    or the camera-clear pose); one's arm runs the loop's path blended (the sim's move_path), the other's stops at travel
+    height and descends (the contract's default, what a driver that cannot blend does: the motion before). The blended
+    one takes less simulated time to the same label."""
+    runs = {}
+    for name in ("blended", "stops"):
+        lp = sim_loop(tmp_path, name)
+        if name == "stops":
+            arm = lp.cell.arm
+            arm.move_path = lambda path, force=None, during=None, arm=arm: Arm.move_path(arm, path, force, during)
+        runs[name] = lp
+    try:
+        frames = {n: lp.capture() for n, lp in runs.items()}
+        uv = candidates(runs["blended"], frames["blended"], min_height=0.03)
+        assert len(uv), "no flat item pixel clear of the walls"
+        u, v = uv[len(uv) // 2]
+        out = {}
+        for name, lp in runs.items():
+            lp.use_model(Oracle(lp.cfg, lp.tap, sigma=0.003), "oracle")
+            if start == "place_bin":
+                lp._rise_and_go(*lp.bin_centre(lp.state.place_bin)[:2])
+            grasp = PixelPolicy(lp, lambda f: (u, v)).choose(frames[name], lp.limits.bins["A"], lp.T_base_cam)
+            t0 = lp.cell.world.time
+            result, success, _ = lp._poke(grasp, frames[name])
+            out[name] = (lp.cell.world.time - t0, lp.robot.tooltip_position(result.q)[2], result.reason, success, lp._approach)
+        (tb, zb, rb, sb, pb), (ts, zs, rs, ss, ps) = out["blended"], out["stops"]
+        assert pb.guided and ps.guided and not pb.overshoot and pb.fast_travel == pytest.approx(ps.fast_travel, abs=1e-3)
+        assert (rb, sb) == (rs, ss) and abs(zb - zs) < 0.002
+        assert tb < ts - 0.05, (tb, ts)
+        print(f"\n{start}: simulated s per guided poke: stop-and-descend {ts:.2f}, one blended path {tb:.2f}")
+    finally:
+        close(*runs.values())
 
 
 def test_every_overshoot_is_accounted_for(tmp_path):
@@ -399,6 +464,42 @@ def test_guided_pokes_through_ur_rtde_reach_the_stand_off_without_overshoot(emu,
         assert a["fast_travel"] == pytest.approx(lp.limits.travel_z - a["standoff_z"], abs=0.002)
         assert 0.01 < a["standoff_z"] - r.contact[2] < 0.04, (a, r.contact)
         assert abs(r.z_cam - a["z_hat_cam"]) < 0.005  # the label where the oracle said
+
+
+@pytest.mark.slow
+def test_through_ur_rtde_a_guided_poke_in_one_path_takes_less_controller_time_than_stop_and_descend(emu, cfg, tmp_path):
+    """Issue 26 through the real client: the same pixels poked with the driver's blended path (ur_rtde's moveL(path)
+    and its upload) and with the contract's stop-and-descend (the motion before: a moveL to travel height over the
+    target, then the guarded descent); the emulator's own clock per poke, capture to store, falls."""
+    pytest.importorskip("rtde_control")
+    from cell.hardware import build_hardware
+
+    per = {}
+    for mode in ("stops", "blended"):
+        hw = build_hardware(cfg)
+        hw.connect()
+        if mode == "stops":
+            arm = hw.arm
+            arm.move_path = lambda path, force=None, during=None, arm=arm: Arm.move_path(arm, path, force, during)
+        store = Store.open(tmp_path / f"store-{mode}", cell_id="t")
+        try:
+            lp = PickLoop(cfg, hw, store)
+            lp.use_model(Oracle(cfg, Tap(hw.camera), sigma=0.004), "oracle")
+            rng = np.random.default_rng(0)
+            lp.policy = PixelPolicy(lp, lambda f, lp=lp, rng=rng: (uv := candidates(lp, f, min_height=0.02))[rng.integers(len(uv))])
+            lp.park()
+            times = []
+            for _ in range(5):
+                t0 = emu.admin("status")["time"]
+                if lp.attempt() is not None and lp._approach is not None and lp._approach.guided:
+                    times.append(emu.admin("status")["time"] - t0)
+            lp.close()
+        finally:
+            store.close()
+            hw.close()
+        per[mode] = float(np.median(times))
+    print(f"\nemulated s per guided poke through ur_rtde: stop-and-descend {per['stops']:.2f}, one path {per['blended']:.2f}")
+    assert per["blended"] < per["stops"], per
 
 
 def test_a_guided_poke_goes_down_where_the_ray_meets_the_predicted_surface(tmp_path):
