@@ -67,12 +67,12 @@ def measure(roots: list[str], split: str, n_boot: int = 2000, seed: int = 0) -> 
     t0 = time.monotonic()
     sp = split_from_records(recs, geom)
     sources = {"masked sensor": sp.masked}
-    try:
-        sources["true depth"] = [read_frame(r["root"], r["frame_file"], keys=("gt_depth",))["gt_depth"] for r in recs]
-    except (KeyError, OSError):
-        pass  # a real cell's store: no truth
     out = {"stores": roots, "split": split, "n": len(recs), "episodes": int(len(np.unique(sp.episodes))), "rows": [],
            "reference": f"{REFERENCE[0]} on the {REFERENCE[1]}"}
+    try:
+        sources["true depth"] = [read_frame(r["root"], r["frame_file"], keys=("gt_depth",))["gt_depth"] for r in recs]
+    except (KeyError, OSError) as exc:  # a real cell's store holds no truth
+        out["note"] = f"no true depth in these stores ({exc}): its rows are left out"
     errs = {}
     for source, depths in sources.items():
         for name, pred in readings(geom, recs, depths).items():
@@ -94,6 +94,8 @@ def table(res: dict) -> str:
              "(each reading's mean bias fitted on these pokes)",
              f"| reading | depth | RMSE mm [95 %] | ratio to {res['reference']} [95 %] | MAE mm | worst 1 % of pokes' share of the squared error |",
              "|---|---|---|---|---|---|"]
+    if res.get("note"):
+        lines.insert(1, res["note"])
     for r in res["rows"]:
         lines.append(f"| {r['reading']} | {r['depth']} | {r['rmse_mm']:.2f} [{r['ci_mm'][0]:.2f}, {r['ci_mm'][1]:.2f}] | "
                      f"{r['ratio'][0]:.3f} [{r['ratio'][1]:.3f}, {r['ratio'][2]:.3f}] | "
