@@ -345,18 +345,7 @@ class URArm(Arm):
             self._kick(what)
             if self._async_done(ctl, before):
                 return
-            if during is not None:
-                try:
-                    during()
-                except BaseException:
-                    self._stop(MOVE_STOP_DECELERATION)
-                    raise
-            self._gone(what)
-            if c.stopped():
-                raise ProtectiveStop(f"{what}: the arm stopped mid-move ({c.describe_state()}); call recover()")
-            if not c.program_running():
-                raise self._program_ended(f"{what}: the control script stopped mid-move (its RTDE watchdog stops it "
-                                          "when this host sends nothing for too long)")
+            self._mid_motion(what, "move", during, " (its RTDE watchdog stops it when this host sends nothing for too long)")
             now = time.monotonic()
             s = self._scaling(c.receive)
             scaled += (now - last) * s
@@ -370,6 +359,24 @@ class URArm(Arm):
                 raise DriverTimeout(f"{what} did not finish in {budget:.1f} s of scaled time ({now - t0:.1f} s at "
                                     f"speed scaling {s:.2f}); stopped it")
             time.sleep(POLL_S)
+
+    def _mid_motion(self, what: str, noun: str, during, why_ended: str = "", cleanup=None) -> None:
+        """Each cycle of a watched motion: the caller's `during()` (an error from it stops the arm, after `cleanup`),
+        then the connection, a protective stop and the program, each a one-line error naming `what`."""
+        c = self._conn
+        if during is not None:
+            try:
+                during()
+            except BaseException:
+                if cleanup is not None:
+                    cleanup()
+                self._stop(MOVE_STOP_DECELERATION)
+                raise
+        self._gone(what)
+        if c.stopped():
+            raise ProtectiveStop(f"{what}: the arm stopped mid-{noun} ({c.describe_state()}); call recover()")
+        if not c.program_running():
+            raise self._program_ended(f"{what}: the control script stopped mid-{noun}{why_ended}")
 
     def _kick(self, what: str) -> None:
         """Feed the RTDE watchdog; not into a program that has ended or paused (ur_rtde would wait on it)."""
@@ -516,18 +523,7 @@ class URArm(Arm):
             elif force_threshold is not None and not watching and pose[2] <= z_watch:
                 self._start_watch(what)
                 watching = True
-            if during is not None:
-                try:
-                    during()
-                except BaseException:
-                    self._end_watch()
-                    self._stop(MOVE_STOP_DECELERATION)
-                    raise
-            self._gone(what)
-            if c.stopped():
-                raise ProtectiveStop(f"{what}: the arm stopped mid-path ({c.describe_state()}); call recover()")
-            if not c.program_running():
-                raise self._program_ended(f"{what}: the control script stopped mid-path")
+            self._mid_motion(what, "path", during, cleanup=self._end_watch)
             s = self._scaling(r)
             scaled += (now - last) * s
             last = now

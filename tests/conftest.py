@@ -192,6 +192,19 @@ def sim_ur_dict(data_dir: Path, **arm) -> dict:
     return d
 
 
+def sim_ur_cfg_path():
+    """A module-scoped `cfg_path` fixture: `sim_ur_dict`'s config (the sim cell on the UR emulator) written to a
+    module's own folder, for `emulator_fixtures`. Use: `cfg_path = sim_ur_cfg_path()`."""
+
+    @pytest.fixture(scope="module", name="cfg_path")
+    def cfg_path(tmp_path_factory):
+        path: Path = tmp_path_factory.mktemp("cfg") / "ur.yaml"
+        path.write_text(yaml.safe_dump(sim_ur_dict(path.parent / "data")))
+        return path
+
+    return cfg_path
+
+
 def emulator_fixtures(time_scale: float = 2.0, extra: tuple[str, ...] = (), settings: dict | None = None):
     """The module-scoped `cfg` and `emu` fixtures of a test module with a `cfg_path` fixture: its config
     loaded, and one UR emulator process on it (started at `time_scale` with the command-line `extra`, then

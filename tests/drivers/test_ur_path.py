@@ -6,28 +6,19 @@ error (the driver's own check, and the emulator's runtime error when one is sent
 
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 pytest.importorskip("rtde_control")
 
 from cell.safety import TOOL_DOWN  # noqa: E402
-from conftest import emulator_fixtures, sim_ur_dict  # noqa: E402
+from conftest import emulator_fixtures, sim_ur_cfg_path  # noqa: E402
 from drivers.base import SafetyViolation, StopReason  # noqa: E402
 from drivers.path import Waypoint  # noqa: E402
 from drivers.ur import build_ur  # noqa: E402
 
-
-@pytest.fixture(scope="module")
-def cfg_path(tmp_path_factory):
-    path: Path = tmp_path_factory.mktemp("cfg") / "ur.yaml"
-    path.write_text(yaml.safe_dump(sim_ur_dict(path.parent / "data")))
-    return path
-
-
+cfg_path = sim_ur_cfg_path()
 cfg, emu = emulator_fixtures(time_scale=2.0)
 
 

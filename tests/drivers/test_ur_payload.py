@@ -2,24 +2,15 @@
 while the item is held, set again on the program a recover uploads, and back to the tool's after the release."""
 
 import time
-from pathlib import Path
 
 import pytest
-import yaml
 
 pytest.importorskip("rtde_control")
 
-from conftest import emulator_fixtures, sim_ur_dict  # noqa: E402
+from conftest import emulator_fixtures, sim_ur_cfg_path  # noqa: E402
 from drivers.ur import build_ur  # noqa: E402
 
-
-@pytest.fixture(scope="module")
-def cfg_path(tmp_path_factory):
-    path: Path = tmp_path_factory.mktemp("cfg") / "ur.yaml"
-    path.write_text(yaml.safe_dump(sim_ur_dict(path.parent / "data")))
-    return path
-
-
+cfg_path = sim_ur_cfg_path()
 cfg, emu = emulator_fixtures(time_scale=2.0)
 
 
