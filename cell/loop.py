@@ -19,6 +19,7 @@ import numpy as np
 from cell.approach import Approach, plan_approach
 from cell.config import Config
 from cell.depth_model import Prediction, frame_key, predict_frame
+from cell.frame_reuse import FrameReuse
 from cell.hardware import Hardware
 from cell.labels import LabelModel
 from cell.policy import EmptyBinDetector, Grasp, make_policy
@@ -109,6 +110,7 @@ class PickLoop:
         self.homed = False  # the run's first motion (after connect, after a recover) is a joint move home
         self._ahead: tuple[str, Frame] | None = None  # (pick bin, frame) captured on the way to the place bin
         self._end_hides = False  # the last carry's view test: the arm at the place bin hides the pick bin
+        self.reuse = FrameReuse()  # the frame a missed poke leaves
         # The promoted model (model.inference.Predictor or anything with predict(rgb, depth) -> (z, var)) and its
         # registry version: set by the daemon's hot load, None until a model is promoted.
         self.predictor, self.model_version = None, None
@@ -133,6 +135,7 @@ class PickLoop:
             s.episode += 1
         s.pick_bin, s.consecutive_failures, s.swaps_this_episode = pick_bin, 0, 0
         self._ahead = None  # the bins were refilled: a frame of the old pile is worthless
+        self.reuse.forget()
         self._save_state()
         self.log("episode", episode=s.episode, pick_bin=pick_bin)
 
@@ -191,6 +194,7 @@ class PickLoop:
         self.put_down()
         self.hw.gripper.vacuum_off()
         self._ahead = None  # whatever happens while parked (a bin reset, an operator's hand) is not in it
+        self.reuse.forget()
         self.start_motion()
         if self.cfg.arm.camera_clear is not None:
             self.go_clear()
@@ -264,6 +268,7 @@ class PickLoop:
         """The frame for the next poke, taken with the arm out of the pick bin's view: the one captured at
         the place bin after the last carry (`_capture_ahead`), else one taken at the camera-clear pose once
         the arm stands still there, exposed after it stopped (`_frame_after`)."""
+        self.reuse.forget()
         ahead, self._ahead = self._ahead, None
         if ahead is not None and ahead[0] == self.state.pick_bin:
             return ahead[1]
@@ -362,6 +367,7 @@ class PickLoop:
     def swap_bins(self) -> None:
         s = self.state
         s.pick_bin, s.consecutive_failures = s.place_bin, 0
+        self.reuse.forget()
         s.swaps += 1
         s.swaps_this_episode += 1
         self._save_state()
@@ -370,14 +376,32 @@ class PickLoop:
         if self.hw.reset_bins is not None and n and s.swaps_this_episode >= n:
             self.simulated_reset()
 
+    def _frame_and_grasp(self) -> tuple[Frame, list, float | None, Grasp] | None:
+        """The frame for the next poke, the base x/y of the pokes it served before (`cell.frame_reuse`: none for a
+        fresh one), the camera's clock when it was taken up, and the policy's grasp on it; None: the pick bin is
+        empty. A frame a missed poke left serves only a grasp away from the pokes made on it; else a fresh one."""
+        left = self.reuse.frame(self.cfg.arm, self.state.pick_bin)
+        for frame, poked in ([left] if left is not None else []) + [(None, [])]:
+            if frame is None:
+                frame = self.capture()
+            taken = self.hw.camera.clock()
+            if self.check_empty(frame):
+                return None
+            grasp = self.policy.choose(frame, self.limits.bins[self.state.pick_bin], self.T_base_cam,
+                                       self.prediction(frame))
+            if not poked or self.reuse.allows(self.cfg.arm, grasp.target[:2]):
+                return frame, poked, taken, grasp
+        raise AssertionError("unreachable: the last frame tried is a fresh one")
+
     def attempt(self) -> dict[str, Any] | None:
         """One poke. Returns the stored record's summary, or None when the bins were swapped instead."""
         self.put_down()  # an item still held from an attempt a fault interrupted
-        frame = self.capture()
-        if self.check_empty(frame):
+        chosen = self._frame_and_grasp()
+        if chosen is None:
             self.swap_bins()
             return None
-        grasp = self.policy.choose(frame, self.limits.bins[self.state.pick_bin], self.T_base_cam, self.prediction(frame))
+        frame, poked, taken, grasp = chosen
+        self.reuse.forget()  # until this poke is known to have missed
         self._timed_out = None
         try:
             result, success, carried = self._poke(grasp, frame)
@@ -385,9 +409,13 @@ class PickLoop:
             self._store_timed_out(frame, grasp, exc)
             raise
         poke, summary = self._label(frame, grasp, result, success)
-        poke.extra.update(PokeExtra(carried=carried, dropped=self._dropped))
+        poke.extra.update(PokeExtra(carried=carried, dropped=self._dropped, frame_reused=len(poked)))
+        if taken is not None:
+            poke.extra.update(PokeExtra(attempt_timestamp=float(taken)))
         self._count_approach(poke)
         uid = self.writer.submit(poke)
+        if not carried:
+            self.reuse.after_miss(self.cfg.arm, self.state.pick_bin, frame, poked, poke.contact[:2])
         s = self.state
         s.picks += 1
         s.successes += int(success)
@@ -677,6 +705,7 @@ class PickLoop:
         """One poke at a place a person chose (`cell poke`): the loop's own approach, descent, seal wait, lift
         and carry (`_poke`) in bin `bin_name` ("A" or "B"), labelled from `frame` (captured before it) as
         `attempt` labels; nothing is stored, counted or saved in the loop's state."""
+        self.reuse.forget()
         chosen, self.state.pick_bin = self.state.pick_bin, bin_name
         try:
             result, success, carried = self._poke(grasp, frame)

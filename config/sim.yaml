@@ -25,6 +25,8 @@ arm:
   # base, out of the view of the camera above the bins (cell check-config tests it; or {pose: {xyz, rpy}}).
   camera_clear: {q: [2.5792, -2.1569, 1.6714, -1.0853, -1.5708, -2.1332]}
   capture_ahead: true  # after a carry, capture at the place bin when the arm is out of the pick bin's view
+  reuse_after_miss: 3  # a missed poke's frame serves up to 3 more pokes, each 0.08 m or more from those made on it
+  reuse_radius: 0.08   # (cell/frame_reuse.py; 0: a fresh frame for every poke)
 
 gripper:
   kind: sim

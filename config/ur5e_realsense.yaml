@@ -58,6 +58,8 @@ arm:
   camera_clear: {q: [2.5792, -2.1569, 1.6714, -1.0853, -1.5708, -2.1332]}  # where every capture is taken: tool
                               # folded back over the base, out of the camera's view (or {pose: {xyz, rpy}})
   capture_ahead: true         # capture at the place bin after a carry when the arm is out of the pick bin's view
+  reuse_after_miss: 3         # a missed poke's frame serves up to 3 more pokes (records: extra.frame_reused), each
+  reuse_radius: 0.08          # this far (m, base x/y) or more from every poke made on it; 0 above: always a fresh frame
   view_margin: 0.02           # m around the arm's capsule proxies in that view test (and check-config's)
 
 gripper:

@@ -71,6 +71,12 @@ class ArmSection(Section):
     # After a carry, capture the next frame at the place bin when the arm's proxies are out of the pick bin's
     # image region (kinematics.arm_view), saving the move to camera_clear.
     capture_ahead: bool = True
+    # After a poke that carried nothing, its frame serves the next poke (no move to camera_clear, no capture) up
+    # to this many times, where that poke lands at least reuse_radius (m, base x/y) from every poke made since the
+    # frame was exposed: a missed poke nudges what the cup pressed, not the pile away from it (cell/frame_reuse.py).
+    # 0: a fresh frame for every poke.
+    reuse_after_miss: int = Field(default=0, ge=0, le=10)
+    reuse_radius: float = Field(default=0.08, ge=0.02, le=1.0)
     # Metres added around the arm's capsule proxies by that view test and by check-config's test of
     # camera_clear: the proxies follow the DH chain, the real housings and the calibration differ a little.
     view_margin: float = Field(default=0.02, ge=0, le=0.2)

@@ -46,6 +46,8 @@ class PokeExtra(TypedDict, total=False):
     dropped: bool  # carried, and its seal was lost before the place bin (it fell between the bins)
     interrupted: str  # the error that stopped the cell after a timed-out descent was labelled
     label_shift: float  # m the label's point lies along the tool's axis from the FK tooltip (cell/labels.py; 0 before)
+    frame_reused: int  # pokes the frame served before this one (cell/frame_reuse.py: after misses); 0: captured for it
+    attempt_timestamp: float  # the camera's clock when the loop took the frame up for this poke (cell/throughput.py)
 
 
 @dataclass(kw_only=True)

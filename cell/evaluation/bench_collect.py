@@ -79,6 +79,7 @@ def sim_config(preset, items: Path, data_dir: Path, seed: int):
     # hundred pokes holds the 20 or more episodes its intervals resample.
     d["sim"].update(items=[str(items)], n_items=list(preset.n_items), seed=seed, auto_reset_after_swaps=1)
     d["policy"]["seed"] = seed
+    d["arm"]["reuse_after_miss"] = 0  # one frame per poke, as the paper's data (the closed-loop bench sets its own)
     return parse_config(d, f"benchmark:{items.stem}")
 
 

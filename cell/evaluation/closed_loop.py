@@ -8,7 +8,7 @@
    count and the labels' own evidence), the fallbacks by reason, and the labels' RMSE against the sim's truth;
    beside this end-to-end ratio, the approach's alone: the slow run's points replayed with the guided approach.
 2. The same through the real UR driver (ur_rtde) against the UR emulator (config/sim_ur.yaml), 50 pokes each way
-   alternating, in wall-clock seconds (the emulator runs in real time). Only one emulator may run on a machine.
+   alternating in blocks, in wall-clock seconds (the emulator runs in real time). Only one emulator may run on a machine.
 3. Learning curves on adversarial items, random against uncertainty-led poking from the same seed (stages of
    125, 250, 500 and 1,000 pokes; small networks at 32 px): the pokes at which DbP RGB-D falls below the best
    sensor baseline, on one common, separately seeded test collection.

@@ -11,7 +11,7 @@
    the points chosen; a third run replays the slow run's decisions (empty-bin verdicts and grasps) with the guided
    approach on the same sim seed (cell/evaluation/closed_loop_pairs.py): the ratio at the same points, paired.
 2. The same through the real UR driver (ur_rtde) against the UR emulator, in wall-clock seconds (real time),
-   slow and guided pokes alternating on one connection so that both see the same piles.
+   slow and guided pokes alternating in blocks on one connection so that both see the same piles.
 3. Learning curves on adversarial items, random against uncertainty-led poking, from the same seed: stages of
    pokes collected in one store per policy; before each later stage the uncertainty-led run retrains on what it
    has and collects the next stage with that model. At each stage a model is trained on the stage's pokes and
@@ -48,6 +48,7 @@ from cell.evaluation.closed_loop_runs import (  # noqa: F401  (the bench's publi
     poke_summary,
     run_sim_loop,
     summarise,
+    wilson,
 )
 from settings.yaml_read import read_yaml
 
@@ -55,7 +56,8 @@ REAL_CELL = ROOT / "config" / "ur5e_realsense.yaml"
 UR_EMULATOR_CONFIG = ROOT / "config" / "sim_ur.yaml"
 # What the real cell's file sets about how fast the cell moves (dotted paths; those it does not set keep sim.yaml's).
 SPEED_KEYS = ("safety.max_speed", "safety.max_acceleration", "safety.max_joint_speed", "safety.max_descent_speed",
-              "safety.max_approach_speed", "descent.speed", "descent.approach.speed", "gripper.seal_wait_s")
+              "safety.max_approach_speed", "descent.speed", "descent.approach.speed", "gripper.seal_wait_s",
+              "arm.reuse_after_miss", "arm.reuse_radius")
 SETS = ("consumer", "adversarial")
 
 
@@ -71,7 +73,7 @@ class Mode:
     slow_pokes: int = 300  # pokes of the slow-descent run per item set
     guided_pokes: int = 1000  # the guided run goes on until this many pokes were guided ...
     max_guided_run: int = 3000  # ... or it has made this many pokes (consumer: ~2,400 at 43 % guided)
-    emulator_pokes: int = 50  # each way, alternating
+    emulator_pokes: int = 50  # each way, alternating in blocks of EMULATOR_BLOCK
     stages: tuple[int, ...] = (125, 250, 500, 1000)  # learning-curve pokes collected
     curve_train: dict = field(default_factory=dict)  # the curve's models (small, 32 px: cell.evaluation.benchmark's smoke)
     curve_epoch_cap: float = 2.0  # a smaller stage trains up to this many times the epochs (towards equal steps)
@@ -115,6 +117,8 @@ def loop_dict(d: dict, *, guided: bool, kind: str = "random", speeds: bool = Tru
         for k, v in real_speeds().items():
             set_dotted(d, k, v)
     set_dotted(d, "descent.approach.guided", bool(guided))
+    if not guided:  # today's slow path, as issue 15 measured it: a fresh frame for every poke
+        set_dotted(d, "arm.reuse_after_miss", 0)
     set_dotted(d, "policy.kind", kind)
     set_dotted(d, "retrain.enabled", False)
     return d
@@ -220,6 +224,7 @@ class ClosedLoopBench:
         from where the policy sent the arm."""
         from cell.evaluation.closed_loop_pairs import Tape, paired_speedup, ratio_interval, record, replay
         out, m = {}, self.mode
+        out["max_force"] = float(sim_config(m, item_file(name), self.out / "loop", self.seed).safety.max_force)  # N
         tape_path = self.out / "loop" / f"{name}_slow_tape.json"
         fresh_slow = False  # a slow run made here: the paired run replays its tape, not an older one's
         for way in ("slow", "guided", "paired"):
@@ -232,8 +237,9 @@ class ClosedLoopBench:
             data = fresh_dir(self.out / "loop" / f"{name}_{way}")
             # The sensor's empty-bin check in both: the approach alone differs (the model's check is measured in 4.,
             # and a poorly trained model's calls every bin empty).
-            cfg = sim_loop_config(m, item_file(name), data, self.seed + 11, guided=way != "slow",
-                                  overrides={"empty_bin.source": "sensor"})
+            # The paired run replays the slow run's frames' decisions: the approach alone, each poke its own frame.
+            over = {"empty_bin.source": "sensor", **({"arm.reuse_after_miss": 0} if way == "paired" else {})}
+            cfg = sim_loop_config(m, item_file(name), data, self.seed + 11, guided=way != "slow", overrides=over)
             stop = None
             if way == "slow":
                 tape, want = Tape(), m.slow_pokes
@@ -272,7 +278,7 @@ class ClosedLoopBench:
             self.log(f"[emulator] reused {path}")
             return done
         n = self.mode.emulator_pokes
-        self.log(f"[emulator] {n} slow and {n} guided pokes, alternating, through ur_rtde against the UR emulator "
+        self.log(f"[emulator] {n} slow and {n} guided pokes, alternating in blocks of {EMULATOR_BLOCK}, through ur_rtde against the UR emulator "
                  "(real time)")
         runs = run_emulator(fresh_dir(self.out / "emulator" / "run"), 2 * n, self.predictor("consumer"), "consumer-model",
                             self.log)
@@ -361,9 +367,17 @@ class ClosedLoopBench:
         return _save(path, r)
 
 
+EMULATOR_BLOCK = 5  # pokes each way in a row: a guided block's misses leave frames for its next pokes (arm.reuse_*)
+
+
+def _emulator_way(done: int) -> str:
+    return "guided" if (done // EMULATOR_BLOCK) % 2 else "slow"
+
+
 def run_emulator(data_dir: Path, pokes: int, predictor, version: str, say: Callable[[str], None]) -> dict[str, LoopRun]:
     """Pokes through drivers.ur (ur_rtde) against the UR emulator's bin world at the real cell's speeds, slow and
-    guided alternating on one loop (one connection, the same piles), in real time: {"slow": run, "guided": run}."""
+    guided alternating in blocks of EMULATOR_BLOCK on one loop (one connection, the same piles), in real time:
+    {"slow": run, "guided": run}."""
     from cell.config import load_config
     from cell.hardware import build_hardware
     from cell.loop import PickLoop
@@ -388,13 +402,13 @@ def run_emulator(data_dir: Path, pokes: int, predictor, version: str, say: Calla
                 loop.start_motion()
 
                 def alternate(done: int) -> None:  # the approach's settings are read per poke (plan_approach)
-                    loop.cfg = cfgs["guided" if done % 2 else "slow"]
+                    loop.cfg = cfgs[_emulator_way(done)]
                 run = drive(loop, hw, pokes, say, "[emulator]", before_attempt=alternate)
         finally:
             hw.close()
     split = {"slow": [], "guided": []}
     for i, p in enumerate(run.pokes):
-        split["guided" if i % 2 else "slow"].append(p)
+        split[_emulator_way(i)].append(p)
     return {way: LoopRun(ps, 0.0, run.clock_span, guided_count(ps),
                          sum(bool((p.get("approach") or {}).get("overshoot")) for p in ps), run.errors)
             for way, ps in split.items()}
@@ -423,14 +437,6 @@ def _policies(store: Path, n: int) -> dict:
     return dict(Counter((row["extra"] or {}).get("policy") or "none" for row in rows))
 
 
-def wilson(k: int, n: int, level: float = 0.95) -> tuple[float | None, float | None]:
-    if not n:
-        return None, None
-    from scipy.stats import binomtest
-    ci = binomtest(int(k), int(n)).proportion_ci(level, method="wilson")
-    return float(ci.low), float(ci.high)
-
-
 def _ratio(a, b) -> float | None:
     return a / b if a is not None and b else None
 
@@ -450,10 +456,12 @@ def _label_rmse(summary: dict) -> str:
     return f"{_mm(summary.get('label_rmse_mm'))}{band} (n={summary.get('label_n', '-')})"
 
 
-def _band(ci) -> str:
-    """' [lo, hi]' of a ratio's interval, or nothing where there is none."""
+def _band(ci, pct: bool = False) -> str:
+    """' [lo, hi]' of a ratio's interval (a share's in per cent), or nothing where there is none."""
     lo, hi = ci or (None, None)
-    return "" if lo is None or hi is None else f" [{lo:.2f}, {hi:.2f}]"
+    if lo is None or hi is None:
+        return ""
+    return f" [{_pct(lo)}, {_pct(hi)}]" if pct else f" [{lo:.2f}, {hi:.2f}]"
 
 
 def _paired_cell(s: dict) -> str:
@@ -468,6 +476,20 @@ def _pct(x) -> str:
 
 
 # ---------------------------------------------------------------------------------------------- table
+def _stale_cell(s: dict) -> str:
+    st = s["guided"].get("frame_stale")
+    if not st:
+        return "-"
+    return " / ".join(f"{_pct(st[k]['share'])}{_band(st[k]['ci'], pct=True)} (n={st[k]['n']})" for k in ("fresh", "reused"))
+
+
+def _peak_cell(s: dict) -> str:
+    def one(run: dict) -> str:
+        q = run.get("peak_force_quantiles")
+        return "-" if not q else f"{q['0.5']:.1f}, {q['0.99']:.1f}, {q['1.0']:.1f}"
+    return f"{one(s['slow'])} / {one(s['guided'])}"
+
+
 def table(r: dict) -> str:
     """The one table of a run's results (bench/closed_loop.py prints it)."""
     sim, em, lc, fe = r["sim"], r.get("emulator"), r["learning_curve"], r["false_empty"]
@@ -501,6 +523,12 @@ def table(r: dict) -> str:
     both("overshoots at fast speed: loop / by label / by sim truth",
          lambda s: f"{s['guided']['overshoots_fast']} / {s['guided']['overshoots_by_label']} / "
                    f"{_num(s['guided'].get('overshoots_by_truth'), 'd')}", "0")
+    both("frames a miss left, reused (share of the guided run's pokes)",
+         lambda s: f"{s['guided'].get('frames_reused', 0)} ({_pct(_ratio(s['guided'].get('frames_reused', 0), s['guided']['n']))})")
+    both("  frame's truth at g over 5 mm off the surface met: fresh / reused frames [95 % CI]", _stale_cell,
+         "reused as fresh")
+    both("peak contact force by sim truth, slow / guided run: median, 99 %, max (N)", _peak_cell,
+         f"max < {_num(sim[SETS[0]].get('max_force'), 'g')} N")
     both("fallbacks (share of the guided run's pokes)",
          lambda s: ", ".join(f"{k} {_pct(v['share'])}" for k, v in s["guided"]["fallbacks"].items()) or "none")
     both("label RMSE vs sim truth, slow / guided (mm)",

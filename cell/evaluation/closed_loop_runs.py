@@ -60,7 +60,22 @@ def poke_summary(poke) -> dict:
             "gt_z_cam": None if poke.gt_z_cam is None else float(poke.gt_z_cam), "approach": e.get("approach"),
             "policy": e.get("policy"), "optical_class": e.get("optical_class"), "episode": int(poke.episode),
             # the sim's ground truth: where the rim first touches, and a force fault that stopped the probe early
-            "gt_contact_z": e.get("contact_z"), "early_retract": bool(e.get("early_retract"))}
+            "gt_contact_z": e.get("contact_z"), "early_retract": bool(e.get("early_retract")),
+            "peak_force": e.get("peak_force"),  # N, the sim's truth: the most the cup pushed on what it met
+            "frame_reused": int(e.get("frame_reused") or 0), "frame_truth_mm": frame_truth_mm(poke)}
+
+
+def frame_truth_mm(poke) -> float | None:
+    """How far (mm, along the optical axis) the frame's true depth at the label's pixel g lies from the true
+    surface the cup met there (gt_z_cam, the sim's truth at the poke's time): a frame that no longer shows the pile
+    (one a missed poke left, cell/frame_reuse.py, after the pile moved) reads more of these large. Sim only."""
+    if poke.gt_depth is None or poke.gt_z_cam is None or poke.g is None:
+        return None
+    u, v = int(round(poke.g[0])), int(round(poke.g[1]))
+    h, w = poke.gt_depth.shape[:2]
+    if not (0 <= u < w and 0 <= v < h) or not np.isfinite(poke.gt_depth[v, u]):
+        return None
+    return abs(float(poke.gt_depth[v, u]) - float(poke.gt_z_cam)) * 1000
 
 
 def drive(loop, hw, want: int, say: Callable[[str], None], label: str, stop: Callable[[list], bool] | None = None,
@@ -215,6 +230,7 @@ def summarise(run: LoopRun) -> dict:
                         (p.get("approach") or {}).get("guided"))
     rmse, n_label, ci = label_rmse_mm(pokes)
     g_rmse, g_n, g_ci = label_rmse_mm(guided)
+    peaks = np.array([p["peak_force"] for p in pokes if p.get("peak_force") is not None], float)
     return {
         "n": len(pokes), "median_s": statistics.median(secs) if secs else None,
         "cell_s_per_poke": secs,  # for the speed-up's bootstrap interval (closed_loop_pairs.ratio_interval)
@@ -240,4 +256,31 @@ def summarise(run: LoopRun) -> dict:
         "label_rmse_mm": rmse, "label_rmse_ci_mm": ci, "label_n": n_label,
         "label_rmse_guided_mm": g_rmse, "label_rmse_guided_ci_mm": g_ci, "label_guided_n": g_n,
         "success_rate": _share(sum(p["y"] for p in pokes), len(pokes)), "errors": run.errors,
+        "frames_reused": sum(1 for p in pokes if p.get("frame_reused")),
+        "frame_stale": frame_stale(pokes),
+        "peak_force_n": len(peaks),
+        "peak_force_quantiles": {q: float(np.quantile(peaks, float(q))) for q in ("0.5", "0.9", "0.99", "1.0")}
+        if len(peaks) else None,
     }
+
+
+def wilson(k: int, n: int, level: float = 0.95) -> tuple[float | None, float | None]:
+    if not n:
+        return None, None
+    from scipy.stats import binomtest
+    ci = binomtest(int(k), int(n)).proportion_ci(level, method="wilson")
+    return float(ci.low), float(ci.high)
+
+
+STALE_MM = 5.0  # a frame's truth at g this far from the surface the cup met: the frame did not show it
+
+
+def frame_stale(pokes: list[dict]) -> dict:
+    """Over fresh and reused frames apart: how many pokes' frames read their true depth at g over STALE_MM from the
+    surface met (`frame_truth_mm`; edges do so in fresh frames too), of how many, with Wilson 95 % intervals."""
+    out = {}
+    for kind, keep in (("fresh", lambda p: not p.get("frame_reused")), ("reused", lambda p: bool(p.get("frame_reused")))):
+        mm = [p["frame_truth_mm"] for p in pokes if keep(p) and p.get("frame_truth_mm") is not None]
+        k = sum(m > STALE_MM for m in mm)
+        out[kind] = {"over": k, "n": len(mm), "share": _share(k, len(mm)), "ci": list(wilson(k, len(mm)))}
+    return out

@@ -71,6 +71,7 @@ def test_camera_timeouts_retry_then_fault(loop):
     loop.hw.camera.inject_timeouts(2)
     assert loop.attempt() is not None  # 2 timeouts < 1 + 3 retries
     assert sum(e == "camera_timeout" for e, _ in loop.events) == 2
+    loop.reuse.forget()  # the next poke captures (a missed poke's frame would spare it the camera)
     loop.hw.camera.inject_timeouts(10)
     with pytest.raises(CameraFault, match="4 tries"):
         loop.attempt()

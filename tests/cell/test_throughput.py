@@ -43,3 +43,18 @@ def test_the_window_is_the_stores_latest_records(tmp_path):
     rows = [row(10.0 * i, i, y=int(i >= 8)) for i in range(1, 13)]
     r = store_rates(Store(rows), window=4)
     assert (r["records"], r["pokes"], r["seals"]) == (4, 3, 3) and r["cell_seconds"] == pytest.approx(30.0), r
+
+
+def test_pokes_on_a_frame_a_miss_left_count_from_when_the_loop_took_it_up():
+    def reused(taken, n, k):  # the k-th poke on frame n (cell/frame_reuse.py), taken up at `taken`
+        r = row(100.0, n)
+        r["extra"].update(frame_reused=k, attempt_timestamp=taken)
+        return r
+    rows = [row(100.0, 10), reused(103.5, 10, 1), reused(107.0, 10, 2), row(111.5, 40, y=1), row(116.0, 70)]
+    r = recent_rates(rows)
+    assert (r["pokes"], r["seals"], r["breaks"]) == (4, 1, 0), r
+    assert r["cell_seconds"] == pytest.approx(16.0)
+    # The same frame number without the reuse's mark is a restart's counter, not a poke.
+    rows[1] = row(103.5, 10)
+    r = recent_rates(rows)
+    assert (r["pokes"], r["breaks"]) == (3, 1), r

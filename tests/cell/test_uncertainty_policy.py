@@ -162,7 +162,8 @@ def test_the_loop_records_the_policy_it_fed_the_prediction(tmp_path):
         loop.close()
         store.close()
     assert first.extra["policy"] == "random"  # no model yet: the random policy, and the record says so
-    assert len(guided) >= 4 and model.calls >= len(guided)
+    # One prediction per frame (a missed poke's frame serves the next pokes: cell/frame_reuse.py).
+    assert len(guided) >= 4 and model.calls >= len({r.extra["frame_number"] for r in guided})
     assert all(r.extra["policy"] == "uncertainty" for r in guided)
     # With mix 1 the commanded pixels lie in the unsure half (~40x the odds of a pixel elsewhere).
     assert sum(r.cmd_u < cfg.camera.width / 2 for r in guided) >= len(guided) - 1

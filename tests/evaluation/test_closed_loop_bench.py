@@ -38,8 +38,10 @@ def test_every_overshoot_of_an_oracle_too_low_is_counted(tmp_path):
                         overrides={"descent.approach.k": 0.0, "descent.approach.margin": -0.02})
     s = summarise(loop_run)
     assert s["guided"] >= 2 and s["overshoots"] >= 1, s
-    # The loop's counter, the records' flags and the labels (FK at contact at or above the stand-off) agree.
-    assert s["overshoots"] == s["loop_overshoots"] == s["overshoots_by_label"] == s["overshoots_fast"], s
+    # The loop's counter, the records' flags and the labels (FK at contact at or above the stand-off) agree, but for
+    # the sim's injected force faults (early_retract), which the labels' count leaves out: a false reading stopped those.
+    faults = sum(bool((p["approach"] or {}).get("overshoot") and p["early_retract"]) for p in loop_run.pokes)
+    assert s["overshoots"] == s["loop_overshoots"] == s["overshoots_by_label"] + faults == s["overshoots_fast"], s
     assert s["overshoots_by_truth"] == s["overshoots"], s  # the sim's true surface: above the stand-off every time
     # The stand-off audit's picture counts the same overshoots from the store.
     audit = standoff_audit_figure({"biased": tmp_path / "biased"}, tmp_path / "audit.png", "test")["biased"]
