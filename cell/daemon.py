@@ -417,6 +417,7 @@ class Daemon:
             "seconds_per_pick_cell": self.cell_seconds / self.session_picks if self.session_picks else None,
             # Of the loop's pokes this run (timed-out descents it stored included), those the model's depth guided.
             "guided_share": s.guided / s.picks if s.picks else 0.0, "guided": s.guided, "overshoots": s.overshoots,
+            "reused_share": s.reused / s.picks if s.picks else 0.0, "reused": s.reused,  # frames a miss left
             "recent": self._recent_rates(),
         }
         with self._lock:

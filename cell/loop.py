@@ -83,6 +83,7 @@ class LoopState:
     swaps_this_episode: int = 0
     guided: int = 0  # pokes whose approach went fast to a stand-off over the predicted surface (this run)
     overshoots: int = 0  # of those, contacts during the fast part: the surface was above the stand-off
+    reused: int = 0  # pokes on a frame a missed poke left (cell.frame_reuse), with no capture of their own (this run)
     last_pick: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -380,7 +381,9 @@ class PickLoop:
         """The frame for the next poke, the base x/y of the pokes it served before (`cell.frame_reuse`: none for a
         fresh one), the camera's clock when it was taken up, and the policy's grasp on it; None: the pick bin is
         empty. A frame a missed poke left serves only a grasp away from the pokes made on it; else a fresh one."""
-        left = self.reuse.frame(self.cfg.arm, self.state.pick_bin)
+        # A recorded camera (no live clock: replay) plays one frame per record, each record its own, reused or not.
+        live = self.hw.camera.clock() is not None
+        left = self.reuse.frame(self.cfg.arm, self.state.pick_bin) if live else None
         for frame, poked in ([left] if left is not None else []) + [(None, [])]:
             if frame is None:
                 frame = self.capture()
@@ -419,6 +422,7 @@ class PickLoop:
         s = self.state
         s.picks += 1
         s.successes += int(success)
+        s.reused += int(bool(poked))
         # "Empty" means nothing comes out any more, so only a carried item resets the count.
         s.consecutive_failures = 0 if carried else s.consecutive_failures + 1
         s.last_pick = {"uid": uid, "carried": carried, **summary}

@@ -81,6 +81,8 @@ def test_the_status_reports_the_guided_share_with_its_overshoots(paused_sim_daem
     out = capsys.readouterr().out
     line = next(l for l in out.splitlines() if l.startswith("cell time: "))
     assert ("guided approaches" in line) == (st.guided > 0)
+    # config/sim.yaml lets a missed poke's frame serve the next pokes (arm.reuse_after_miss): the line counts them.
+    assert s["reused"] == st.reused and (st.reused > 0) == ("on a missed poke's frame" in line), (s, line)
     assert f"{s['picks_per_cell_hour']:,.0f} picks/cell-hour ({s['seconds_per_pick_cell']:.1f} s/pick)" in line
 
     st.guided, st.overshoots = 2, 1  # set by hand: the status reports the loop's counters
@@ -92,7 +94,9 @@ def test_the_status_reports_the_guided_share_with_its_overshoots(paused_sim_daem
     # (The wall rate goes down while the cell stands paused: only its place in the line is checked.)
     head, wall = line.split(", wall ")
     assert head == f"cell time: {s['picks_per_cell_hour']:,.0f} picks/cell-hour ({s['seconds_per_pick_cell']:.1f} s/pick)"
-    assert wall.split("/h; ")[1] == f"guided approaches {2 / st.picks:.0%} (1 overshoot)" and wall.split("/h")[0][0].isdigit()
+    reused = f"; on a missed poke's frame {st.reused / st.picks:.0%}" if st.reused else ""
+    assert wall.split("/h; ")[1] == f"guided approaches {2 / st.picks:.0%} (1 overshoot){reused}"
+    assert wall.split("/h")[0][0].isdigit()
 
 
 def test_instant_cell_runs_on_the_host_clock(tmp_path):

@@ -122,8 +122,8 @@ def _status(args) -> int:
 
 
 def _cell_time_line(s: dict) -> str:
-    """The rate on the cell's own clock (simulated in sim) beside the wall-clock rate, and how often the model's
-    depth guided the approach."""
+    """The rate on the cell's own clock (simulated in sim) beside the wall-clock rate, how often the model's depth
+    guided the approach, and how many pokes took a missed poke's frame instead of their own capture."""
     wall = f"wall {s['picks_per_hour']:,.0f}/h"
     if s.get("seconds_per_pick_cell") is None:
         line = f"cell time: no picks yet ({s.get('cell_seconds', 0.0):.1f} s in attempts), {wall}"
@@ -132,6 +132,8 @@ def _cell_time_line(s: dict) -> str:
     if s.get("model_loaded") is not None or s.get("guided"):
         n = s.get("overshoots", 0)
         line += f"; guided approaches {s.get('guided_share', 0.0):.0%} ({n} overshoot{'' if n == 1 else 's'})"
+    if s.get("reused"):
+        line += f"; on a missed poke's frame {s['reused_share']:.0%}"
     return line
 
 
