@@ -65,7 +65,7 @@ descent:  # how to descend there
   speed: 0.05
   force_threshold: 15.0
   # fast to k sigmas + margin over the predicted surface, then the probe (config/ur5e_realsense.yaml has each field)
-  approach: {guided: true, k: 3.0, margin: 0.01, speed: 0.25}
+  approach: {guided: true, k: 3.0, margin: 0.01, speed: 0.15}  # 0.15 m/s: a fast part that overshoots stays under max_force
 
 empty_bin:  # when the pick bin is empty
   after_failures: 20

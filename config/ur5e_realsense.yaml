@@ -105,7 +105,10 @@ safety:                       # enforced in one place (cell/safety.py) before an
                               # within 60 % of max_force on every surface (docs/measurements.md, bench/probe_speed.py)
   clearance: 0.08             # travel height above the highest bin rim (m)
   max_force: 60.0             # the highest contact force threshold allowed (N)
-  max_approach_speed: 0.25    # speed limit of the depth-guided approach's fast part, a guarded descent (m/s)
+  max_approach_speed: 0.15    # speed limit of the depth-guided approach's fast part, a guarded descent (m/s): a fast
+                              # part that meets what model and sensor both missed (1-2 in 1,000 guided pokes, on clear
+                              # clamshells) pushes 43.5 N at 0.15 m/s, 87.5 N at 0.25: over max_force (bench/probe_speed.py
+                              # peak forces; issue 26's closed-loop runs, docs/results.md)
   max_joint_acceleration: 1.5 # joint moves' acceleration limit (rad/s^2); their tool speed keeps to max_speed
   max_wrist_turn: 1.5708      # the most wrist 3 may turn in one joint move (rad): the hose wraps round the wrist
   tool_down_tolerance: 0.05   # home_q and camera_clear hold the tool this close to tool-down (rad)
@@ -127,7 +130,7 @@ descent:                      # how to descend at the chosen pixel
     guided: true              # false: always the slow descent from travel height
     k: 3.0                    # the stand-off is k sigmas (of the promoted model's prediction) plus margin over it
     margin: 0.01              # m on top of k sigmas: room for the fast part to brake
-    speed: 0.25               # the fast part (m/s, must be <= safety.max_approach_speed)
+    speed: 0.15               # the fast part (m/s, must be <= safety.max_approach_speed)
     max_sigma: 0.02           # a larger sigma (m) at the pixel takes the slow descent (0.03 overshot on glass)
     max_disagreement: 0.05    # the model this far (m) from the sensor's depth takes the slow descent (a hole: the model decides)
     wall_clearance: 0.01      # m the cup's rim keeps from a pick-bin wall's inner face, or the slow descent
