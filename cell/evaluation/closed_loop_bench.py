@@ -367,7 +367,8 @@ class ClosedLoopBench:
         return _save(path, r)
 
 
-EMULATOR_BLOCK = 5  # pokes each way in a row: a guided block's misses leave frames for its next pokes (arm.reuse_*)
+EMULATOR_BLOCK = 10  # pokes each way in a row: a guided block's misses leave frames for its next pokes (arm.reuse_*;
+# on a reused frame: 40 % of guided-block pokes in blocks of 5, 46 % in blocks of 10, 54 % in the sim's guided run)
 
 
 def _emulator_way(done: int) -> str:
