@@ -14,6 +14,7 @@ from drivers.base import Disconnected, ProtectiveStop, SafetyViolation, StopReas
 from drivers.ur import URArm  # noqa: E402
 from drivers.ur_gripper import URGripper  # noqa: E402
 from kinematics import load_robot, pose_from_xyz_rpy  # noqa: E402
+from sim_drivers.ur_emulator.controller import FORCE_NOISE_N  # noqa: E402
 
 HOLDOFF = 0.5
 BOX = {"name": "box1", "center": [0.45, -0.2], "size": [0.10, 0.10, 0.05]}
@@ -129,7 +130,9 @@ def test_descent_on_the_floor_stops_on_force(ur, robot, cfg):
     arm.move_to(above(0.30, -0.2, 0.10), 0.5, 2.0)
     gripper.vacuum_on()
     res = arm.descend_until_contact(0.05, 0.2, 15.0, gripper)
-    assert res.reason == StopReason.FORCE and res.force >= 15.0 and not gripper.has_seal()
+    # The reported force is a wrist F/T reading of a package at or after the controller's stop: the threshold
+    # within the reading's noise (3 sigmas of the emulator's FORCE_NOISE_N), not a pre-contact reading of a few N.
+    assert res.reason == StopReason.FORCE and res.force >= 15.0 - 3 * FORCE_NOISE_N and not gripper.has_seal()
     z = robot.fk(res.q)[2, 3]
     assert -cfg.gripper.compression - 0.003 < z < -cfg.gripper.compression  # cup squashed, floor pushing
     assert res.vacuum == 0.0
@@ -143,7 +146,7 @@ def test_a_force_stop_stands_when_the_receive_stream_runs_behind(ur, emu):
     arm.move_to(above(0.30, -0.2, 0.10), 0.5, 2.0)
     emu.admin("set", receive_lag_s=0.06)
     res = arm.descend_until_contact(0.05, 0.2, 15.0, gripper)
-    assert res.reason == StopReason.FORCE and res.force >= 15.0 and arm.stopped_by == "controller"
+    assert res.reason == StopReason.FORCE and res.force >= 15.0 - 3 * FORCE_NOISE_N and arm.stopped_by == "controller"
     assert res.travel == pytest.approx(0.10, abs=0.01)  # the floor, 10 cm down, not the 20 cm travel limit
 
 

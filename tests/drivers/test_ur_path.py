@@ -17,6 +17,7 @@ from conftest import emulator_fixtures, sim_ur_cfg_path  # noqa: E402
 from drivers.base import SafetyViolation, StopReason  # noqa: E402
 from drivers.path import Waypoint  # noqa: E402
 from drivers.ur import build_ur  # noqa: E402
+from sim_drivers.ur_emulator.controller import FORCE_NOISE_N  # noqa: E402
 
 cfg_path = sim_ur_cfg_path()
 cfg, emu = emulator_fixtures(time_scale=2.0)
@@ -114,7 +115,7 @@ def test_a_surface_on_the_guarded_last_stretch_stops_the_path_on_the_controller(
     path = [Waypoint(pose(a[0], a[1], z), 0.5, 1.5, 0.03), Waypoint(pose(a[0], a[1], floor - 0.01), 0.05, 1.0)]
     hit = arm.move_path(path, cfg.descent.force_threshold)
     assert hit is not None and hit.reason == StopReason.FORCE and arm.stopped_by == "controller"
-    assert hit.tcp_pose[2, 3] > floor - 0.01 and hit.force >= cfg.descent.force_threshold
+    assert hit.tcp_pose[2, 3] > floor - 0.01 and hit.force >= cfg.descent.force_threshold - 3 * FORCE_NOISE_N  # an F/T reading at or after the stop
     arm.move_to(pose(a[0], a[1], z), 0.5, 1.5)
 
 
@@ -146,7 +147,7 @@ def test_the_contact_force_of_a_path_stopped_on_the_controller_is_of_the_stop_no
     path = [Waypoint(pose(a[0], a[1], z - 0.05), 0.5, 1.5, 0.01), Waypoint(pose(a[0], a[1], floor - 0.01), 0.05, 1.0)]
     hit = arm.move_path(path, cfg.descent.force_threshold)
     assert hit is not None and hit.reason == StopReason.FORCE and arm.stopped_by == "controller"
-    assert hit.force >= cfg.descent.force_threshold
+    assert hit.force >= cfg.descent.force_threshold - 3 * FORCE_NOISE_N  # an F/T reading at or after the stop
     monkeypatch.undo()
     arm.move_to(pose(a[0], a[1], z), 0.5, 1.5)
 
