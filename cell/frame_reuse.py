@@ -13,7 +13,7 @@ keep the frame's own exposure stamp; `extra.attempt_timestamp` is when the loop 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -24,7 +24,7 @@ from drivers.base import Frame
 class _Left:
     bin: str
     frame: Frame
-    poked: list[np.ndarray] = field(default_factory=list)  # base x/y (m) of every poke made on the frame
+    poked: list[np.ndarray]  # base x/y (m) of every poke made on the frame
 
 
 class FrameReuse:

@@ -279,8 +279,9 @@ def frame_stale(pokes: list[dict]) -> dict:
     """Over fresh and reused frames apart: how many pokes' frames read their true depth at g over STALE_MM from the
     surface met (`frame_truth_mm`; edges do so in fresh frames too), of how many, with Wilson 95 % intervals."""
     out = {}
-    for kind, keep in (("fresh", lambda p: not p.get("frame_reused")), ("reused", lambda p: bool(p.get("frame_reused")))):
-        mm = [p["frame_truth_mm"] for p in pokes if keep(p) and p.get("frame_truth_mm") is not None]
+    for kind, reused in (("fresh", False), ("reused", True)):
+        mm = [p["frame_truth_mm"] for p in pokes
+              if bool(p.get("frame_reused")) == reused and p.get("frame_truth_mm") is not None]
         k = sum(m > STALE_MM for m in mm)
         out[kind] = {"over": k, "n": len(mm), "share": _share(k, len(mm)), "ci": list(wilson(k, len(mm)))}
     return out

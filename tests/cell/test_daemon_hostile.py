@@ -110,13 +110,14 @@ def tmpfs(tmp_path):
 
 
 def fill(path: Path) -> None:
-    with open(path, "wb") as f:
-        try:
+    """Fills the disk `path` is on; one the daemon's records already filled cannot take even the file."""
+    try:
+        with open(path, "wb") as f:
             while True:
                 f.write(b"\0" * 65536)
                 f.flush()
-        except OSError:
-            pass
+    except OSError:
+        pass
 
 
 def test_sigterm_on_a_real_full_disk_waits_for_room_to_store_every_pick(tmp_path, tmpfs):
