@@ -176,6 +176,7 @@ class Daemon:
         self._interrupted = False  # SIGINT: `run` returns 130
         self._said_stop_waits = False  # the stop that waits for room to write the held records, said once
         self._pending_cmds: list[str] = []  # accepted by `handle`, not yet applied by `_apply`
+        self._applying: str | None = None  # the command `_apply` is carrying out, still on that list
         self._disk_full: str | None = None
         self._paused_for_disk = False
         self._recover_on_resume = False  # the program was stopped on the controller: `cell resume` restarts it
@@ -208,11 +209,12 @@ class Daemon:
             acts_in, leads_to = COMMANDS[queued]
             return leads_to if state in acts_in else state  # a resume may pause again: the status says so
 
-        # Accepted, not yet applied, oldest first; `_apply` takes each off once the state has changed. The
-        # list is read before the state, so a command applied in between counts twice, which `after` allows.
+        # Accepted, not yet applied, oldest first. `_apply` takes each off in the locked step that changes the
+        # state, so the two are read here as one: a resume that failed is no longer counted as resuming.
         pending = self._pending_cmds
-        queued = list(pending)
-        state = DaemonState(self.state)
+        with self._lock:
+            queued = list(pending)
+            state = DaemonState(self.state)
         if self._stop_requested or state == DaemonState.STOPPED:
             state = DaemonState.STOPPING
         elif state == DaemonState.STARTING:  # commands wait for the start-up to finish
@@ -257,13 +259,15 @@ class Daemon:
             if state != DaemonState.AWAITING_RESET:
                 return refuse(f"no bin reset is pending (the cell is {state.replace('_', ' ')}): "
                               f"request one with `cell reset-bins`")
-        pending.append(cmd)  # before the queue: `_apply` may take it off as soon as it is queued
+        with self._lock:
+            pending.append(cmd)  # before the queue: `_apply` may take it off as soon as it is queued
         self.commands.put(cmd)
         return {"ok": True, "accepted": cmd, "state": self.state}
 
     def _apply(self, cmd: str) -> None:
         """Runs on the main thread, between attempts. `handle` accepted `cmd` for the state it expected; if a
         fault changed the state since (a protective stop paused the cell, say), it is logged as ignored."""
+        self._applying = cmd
         try:
             self.log("command", cmd=cmd, state=self.state)
             acts_in, leads_to = COMMANDS.get(cmd, (frozenset(), None))
@@ -285,9 +289,16 @@ class Daemon:
                     self.loop.new_episode("A")
                 self._persist_awaiting(None)  # after the new episode: a kill before this awaits again
                 self._set_state(leads_to, None)
-        finally:  # after the state change, never before: see `handle`
+        finally:  # a command that changed no state (ignored, a stop) is taken off here
+            with self._lock:
+                self._settle_applying()
+
+    def _settle_applying(self) -> None:
+        """Takes the command being applied off the pending list (under `_lock`, with the state it led to)."""
+        if self._applying is not None:
             with contextlib.suppress(ValueError):  # queued by someone other than `handle`
-                self._pending_cmds.remove(cmd)
+                self._pending_cmds.remove(self._applying)
+            self._applying = None
 
     def _await_reset(self, reason: str) -> None:
         """Park and await the operator's confirm, persisted first: a daemon killed meanwhile awaits it again."""
@@ -377,7 +388,9 @@ class Daemon:
             # a fault that stopped a carry (a protective stop, a park that could not put the item down)
             fault += (". An item is held on the cup with the vacuum on: take it off by hand, or clear the cause "
                       "and `cell resume` (the cell puts it down over a bin)")
-        self.state, self.fault = state, fault
+        with self._lock:  # the state and the pending commands change together: see `handle`
+            self.state, self.fault = state, fault
+            self._settle_applying()
         self.log("state", state=state, reason=fault)
         self._publish(force=True)
 

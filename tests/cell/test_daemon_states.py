@@ -67,6 +67,34 @@ def test_an_illegal_transition_is_refused_leaving_the_state_as_it_was(idle_daemo
         d._set_state(S.STARTING, None)
 
 
+def test_a_resume_sent_once_a_failed_resume_shows_is_queued_not_taken_for_resuming(idle_daemon, monkeypatch):
+    """The status says "cannot resume" the moment the failed resume's state is set; an operator's resume sent
+    then is accepted and carried out. (The pending list once lost the failed resume only after the status was
+    published, so a resume in between was answered "already resuming" and dropped: CI saw it.)"""
+    d = idle_daemon
+    d.state = S.PAUSED
+    d.hw.arm.stopped = True  # a protective stop, as the instant arm keeps one
+    recover = d.hw.arm.recover
+
+    def fail_once():
+        d.hw.arm.recover = recover
+        raise DriverError("the arm will not unlock yet")
+    monkeypatch.setattr(d.hw.arm, "recover", fail_once)
+    answers = []
+    publish = d._publish
+
+    def publish_and_resume(force=False):
+        publish(force)
+        if d.fault and d.fault.startswith("cannot resume") and not answers:
+            answers.append(d.handle({"cmd": "resume"}))  # the operator reads the status and resumes again
+    monkeypatch.setattr(d, "_publish", publish_and_resume)
+    assert d.handle({"cmd": "resume"}).get("accepted") == "resume"
+    d._apply(d.commands.get_nowait())
+    assert d.state == S.PAUSED and answers and answers[0].get("accepted") == "resume", answers
+    d._apply(d.commands.get_nowait())
+    assert d.state == S.RUNNING and not d.hw.arm.stopped and d._pending_cmds == []
+
+
 def test_every_transition_a_running_daemon_makes_is_in_the_table(tmp_path, monkeypatch):
     """Start, pause, resume, a protective stop, a failed and a good resume, a camera fault, a bin reset,
     stop: each change of state is recorded on its way through the table's check."""
@@ -98,7 +126,8 @@ def test_every_transition_a_running_daemon_makes_is_in_the_table(tmp_path, monke
             raise DriverError("the arm will not unlock yet")
         hw.arm.recover = fail_once
         request(d.data_dir, "resume")
-        wait_for(lambda: (S.PAUSED, S.PAUSED) in seen, what="a failed resume")
+        wait_for(lambda: (request(d.data_dir, "status")["reason"] or "").startswith("cannot resume"),
+                 what="a failed resume")
         request(d.data_dir, "resume")
         wait_for(lambda: state(d) == "running", what="resumed after the protective stop")
         hw.camera.inject_timeouts(100)
