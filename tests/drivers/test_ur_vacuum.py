@@ -68,16 +68,18 @@ def above(x, y, z):
 def test_the_seal_lags_the_contact_by_the_rise_time(ur, emu, cfg):
     arm, gripper = ur
     assert emu.admin("status")["vacuum_rise_s"] == pytest.approx(0.15)
+    # A slow vacuum, 600 ms: the cup (4 mm of compression at 50 mm/s: 80 ms) has long bottomed out, so the
+    # force stops the descent and the switch trips later, while the cup waits at the contact pose. (At the
+    # default 150 ms a host that took 70 ms to read the stop saw the seal already.)
+    emu.admin("set", vacuum_rise_s=0.6)
     arm.move_to(above(0.45, -0.2, 0.10), 0.5, 2.0)
     gripper.vacuum_on()
     res = arm.descend_until_contact(0.05, 0.1, 15.0, gripper)
-    # 150 ms after the seal the cup (4 mm of compression at 50 mm/s: 80 ms) has long bottomed out: the force
-    # stops the descent, and the switch trips a moment later, while the cup waits at the contact pose.
     assert res.reason == StopReason.FORCE and not gripper.has_seal()
     assert TOP - 2 * cfg.gripper.compression < arm.tcp_pose()[2, 3] < TOP
     t0 = time.monotonic()
-    assert gripper.wait_seal(cfg.gripper.seal_wait_s)
-    assert time.monotonic() - t0 < cfg.gripper.seal_wait_s
+    assert gripper.wait_seal(2.0)
+    assert time.monotonic() - t0 < 2.0
     gripper.vacuum_off()
     # A fast vacuum (a setting of the emulator) trips the switch before the cup bottoms out.
     emu.admin("set", vacuum_rise_s=0.01)

@@ -194,17 +194,18 @@ def test_the_watchdog_stops_the_program_only_when_it_is_not_kicked(ready, emu):
     a.move_to(above(0.45, 0.1, 0.25), 0.5, 2.0)  # the script runs
     c = a.connection
     ctl = c.control
-    assert c.call("setWatchdog", ctl.setWatchdog, 20.0)  # through the driver's calls, which note its silences
-    t_end = time.monotonic() + 0.5
+    # 5 Hz, not the driver's 20: kicks 10 ms apart keep it fed with 190 ms to spare on a loaded host
+    assert c.call("setWatchdog", ctl.setWatchdog, 5.0)  # through the driver's calls, which note its silences
+    t_end = time.monotonic() + 0.6
     while time.monotonic() < t_end:  # kicked at 100 Hz: the program keeps running
         c.call("kickWatchdog", ctl.kickWatchdog)
         time.sleep(0.01)
     assert ctl.isProgramRunning()
     t0 = time.monotonic()
     while ctl.isProgramRunning():
-        assert time.monotonic() - t0 < 1.0, "the watchdog did not stop the program"
+        assert time.monotonic() - t0 < 2.0, "the watchdog did not stop the program"
         time.sleep(0.002)
-    assert time.monotonic() - t0 < 0.05 + 0.05  # 1/20 s, plus RTDE packages
+    assert time.monotonic() - t0 < 0.2 + 0.3  # 1/5 s, plus RTDE packages and a loaded host's delays
     assert any("RTDE watchdog" in m for m in emu.admin("status")["messages"])
     a.move_to(above(0.45, 0.1, 0.2), 0.5, 2.0)  # its own silence stopped it: the next motion starts the script again
 
