@@ -113,7 +113,7 @@ def wall_gap(b, xy, cup_radius: float) -> float:
     down at one xy (cell.loop.PickLoop._poke: over it at travel height, above every rim, then down), so the cup's
     disc there is its disc all the way down: clear of each face it is clear of the walls, corners included. The
     tool above the cup is no wider than the cup as far as the config knows, and the flange stays over the rims
-    (cell.safety.check_config)."""
+    (cell.preflight.check_config)."""
     return float(np.min(b.half_xy - np.abs(b.local_xy(np.asarray(xy, float))[0]))) - cup_radius
 
 

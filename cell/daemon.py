@@ -22,10 +22,12 @@ from typing import Any
 
 from cell.config import Config
 from cell.control import ControlServer, check_control_path
+from cell.frame_capture import CameraFault
 from cell.hardware import Hardware, build_hardware
-from cell.loop import CameraFault, PickLoop
+from cell.loop import PickLoop
+from cell.preflight import check_config
 from cell.retrain import RetrainScheduler
-from cell.safety import cell_geometry, check_config
+from cell.safety import cell_geometry
 from cell.throughput import store_rates
 from drivers.base import (
     ArmUnreachable,

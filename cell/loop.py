@@ -19,55 +19,21 @@ import numpy as np
 from cell.approach import Approach, plan_approach
 from cell.config import Config
 from cell.depth_model import Prediction, frame_key, predict_frame
+from cell.frame_capture import FrameCapture
 from cell.frame_reuse import FrameReuse
 from cell.hardware import Hardware
 from cell.labels import LabelModel
 from cell.policy import EmptyBinDetector, Grasp, make_policy
 from cell.safety import TOOL_DOWN, SafeArm, SafetyLimits
-from drivers.base import CameraTimeout, ContactResult, DriverError, Frame, ItemHeld, StopReason, VacuumFault
+from drivers.base import ContactResult, DriverError, Frame, ItemHeld, StopReason, VacuumFault
 from drivers.path import Waypoint
-from kinematics import IKError, build_robot, contact_to_pixel
-from kinematics.arm_view import arm_hides_bin
+from kinematics import build_robot, contact_to_pixel
 from store import AsyncWriter, Poke, PokeExtra, Store
 
-STILL_RAD = 2e-4  # joint readings this close, STILL_DT apart, mean the arm has stopped (encoder noise: ~1e-5)
-STILL_DT = 0.02  # s between joint readings while waiting for the arm to stand still
-STILL_RAD_S = 0.01  # rad/s: joint speeds under this mean the arm has stopped (0.6 deg/s; at rest a UR reads ~1e-4)
-STILL_POLL = 0.004  # s between looks at the joint speeds (the RTDE rate)
-STILL_TIMEOUT = 2.0  # s: an arm still creeping after a blocking move returned is logged, not waited on for ever
 AT_CLEAR_RAD = 1e-3  # joint distance under which the arm is already at the camera-clear pose
-REACHED_M = 1e-3  # a move's end is reached within this (a controller stops a fraction of a mm short)
-CARRY_SAMPLES = 11  # poses along a carry checked by the view test before it starts (4 cm apart on 0.4 m)
 # m: the guided approach's path blends at travel height over the target within this (or 45 % of a segment, or 90 % of
 # safety.clearance: the blend's curve stays above the bins' rims), so the arm does not stop there
 PATH_BLEND = 0.05
-
-
-def wait_until_still(arm, sleep: Callable[[float], None] = time.sleep) -> bool:
-    """Waits until the arm stands still: the joint speeds its driver reports under STILL_RAD_S, or, where it
-    reports none, two joint readings STILL_DT apart within STILL_RAD. False if it still moves after
-    STILL_TIMEOUT. (A blocking move returns when the controller says it is done; a tracking arm may still
-    be settling.)"""
-    qd = arm.joint_speeds()
-    if qd is not None:
-        for _ in range(int(STILL_TIMEOUT / STILL_POLL)):
-            if np.max(np.abs(qd)) < STILL_RAD_S:
-                return True
-            sleep(STILL_POLL)
-            qd = arm.joint_speeds()
-        return False
-    q = arm.joint_positions()
-    for _ in range(int(STILL_TIMEOUT / STILL_DT)):
-        sleep(STILL_DT)
-        q2 = arm.joint_positions()
-        if np.max(np.abs(q2 - q)) < STILL_RAD:
-            return True
-        q = q2
-    return False
-
-
-class CameraFault(RuntimeError):
-    """The camera kept timing out after every retry."""
 
 
 @dataclass
@@ -94,7 +60,7 @@ class LoopState:
 class PickLoop:
     def __init__(self, cfg: Config, hw: Hardware, store: Store, log: Callable[..., None] = lambda *a, **k: None,
                  sleep: Callable[[float], None] = time.sleep, robot=None):
-        self.cfg, self.hw, self.store, self.log, self.sleep = cfg, hw, store, log, sleep
+        self.cfg, self.hw, self.store, self.log = cfg, hw, store, log
         self.robot = robot or build_robot(cfg.robot)
         self.limits = SafetyLimits(cfg)
         self.labels = LabelModel.from_config(cfg)
@@ -109,8 +75,7 @@ class PickLoop:
         self.state = LoopState(**store.get_meta_json("loop_state", {}))
         self.writer = AsyncWriter(store)
         self.homed = False  # the run's first motion (after connect, after a recover) is a joint move home
-        self._ahead: tuple[str, Frame] | None = None  # (pick bin, frame) captured on the way to the place bin
-        self._end_hides = False  # the last carry's view test: the arm at the place bin hides the pick bin
+        self.frames = FrameCapture(cfg, hw, self.arm, self.robot, log, sleep)  # the camera's side of the loop
         self.reuse = FrameReuse()  # the frame a missed poke leaves
         # The promoted model (model.inference.Predictor or anything with predict(rgb, depth) -> (z, var)) and its
         # registry version: set by the daemon's hot load, None until a model is promoted.
@@ -135,7 +100,7 @@ class PickLoop:
         if len(self.store) or s.picks:
             s.episode += 1
         s.pick_bin, s.consecutive_failures, s.swaps_this_episode = pick_bin, 0, 0
-        self._ahead = None  # the bins were refilled: a frame of the old pile is worthless
+        self.frames.forget()  # the bins were refilled: a frame of the old pile is worthless
         self.reuse.forget()
         self._save_state()
         self.log("episode", episode=s.episode, pick_bin=pick_bin)
@@ -194,7 +159,7 @@ class PickLoop:
         A held item is put down over a bin first (`put_down`), never dropped where the arm happens to be."""
         self.put_down()
         self.hw.gripper.vacuum_off()
-        self._ahead = None  # whatever happens while parked (a bin reset, an operator's hand) is not in it
+        self.frames.forget()  # whatever happens while parked (a bin reset, an operator's hand) is not in it
         self.reuse.forget()
         self.start_motion()
         if self.cfg.arm.camera_clear is not None:
@@ -252,14 +217,6 @@ class PickLoop:
             self._rise()
             self.arm.move_to(T, self.speed, self.accel)
 
-    def _settled(self) -> float | None:
-        """Waits until the arm stands still (a blocking move returns when the controller says it is done; a
-        tracking arm may still be settling), then returns the camera's clock: a frame stamped later than
-        this was exposed with the arm at rest. None: the camera's frames are recorded (no live clock)."""
-        if not wait_until_still(self.arm, self.sleep):
-            self.log("arm_not_still", note=f"joints still moving {STILL_TIMEOUT} s after the move returned")
-        return self.hw.camera.clock()
-
     def bin_centre(self, name: str) -> np.ndarray:
         b = self.limits.bins[name]
         return (b.lo + b.hi) / 2
@@ -267,41 +224,14 @@ class PickLoop:
     # ------------------------------------------------------------------------------- one attempt
     def capture(self) -> Frame:
         """The frame for the next poke, taken with the arm out of the pick bin's view: the one captured at
-        the place bin after the last carry (`_capture_ahead`), else one taken at the camera-clear pose once
-        the arm stands still there, exposed after it stopped (`_frame_after`)."""
+        the place bin after the last carry (`FrameCapture.after_carry`), else one taken at the camera-clear pose
+        once the arm stands still there, exposed after it stopped (`FrameCapture.after`)."""
         self.reuse.forget()
-        ahead, self._ahead = self._ahead, None
-        if ahead is not None and ahead[0] == self.state.pick_bin:
-            return ahead[1]
+        ahead = self.frames.take_ahead(self.state.pick_bin)
+        if ahead is not None:
+            return ahead
         self.go_clear()
-        return self._frame_after(self._settled())
-
-    def _frame_after(self, t_stop: float | None) -> Frame:
-        """The first frame stamped after `t_stop` (the camera's clock when the arm came to rest): frames
-        exposed before it (queued in the driver, or in flight while the arm moved) are read and dropped.
-        More than a second of stale frames means the camera's timestamps are not on its own clock()."""
-        c = self.cfg.camera
-        for n in range(c.fps + 1):
-            frame = self._read()
-            if t_stop is None or frame.timestamp > t_stop:
-                if n:
-                    self.log("stale_frames", dropped=n)
-                return frame
-        raise CameraFault(f"camera: {c.fps + 1} frames in a row were stamped before the arm stopped (frame "
-                          f"{frame.timestamp:.3f} s, arm at rest at {t_stop:.3f} s): Frame.timestamp is not on the "
-                          f"camera's clock()")
-
-    def _read(self) -> Frame:
-        """A frame, retrying timeouts with exponential backoff; CameraFault when the camera stays silent."""
-        c = self.cfg.camera
-        for attempt in range(c.retries + 1):
-            try:
-                return self.hw.camera.read(timeout=c.timeout_s)
-            except CameraTimeout as exc:
-                self.log("camera_timeout", attempt=attempt + 1, of=c.retries + 1, error=str(exc))
-                if attempt < c.retries:
-                    self.sleep(min(0.1 * 2 ** attempt, 5.0))
-        raise CameraFault(f"camera gave no frame in {c.retries + 1} tries of {c.timeout_s} s")
+        return self.frames.after(self.frames.settled())
 
     def use_model(self, predictor, version: str | None) -> None:
         """From the next frame on, `predictor` drives the cell (None: back to the sensor alone)."""
@@ -428,7 +358,7 @@ class PickLoop:
         s.last_pick = {"uid": uid, "carried": carried, **summary}
         self.log("pick", **s.last_pick)
         if carried:
-            self._capture_ahead()
+            self.frames.after_carry(self.state.pick_bin)
         return s.last_pick
 
     def _store_timed_out(self, frame: Frame, grasp: Grasp, exc: DriverError) -> None:
@@ -452,74 +382,6 @@ class PickLoop:
         if plan is not None:
             self.state.guided += int(plan.guided)
             self.state.overshoots += int(plan.overshoot)
-
-    def _hides_pick_bin(self, q: np.ndarray) -> bool:
-        """The view test (kinematics.arm_view): do the arm's proxies at `q` reach into the pick bin's image?"""
-        b = self.cfg.bins.pick if self.state.pick_bin == "A" else self.cfg.bins.place
-        return arm_hides_bin(self.robot, q, self.T_base_cam, b.pose.matrix(), b.size, self.cfg.arm.view_margin)
-
-    def _carry_watch(self, target: np.ndarray) -> Callable[[], None] | None:
-        """What watches the carry to `target` (the place bin, at travel height) and takes the next poke's frame
-        on the way, as soon as the arm is out of the pick bin's image for the rest of the carry: the view test
-        on CARRY_SAMPLES poses along the straight line (IK) finds the fraction of the way from which every one
-        is clear, and the frame is read once the tool has passed it and the view test on the actual joints
-        agrees. None: no capture ahead (not configured, or the arm at the place bin hides the pick bin)."""
-        a = self.cfg.arm
-        if not a.capture_ahead or a.camera_clear is None:
-            return None
-        start = self.arm.tcp_pose()
-        q, fractions = self.arm.joint_positions(), np.linspace(0.0, 1.0, CARRY_SAMPLES)
-        k = len(fractions)  # from fractions[k] on, every sampled pose is clear
-        for i in range(len(fractions) - 1, -1, -1):  # from the place bin back: most carries stop at the first look
-            T = target.copy()
-            T[:3, 3] = start[:3, 3] + fractions[i] * (target[:3, 3] - start[:3, 3])
-            try:
-                q = self.robot.ik(T, q)
-            except IKError:  # no pose to test: not known to be clear
-                break
-            if self._hides_pick_bin(q):
-                break
-            k = i
-        self._end_hides = k == len(fractions)  # so _capture_ahead need not test the place bin's pose again
-        if self._end_hides:
-            return None
-        from_here = fractions[k]
-        p0, d = start[:3, 3], target[:3, 3] - start[:3, 3]
-        tried = False
-
-        def watch() -> None:
-            nonlocal tried
-            if tried:
-                return
-            along = float(np.dot(self.arm.tcp_pose()[:3, 3] - p0, d)) / max(float(np.linalg.norm(d)), 1e-9)  # m
-            passed = along >= from_here * float(np.linalg.norm(d)) - REACHED_M
-            if not passed or self._hides_pick_bin(self.arm.joint_positions()):
-                return
-            tried = True
-            try:
-                self._ahead = (self.state.pick_bin, self._frame_after(self.hw.camera.clock()))
-            except CameraFault as exc:
-                self.log("capture_ahead_failed", error=str(exc))
-                return
-            self.log("capture_ahead", frame_number=self._ahead[1].frame_number, during_carry=True)
-        return watch
-
-    def _capture_ahead(self) -> None:
-        """After a carry the arm stands at the place bin: unless the next poke's frame was taken on the way
-        (`_carry_watch`), take it there where the view test finds the arm out of the pick bin's image region,
-        once the arm stands still, and skip the move to the camera-clear pose. A camera fault here only
-        costs the shortcut."""
-        a = self.cfg.arm
-        if not a.capture_ahead or a.camera_clear is None or self._ahead is not None or self._end_hides:
-            return
-        if self._hides_pick_bin(self.arm.joint_positions()):
-            return
-        try:
-            self._ahead = (self.state.pick_bin, self._frame_after(self._settled()))
-        except CameraFault as exc:
-            self.log("capture_ahead_failed", error=str(exc))
-            return
-        self.log("capture_ahead", frame_number=self._ahead[1].frame_number, during_carry=False)
 
     def _plan_approach(self, frame: Frame, grasp: Grasp) -> Approach:
         """How to go down at the commanded pixel (cell.approach.plan_approach) with the promoted model's prediction."""
@@ -645,7 +507,7 @@ class PickLoop:
             held = g.held_mass()
             self.arm.hold_mass(self.cfg.gripper.item_mass_kg if held is None else held)
             target = self.travel_pose(*self.bin_centre(self.state.place_bin)[:2])
-            watch = self._carry_watch(target)
+            watch = self.frames.carry_watch(target, self.state.pick_bin)
             if watch is None:
                 self.arm.move_to(target, self.speed, self.accel)
             else:

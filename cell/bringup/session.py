@@ -21,8 +21,9 @@ from scipy.optimize import least_squares
 
 from cell.config import Config
 from cell.errors import UserError
-from cell.loop import TOOL_DOWN, wait_until_still
-from cell.safety import FLOOR_SLACK, Box, SafeArm, SafetyLimits, check_config
+from cell.frame_capture import wait_until_still
+from cell.preflight import check_config
+from cell.safety import FLOOR_SLACK, TOOL_DOWN, Box, SafeArm, SafetyLimits
 from drivers.base import CameraTimeout, ContactResult, DriverError, Frame, SafetyViolation, StopReason
 
 BRINGUP_SPEED = 0.25  # m/s of Cartesian moves while a person stands by the arm (at most safety.max_speed)

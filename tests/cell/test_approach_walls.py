@@ -1,6 +1,6 @@
 """The guided approach near a bin wall (issue 26): the cup's disc, where the arm goes down, against the wall's inner
 faces (cell.approach.wall_gap) with descent.approach.wall_clearance to spare, instead of a blanket distance; and the
-flange over the rims at the probe's deepest (cell.safety.check_config). A flat synthetic frame under config/sim.yaml's
+flange over the rims at the probe's deepest (cell.preflight.check_config). A flat synthetic frame under config/sim.yaml's
 camera: no simulator, deterministic."""
 
 from __future__ import annotations
@@ -12,7 +12,8 @@ from cell.approach import plan_approach, wall_gap
 from cell.config import ConfigError, load_config, set_dotted
 from cell.depth_model import Prediction
 from cell.policy import Grasp
-from cell.safety import Box, SafetyLimits, check_config
+from cell.preflight import check_config
+from cell.safety import Box, SafetyLimits
 from conftest import sim_dict, write_config
 from drivers.base import Frame
 from kinematics import Intrinsics

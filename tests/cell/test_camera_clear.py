@@ -16,9 +16,11 @@ import numpy as np
 import pytest
 
 from cell.config import load_config
+from cell.frame_capture import CameraFault
 from cell.hardware import Hardware
-from cell.loop import TOOL_DOWN, CameraFault, PickLoop
-from cell.safety import SafetyLimits, check_config
+from cell.loop import TOOL_DOWN, PickLoop
+from cell.preflight import check_config
+from cell.safety import SafetyLimits
 from conftest import sim_dict, write_config
 from drivers.base import Camera, ProtectiveStop
 from kinematics import build_robot
@@ -364,25 +366,25 @@ def test_a_capture_waits_until_the_arm_stands_still(instant_config, tmp_path, re
     """After a move returns, a tracking arm may still be settling: the capture waits until the joint speeds
     the driver reports fall under STILL_RAD_S (or, from a driver that reports none, until two readings
     STILL_DT apart agree), and no longer once it is still."""
-    from cell.loop import STILL_RAD_S
+    from cell.frame_capture import STILL_RAD_S
 
     lp, rec, cam, store, events = instant_loop(instant_config, tmp_path)
     lp.park()
     slept = []
-    lp.sleep = slept.append
+    lp.frames.sleep = slept.append
     arm = lp.arm.arm
     settling = iter([0.2, 0.05, 0.5 * STILL_RAD_S] if reports_speeds else [])
     creep = iter([1e-2, 3e-3, 0.0, 0.0])  # joint offsets of successive readings: creeping, then at rest
     base = arm.joint_positions()
     arm.joint_speeds = (lambda: np.full(6, next(settling, 0.0))) if reports_speeds else (lambda: None)
     arm.joint_positions = lambda: base + next(creep, 0.0)
-    lp._settled()
+    lp.frames.settled()
     if reports_speeds:
         assert len(slept) == 2  # two looks at a moving arm, the third finds it still
     else:
         assert len(slept) == 3 and not any(e == "arm_not_still" for e, _ in events)
     slept.clear()
-    lp._settled()  # standing still already: no wait with speeds to look at
+    lp.frames.settled()  # standing still already: no wait with speeds to look at
     assert len(slept) == (0 if reports_speeds else 1)
     lp.close()
     store.close()

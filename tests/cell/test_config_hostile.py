@@ -1,6 +1,6 @@
 """Bad and hostile configs (issue 10, items 9-11): `cell check-config` says what `cell run` will say.
 
-- check-config runs everything `run` checks before it opens hardware (cell.safety.preflight): the robot
+- check-config runs everything `run` checks before it opens hardware (cell.preflight.preflight): the robot
   model, the safety rules, the files the drivers read, the training settings, the drivers' construction;
 - NaN, infinities and absurd sizes are refused by the schema, naming the field, before numpy sees them;
 - the YAML loader refuses binary files, deep nesting, huge files and alias bombs with one line.
@@ -186,9 +186,9 @@ def test_every_problem_is_reported_one_line_each(tmp_path, capsys):
 @pytest.mark.parametrize("case", ["wall_margin_fills_the_bin", "wall_margin_under_cup_radius",
                                   "probe_below_workspace", "camera_looks_away"])
 def test_run_refuses_the_new_geometry_checks_too(tmp_path, case):
-    """The daemon gates its start on cell.safety.check_config: the new checks live there, so `run`
+    """The daemon gates its start on cell.preflight.check_config: the new checks live there, so `run`
     refuses these files (exit 2) instead of crashing at the first poke or swapping bins forever."""
-    from cell.safety import check_config
+    from cell.preflight import check_config
     from kinematics import build_robot
     mutate, field = PREFLIGHT_CASES[case]
     d = base(tmp_path)

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from cell.config import load_config
-from cell.safety import check_config, joint_move_tool_speed, tool_down_angle
+from cell.preflight import check_config
+from cell.safety import joint_move_tool_speed, tool_down_angle
 from conftest import ROOT, sim_dict, write_config
 from drivers.base import SafetyViolation
 from kinematics import build_robot

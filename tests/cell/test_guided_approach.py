@@ -17,7 +17,8 @@ from cell.config import load_config, set_dotted
 from cell.hardware import Hardware
 from cell.loop import PickLoop
 from cell.policy import Grasp, deproject_pixels
-from cell.safety import SafeArm, SafetyLimits, check_config
+from cell.preflight import check_config
+from cell.safety import SafeArm, SafetyLimits
 from conftest import emulator_fixtures, sim_dict, sim_ur_dict, write_config
 from drivers.base import Arm, ContactResult, ProtectiveStop, SafetyViolation, StopReason
 from kinematics import build_robot

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from cell.loop import CameraFault
+from cell.frame_capture import CameraFault
 from cell.policy import AboveFloorPolicy, RandomPolicy
 from cell.safety import SafetyLimits
 from drivers.base import ProtectiveStop

@@ -12,7 +12,8 @@ from cell.config import load_config
 from cell.hardware import Hardware, build_hardware
 from cell.loop import PickLoop
 from cell.policy import EmptyBinDetector, RandomPolicy
-from cell.safety import SafetyLimits, bin_box, check_config
+from cell.preflight import check_config
+from cell.safety import SafetyLimits, bin_box
 from conftest import instant_dict, sim_dict, write_config
 from drivers.base import SafetyViolation
 from kinematics import build_robot

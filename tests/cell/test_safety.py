@@ -5,7 +5,7 @@ import pytest
 
 from cell.config import load_config
 from cell.loop import TOOL_DOWN
-from cell.safety import check_config
+from cell.preflight import check_config
 from conftest import sim_dict, write_config
 from drivers.base import SafetyViolation
 from kinematics import build_robot
@@ -99,7 +99,7 @@ def test_preflight_builds_the_robot_model_once(tmp_path, monkeypatch):
     """`cell check-config` builds the robot model for check_config and hands that one to the drivers."""
     import cell.hardware
     import kinematics
-    from cell.safety import preflight
+    from cell.preflight import preflight
     from conftest import instant_dict
 
     built = []

@@ -9,7 +9,7 @@ import pytest
 import yaml
 
 from cell.config import parse_config
-from cell.safety import check_config
+from cell.preflight import check_config
 from conftest import ROOT
 from drivers.base import DriverError
 from kinematics.arm_view import bins_view_points

@@ -15,10 +15,10 @@ def _version(args) -> int:
 
 
 def _check_config(args) -> int:
-    """The schema, then everything `cell run` checks before it opens hardware (cell.safety.preflight):
+    """The schema, then everything `cell run` checks before it opens hardware (cell.preflight.preflight):
     a file this passes is one `run` starts on, short of a device that does not answer."""
     cfg = load_config(args.file)
-    from cell.safety import preflight
+    from cell.preflight import preflight
     problems, notes = preflight(cfg)
     for note in notes:
         print(f"cell: note: {note}", file=sys.stderr)

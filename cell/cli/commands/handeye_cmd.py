@@ -40,7 +40,7 @@ __all__ = ["floor_board_pose", "register"]  # floor_board_pose: where the touch 
 def _run(args) -> int:
     from cell.bringup.handeye.session import HandEyeSession
     from cell.hardware import build_hardware
-    from cell.safety import check_config
+    from cell.preflight import check_config
     from kinematics import build_robot
     from kinematics.charuco import CharucoSpec
     from kinematics.handeye import pose_to_xyz_rpy

@@ -64,7 +64,7 @@ def _run(args) -> int:
 
 def _refused(args, cfg, exc: Exception):
     """What check-config says of a config `cell run` could not build."""
-    from cell.safety import preflight
+    from cell.preflight import preflight
     problems = preflight(cfg)[0] or [f"{type(exc).__name__}: {exc}"]
     return _user_error(f"{args.config}: `cell run` refuses this configuration:\n  " + "\n  ".join(problems), 2)
 

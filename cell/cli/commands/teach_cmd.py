@@ -247,7 +247,7 @@ def _teach_bins(args) -> int:
               f"{np.degrees(b.pose.rpy[2]):+.3f} deg, size {fmt(b.size)} m")
         updates.update(t.updates())
     if write_config(args.config, updates, yes=args.yes):
-        from cell.safety import check_config
+        from cell.preflight import check_config
         from kinematics import build_robot
 
         new = load_config(args.config)
