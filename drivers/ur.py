@@ -16,8 +16,9 @@ any stop the contact is trusted only once every joint stands (REST_SPEED within 
 DriverError naming it). The joint angles it reports are read in the cycle that saw the stop (for a controller stop:
 the package that carried the watch's verdict, a cycle after its cause). When the seal stopped it,
 they are back-dated by the gripper's measured seal latency (`gripper.seal_latency_s`): the samples of the
-descent are buffered on the host with their controller timestamps, and the one that much older is where the
-cup sealed (the switch reads a seal 50-300 ms after it forms, 2.5-15 mm of travel at 0.05 m/s).
+descent are buffered on the host with their controller timestamps, and the one that much older than the moment
+the arm stopped (`stop_stamp`: not the host's last sample, which a loaded host reads late) is where the cup
+sealed (the switch reads a seal 50-300 ms after it forms, 2.5-15 mm of travel at 0.05 m/s).
 
 A dead or stalled host cannot leave the arm pressing down: the descent is bounded on the controller's side three
 times. The watch stops it at the force threshold (or the seal) whatever the host does: one cycle and the stopj's
@@ -124,13 +125,32 @@ MIN_SCALING = 1e-3  # below this the controller's speed scaling counts as 0: the
 STALLED_S = 5.0  # s a motion waits with its speed scaling at 0 before it ends with a timeout
 POLL_S = 0.004  # s between looks at an asynchronous move
 STOP_SETTLE_S = 0.1  # s the receive interface may lag the control interface in showing a protective stop
+MOVING_M = 2e-4  # m above its rest pose that a buffered sample of a descent is still moving (a UR's pose noise: ~1e-5)
+SPEED_SPAN_S = 0.01  # s of a descent's last moving samples its speed is read over (for `stop_stamp`)
 PATH_TRIES = 3  # moveL(path) sends again when ur_rtde returned False with the path unsent (see URArm._send_path)
+
+
+def stop_stamp(seen) -> float:
+    """The controller time at which the buffered descent `seen` ((stamp, q, pose), oldest first) came to rest: where
+    its last moving samples, carried on at their speed, reach the rest pose. Not the last sample's stamp: a host that
+    reads the stop late (ur_rtde keeps only the newest package, so a late cycle's packages are gone) has its last
+    sample from after the arm stopped. (Braking at STOP_DECELERATION from a descent's speed takes under 0.05 mm.)"""
+    t_last, _, rest = seen[-1]
+    z_rest = rest[2]
+    moving = [(t, p[2]) for t, _, p in seen if p[2] > z_rest + MOVING_M]
+    if len(moving) < 2:
+        return float(t_last)
+    tb, zb = moving[-1]
+    ta, za = next(((t, z) for t, z in reversed(moving) if tb - t >= SPEED_SPAN_S), moving[0])
+    if tb <= ta or za <= zb:
+        return float(t_last)
+    return float(min(tb + (zb - z_rest) * (tb - ta) / (za - zb), t_last))
 
 
 def backdate(seen, latency: float):
     """(q, pose, how far back) of the newest buffered sample at least `latency` s of controller time before
-    the last one: where the cup was when it sealed. The oldest sample if the buffer is shorter."""
-    t_stop = seen[-1][0]
+    the arm stopped (`stop_stamp`): where the cup was when it sealed. The oldest sample if the buffer is shorter."""
+    t_stop = stop_stamp(seen)
     for stamp, q, pose in reversed(seen):
         if t_stop - stamp >= latency - 1e-9:
             return q, pose, float(t_stop - stamp)
